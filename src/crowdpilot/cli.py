@@ -1,0 +1,129 @@
+"""The ``crowdpilot`` command line: wiring only; the work lives in the packages it calls."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from crowdpilot.errors import CrowdpilotError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Teach a small robot car to drive among pedestrians by imitation.")
+console = Console(width=None if sys.stdout.isatty() else 160)
+err = Console(stderr=True)
+
+METRIC_ROWS = (("outcome", "{}"), ("time_s", "{:.1f}"), ("path_length_m", "{:.2f}"),
+               ("mean_speed_mps", "{:.2f}"), ("min_surface_distance_m", "{:.2f}"), ("intimate_fraction", "{:.3f}"),
+               ("personal_fraction", "{:.3f}"), ("mean_lateral_deviation_m", "{:.3f}"),
+               ("mean_abs_jerk_mps3", "{:.2f}"), ("max_abs_jerk_mps3", "{:.2f}"))
+
+
+def _metrics_table(rows: list[tuple[str, dict]]) -> Table:
+    table = Table(show_header=True, header_style="bold")
+    table.add_column("metric")
+    for name, _ in rows:
+        table.add_column(name)
+    for key, fmt in METRIC_ROWS:
+        table.add_row(key, *(fmt.format(m[key]) if m.get(key) is not None else "-" for _, m in rows))
+    table.add_row("detail", *(m["detail"] for _, m in rows))
+    return table
+
+
+def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrians: int, width: int, height: int,
+             cameras: bool) -> dict:
+    from crowdpilot.expert import ScriptedExpert
+    from crowdpilot.expert.rollout import expert_episode
+    from crowdpilot.sim.env import CampusEnv
+    from crowdpilot.sim.scenarios import ScenarioConfig
+    from crowdpilot.sim.scene import CameraRig
+    from crowdpilot.sim.world import WorldConfig
+
+    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    rig = CameraRig(width=width, height=height)
+    env = CampusEnv(scenario=scenario, region=region, render_cameras=cameras, camera=rig, world=world)
+    expert = ScriptedExpert(car=world.car, scenario=world.scenario)
+    writer = composer = None
+    if out is not None:
+        from crowdpilot.sim.video import FrameComposer, Mp4Writer
+
+        if out.suffix.lower() != ".mp4":
+            raise CrowdpilotError(f"--out {out}: the video must be an .mp4 file")
+        writer, composer = Mp4Writer(out), FrameComposer()
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f} steps"),
+                      TimeElapsedColumn(), console=err, transient=True) as progress:
+            task = progress.add_task(f"{scenario} in {region}, seed {seed}", total=None)
+
+            def on_step(obs: dict, info: dict) -> None:
+                progress.advance(task)
+                if writer is not None:
+                    views = {k: obs[k] for k in ("left", "center", "right")} if cameras else None
+                    writer.write(composer.compose(env.world, views))
+
+            info = expert_episode(env, expert, seed, on_step)
+    finally:
+        if writer is not None:
+            writer.close()
+        env.close()
+    return info["metrics"]
+
+
+@app.command()
+def sim(
+    scenario: str = typer.Option("mixed", help="path_following, confronting, pedestrian_following, crossing or mixed"),
+    region: str = typer.Option("train-1", help="a region name (see `crowdpilot regions`), or train / test"),
+    seed: int = typer.Option(0, help="episode seed: fixes the layout, the people and their timing"),
+    out: Path = typer.Option(None, help="write an MP4 of the episode here"),
+    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
+    width: int = typer.Option(128, help="camera image width, pixels"),
+    height: int = typer.Option(96, help="camera image height, pixels"),
+    cameras: bool = typer.Option(True, help="render the three cameras (off: state only, map-only video)"),
+) -> None:
+    """The expert drives one episode; prints its metrics and optionally writes a video."""
+    metrics = _run_sim(scenario, region, seed, out, pedestrians, width, height, cameras)
+    console.print(_metrics_table([(f"{scenario} / {region} / seed {seed}", metrics)]))
+    if out is not None:
+        console.print(f"video written to {out}")
+
+
+@app.command()
+def regions() -> None:
+    """List the campus regions: name, split and description."""
+    from crowdpilot.sim.regions import all_regions
+
+    table = Table("region", "split", "surface", "description")
+    for name, r in sorted(all_regions().items()):
+        table.add_row(name, r.split, r.layout.surface, r.description)
+    console.print(table)
+
+
+@app.command()
+def demo(out: Path = typer.Option(Path("crowdpilot-demo"), help="folder for the videos"),
+         region: str = typer.Option("test-1", help="region to drive in"),
+         seed: int = typer.Option(0, help="episode seed")) -> None:
+    """The expert drives one episode of each encounter type and of a mixed route, with videos."""
+    from crowdpilot.sim.scenarios import Scenario
+
+    rows = []
+    for scenario in Scenario:
+        path = out / f"{scenario.value}.mp4"
+        rows.append((scenario.value, _run_sim(scenario.value, region, seed, path, 12, 128, 96, True)))
+    console.print(_metrics_table(rows))
+    console.print(f"videos written to {out}/")
+
+
+def main() -> None:
+    try:
+        app()
+    except CrowdpilotError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,25 @@
+"""The project's exception types: one per kind of failure, each message naming the culprit.
+
+The CLI turns any :class:`CrowdpilotError` into a one-line message and exit code 2; everything else
+is a bug and keeps its traceback.
+"""
+
+
+class CrowdpilotError(Exception):
+    """Base class of the errors a user can cause and fix."""
+
+
+class ConfigError(CrowdpilotError, ValueError):
+    """A config file, field or value is wrong (message names the file, field and value)."""
+
+
+class UnknownNameError(ConfigError):
+    """A scenario, region or other named thing does not exist (message lists the known names)."""
+
+
+class ActionError(CrowdpilotError, ValueError):
+    """An action sent to the world is not finite or out of its physical range."""
+
+
+class RenderBackendError(CrowdpilotError, RuntimeError):
+    """No OpenGL backend could render offscreen (message says what to install)."""

@@ -1,0 +1,36 @@
+"""Labels shared across the data path: sub-tasks and episode outcomes.
+
+Sub-tasks are an ``IntEnum`` so they can be stored in arrays and used as class indices by the
+meta-controller; their ``slug`` is the name used in files and on the command line.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class SubTask(enum.IntEnum):
+    """The paper's four navigation sub-tasks, the meta-controller's classes."""
+
+    PATH_FOLLOWING = 0
+    CONFRONTING = 1
+    PEDESTRIAN_FOLLOWING = 2
+    CROSSING = 3
+
+    @property
+    def slug(self) -> str:
+        return self.name.lower()
+
+
+class Outcome(enum.StrEnum):
+    """How an episode ended: exactly one of these.
+
+    ``violation`` is an encounter rule broken without contact (too little clearance to a walker or
+    crosser, overtaking or losing the leader); ``off_path`` is the car's centre leaving the paved path.
+    """
+
+    SUCCESS = "success"
+    COLLISION = "collision"
+    OFF_PATH = "off_path"
+    VIOLATION = "violation"
+    TIMEOUT = "timeout"

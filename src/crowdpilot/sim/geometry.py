@@ -1,0 +1,153 @@
+"""Plane geometry of the campus: the route centreline and distances to the car's footprint.
+
+Conventions: world frame x, y in metres, z up; headings in radians, counter-clockwise from +x.
+A route point is addressed by arc length ``s`` (metres from the route start) and lateral offset
+``d`` (metres, positive to the left of the direction of travel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Route:
+    """A path centreline sampled every ``ds_m``; ``s`` may start below 0 (path behind the start).
+
+    ``length_m`` is the drivable route (s from 0 to length_m); samples continue beyond it so
+    the path is seen running on.
+    """
+
+    xy: np.ndarray  # (N, 2) metres
+    heading: np.ndarray  # (N,) radians
+    s: np.ndarray  # (N,) metres, evenly spaced by ds_m
+    curvature: np.ndarray  # (N,) 1/metre, positive turning left
+    half_width_m: float
+    length_m: float
+    ds_m: float
+
+    normal: np.ndarray = None  # (N, 2) unit normals pointing left; derived in __post_init__
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "normal", np.stack([-np.sin(self.heading), np.cos(self.heading)], axis=1))
+
+    def index(self, s: float | np.ndarray) -> np.ndarray:
+        """Nearest sample index for arc length ``s`` (clipped to the samples)."""
+        i = np.rint((np.asarray(s) - self.s[0]) / self.ds_m).astype(np.int64)
+        return np.clip(i, 0, len(self.s) - 1)
+
+    def point(self, s: float, d: float) -> tuple[float, float]:
+        """World (x, y) of one route coordinate (s, d); the scalar fast path of :meth:`to_world`."""
+        u = min(max((s - self.s[0]) / self.ds_m, 0.0), len(self.s) - 1.000001)
+        i = int(u)
+        f = u - i
+        p0, p1, n0, n1 = self.xy[i], self.xy[i + 1], self.normal[i], self.normal[i + 1]
+        return (p0[0] + (p1[0] - p0[0]) * f + d * (n0[0] + (n1[0] - n0[0]) * f),
+                p0[1] + (p1[1] - p0[1]) * f + d * (n0[1] + (n1[1] - n0[1]) * f))
+
+    def to_world(self, s: float | np.ndarray, d: float | np.ndarray) -> np.ndarray:
+        """World xy of route coordinates (s, d), linear between samples; shape (..., 2)."""
+        u = np.clip((np.asarray(s, dtype=float) - self.s[0]) / self.ds_m, 0.0, len(self.s) - 1.000001)
+        i = u.astype(np.int64)
+        f = (u - i)[..., None]
+        p = self.xy[i] * (1 - f) + self.xy[i + 1] * f
+        n = self.normal[i] * (1 - f) + self.normal[i + 1] * f
+        return p + np.asarray(d, dtype=float)[..., None] * n
+
+    def heading_at(self, s: float | np.ndarray) -> np.ndarray:
+        return self.heading[self.index(s)]
+
+    def project(self, xy: np.ndarray, hint: int | None = None, window: int = 40) -> tuple[float, float, int]:
+        """Route coordinates (s, d) of one point and the nearest sample index.
+
+        With ``hint`` (the index found last step) only ``window`` samples either side are searched,
+        which keeps the per-step cost constant.
+        """
+        if hint is None:
+            lo, hi = 0, len(self.s)
+        else:
+            lo, hi = max(0, hint - window), min(len(self.s), hint + window + 1)
+        diff = self.xy[lo:hi] - xy
+        j = int(np.argmin(np.einsum("ij,ij->i", diff, diff))) + lo
+        h = self.heading[j]
+        dx, dy = xy[0] - self.xy[j, 0], xy[1] - self.xy[j, 1]
+        c, sn = np.cos(h), np.sin(h)
+        return float(self.s[j] + c * dx + sn * dy), float(-sn * dx + c * dy), j
+
+    def project_many(self, xy: np.ndarray, hints: np.ndarray,
+                     window: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorised :meth:`project` for (M, 2) points that move little between calls."""
+        offs = np.arange(-window, window + 1)
+        idx = np.clip(hints[:, None] + offs[None, :], 0, len(self.s) - 1)
+        diff = self.xy[idx] - xy[:, None, :]
+        j = idx[np.arange(len(xy)), np.argmin(np.einsum("mkj,mkj->mk", diff, diff), axis=1)]
+        h = self.heading[j]
+        dx = xy[:, 0] - self.xy[j, 0]
+        dy = xy[:, 1] - self.xy[j, 1]
+        c, sn = np.cos(h), np.sin(h)
+        return self.s[j] + c * dx + sn * dy, -sn * dx + c * dy, j
+
+
+def build_route(
+    segments: list[tuple[float, float]], half_width_m: float, length_m: float, ds_m: float = 0.1, s0_m: float = -4.0
+) -> Route:
+    """Integrate constant-curvature segments ``(length_m, curvature_per_m)`` into a centreline.
+
+    The route starts at the origin heading +x at s=0; the part with s<0 runs straight behind it.
+    """
+    n_back = int(round(-s0_m / ds_m))
+    ks = [np.zeros(n_back)]
+    for seg_len, k in segments:
+        ks.append(np.full(int(round(seg_len / ds_m)), k))
+    curvature = np.concatenate(ks)
+    s = s0_m + ds_m * np.arange(len(curvature))
+    heading = np.zeros_like(s)
+    heading[n_back + 1 :] = np.cumsum(curvature[n_back:-1]) * ds_m
+    xy = np.zeros((len(s), 2))
+    # midpoint-heading integration of the arc; exact enough at ds = 0.1 m
+    mid = heading[n_back:-1] + 0.5 * curvature[n_back:-1] * ds_m
+    steps = ds_m * np.stack([np.cos(mid), np.sin(mid)], axis=1)
+    xy[n_back + 1 :] = np.cumsum(steps, axis=0)
+    xy[:n_back] = np.stack([s[:n_back], np.zeros(n_back)], axis=1)
+    return Route(xy=xy, heading=heading, s=s, curvature=curvature, half_width_m=half_width_m,
+                 length_m=length_m, ds_m=ds_m)
+
+
+def to_car_frame(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    """(M, 2) world points expressed in the car frame (x forward, y left), metres."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx = points[..., 0] - x
+    dy = points[..., 1] - y
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def box_distance(local: np.ndarray, half_length_m: float, half_width_m: float) -> np.ndarray:
+    """Distance from car-frame points (..., 2) to the footprint rectangle; 0 inside."""
+    qx = np.maximum(np.abs(local[..., 0]) - half_length_m, 0.0)
+    qy = np.maximum(np.abs(local[..., 1]) - half_width_m, 0.0)
+    return np.hypot(qx, qy)
+
+
+def box_segment_distance(p0: np.ndarray, p1: np.ndarray, half_length_m: float, half_width_m: float) -> np.ndarray:
+    """Distance from car-frame segments p0->p1 (M, 2 each) to the footprint rectangle; 0 if they touch.
+
+    The distance to a convex box is convex along a segment and smooth inside each Voronoi region of
+    the box, so its minimum lies at an endpoint, where the segment crosses a face line (x = +-hl,
+    y = +-hw; this also catches entering the box) or at the closest approach to a corner.
+    """
+    v = p1 - p0
+    vv = np.einsum("mj,mj->m", v, v) + 1e-12
+    ts = [np.zeros(len(p0)), np.ones(len(p0))]
+    for cx in (half_length_m, -half_length_m):
+        for cy in (half_width_m, -half_width_m):
+            ts.append(np.clip(((cx - p0[:, 0]) * v[:, 0] + (cy - p0[:, 1]) * v[:, 1]) / vv, 0.0, 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis, h in ((0, half_length_m), (1, half_width_m)):
+            moving = np.abs(v[:, axis]) > 1e-12
+            for line in (h, -h):
+                ts.append(np.where(moving, np.clip((line - p0[:, axis]) / v[:, axis], 0.0, 1.0), 0.0))
+    t = np.stack(ts, axis=1)  # (M, 10)
+    pts = p0[:, None, :] + t[..., None] * v[:, None, :]
+    return box_distance(pts, half_length_m, half_width_m).min(axis=1)

@@ -1,0 +1,190 @@
+"""Offscreen rendering of the three car cameras with MuJoCo.
+
+The OpenGL backend is chosen once per process, before MuJoCo is imported: ``MUJOCO_GL`` if the user
+set it, else EGL, else OSMesa, each probed in a short subprocess (a failed backend cannot be
+swapped out inside a process once PyOpenGL has loaded). The choice is exported in the environment,
+so worker processes inherit it without probing again.
+
+All three cameras are drawn into one offscreen buffer side by side (one scene update, three
+viewports, one pixel read), which is what keeps rendering near the cost of the draws themselves.
+"""
+
+from __future__ import annotations
+
+import atexit
+import math
+import os
+import subprocess
+import sys
+import weakref
+
+import numpy as np
+
+from crowdpilot.errors import RenderBackendError
+from crowdpilot.sim.car import CarConfig
+from crowdpilot.sim.scene import CAMERAS, CameraRig, build_scene
+
+_PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
+_INSTALL = {"egl": "libegl1 and libgl1-mesa-dri", "osmesa": "libosmesa6"}
+
+
+def _probe(backend: str) -> bool:
+    env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
+    try:
+        return subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=60).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def select_gl_backend() -> str:
+    """Pick and export the OpenGL backend; raises RenderBackendError naming what to install."""
+    chosen = os.environ.get("CROWDPILOT_GL_CHECKED")
+    if chosen:
+        return chosen
+    requested = os.environ.get("MUJOCO_GL")
+    if "mujoco" in sys.modules and requested:
+        os.environ["CROWDPILOT_GL_CHECKED"] = requested
+        return requested  # already imported: the process is committed to its backend
+    candidates = [requested] if requested else ["egl", "osmesa"]
+    for backend in candidates:
+        if _probe(backend):
+            os.environ["MUJOCO_GL"] = backend
+            os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+            os.environ["CROWDPILOT_GL_CHECKED"] = backend
+            return backend
+    if requested:
+        raise RenderBackendError(
+            f"MUJOCO_GL={requested} cannot render offscreen here; unset it, or install "
+            f"{_INSTALL.get(requested, 'its OpenGL library')}")
+    raise RenderBackendError("no offscreen OpenGL backend works: install EGL (Debian: libegl1 libgl1-mesa-dri) "
+                             "or OSMesa (Debian: libosmesa6), or render=False for state-only runs")
+
+
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    """Free GL contexts before interpreter teardown, when PyOpenGL can no longer do it cleanly."""
+    for renderer in list(_LIVE):
+        renderer.close()
+
+
+class CameraRenderer:
+    """Renders the car's three cameras for successive episodes; ``load`` a layout, then ``render``."""
+
+    def __init__(self, rig: CameraRig = CameraRig(), car: CarConfig = CarConfig()):
+        select_gl_backend()
+        import mujoco  # after the backend is fixed
+
+        self._mj = mujoco
+        self.rig = rig
+        self.car = car
+        self._gl = mujoco.GLContext(3 * rig.width, rig.height)
+        self._gl.make_current()
+        self._con = None
+        self._model = None
+        self._buffer = np.empty((rig.height, 3 * rig.width, 3), dtype=np.uint8)
+        _LIVE.add(self)
+
+    def load(self, campus, specs, ped_xy: np.ndarray) -> None:
+        """Build the MuJoCo scene of a new episode's layout and people."""
+        mj = self._mj
+        xml, assets = build_scene(campus, specs, ped_xy, self.rig, self.car)
+        self._model = mj.MjModel.from_xml_string(xml, assets=assets)
+        self._data = mj.MjData(self._model)
+        self._gl.make_current()
+        if self._con is not None:
+            self._con.free()
+        self._con = mj.MjrContext(self._model, mj.mjtFontScale.mjFONTSCALE_100)
+        mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+        self._scene = mj.MjvScene(self._model, maxgeom=self._model.ngeom + 16)
+        self._opt = mj.MjvOption()
+        self._pert = mj.MjvPerturb()
+        self._cams = []
+        for name in CAMERAS:
+            cam = mj.MjvCamera()
+            cam.type = mj.mjtCamera.mjCAMERA_FIXED
+            cam.fixedcamid = self._model.camera(name).id
+            self._cams.append(cam)
+        n = len(specs)
+        self._car_mocap = self._model.body("car").mocapid[0]
+        self._ped_mocap = np.array([self._model.body(f"p{i}").mocapid[0] for i in range(n)], dtype=int)
+        self._leg_qpos = np.array([[self._model.joint(f"p{i}_{s}").qposadr[0] for s in "lr"] for i in range(n)],
+                                  dtype=int).reshape(-1, 2)
+        root = self._model.body_rootid[self._model.geom_bodyid]
+        ped_bodies = np.array([self._model.body(f"p{i}").id for i in range(n)], dtype=int)
+        self._ped_geoms = [np.flatnonzero(root == b) for b in ped_bodies]
+        owners = [np.full(len(g), i) for i, g in enumerate(self._ped_geoms)]
+        self._geom_owner = np.concatenate(owners) if owners else np.zeros(0, int)
+        self._ped_geom_ids = np.concatenate(self._ped_geoms) if n else np.zeros(0, int)
+        self._ped_alpha = self._model.geom_rgba[self._ped_geom_ids, 3].copy()
+        half_hfov = math.atan(math.tan(math.radians(self.rig.fovy_deg) / 2) * self.rig.width / self.rig.height)
+        self._cull_half_angle = half_hfov
+        self._cam_poses = [self.rig.pose(name) for name in CAMERAS]
+        self._yaw = np.zeros(n)
+        self._phase = np.zeros(n)
+        self._rects = [mj.MjrRect(i * self.rig.width, 0, self.rig.width, self.rig.height) for i in range(3)]
+        self._full = mj.MjrRect(0, 0, 3 * self.rig.width, self.rig.height)
+
+    def _pose(self, car, ped_xy: np.ndarray, ped_velocity: np.ndarray, dt_s: float) -> None:
+        d = self._data
+        d.mocap_pos[self._car_mocap] = (car.x, car.y, 0.0)
+        d.mocap_quat[self._car_mocap] = (math.cos(car.yaw / 2), 0.0, 0.0, math.sin(car.yaw / 2))
+        if len(ped_xy):
+            speed = np.hypot(ped_velocity[:, 0], ped_velocity[:, 1])
+            moving = speed > 0.05
+            self._yaw = np.where(moving, np.arctan2(ped_velocity[:, 1], ped_velocity[:, 0]), self._yaw)
+            self._phase = (self._phase + speed * dt_s / 0.65 * np.pi) % (2 * np.pi)  # a stride of 1.3 m
+            d.mocap_pos[self._ped_mocap, :2] = ped_xy
+            half = self._yaw / 2
+            d.mocap_quat[self._ped_mocap] = np.stack([np.cos(half), 0 * half, 0 * half, np.sin(half)], 1)
+            swing = 0.45 * np.minimum(speed / 0.8, 1.0) * np.sin(self._phase)
+            d.qpos[self._leg_qpos[:, 0]] = swing
+            d.qpos[self._leg_qpos[:, 1]] = -swing
+        self._mj.mj_kinematics(self._model, d)
+        self._mj.mj_camlight(self._model, d)
+
+    def _cull(self, car, ped_xy: np.ndarray, pose) -> None:
+        """Hide the people outside this camera's horizontal field of view (they cost draws, not pixels)."""
+        if not len(ped_xy):
+            return
+        (fx, fy, _), yaw_deg = pose
+        c, s = math.cos(car.yaw), math.sin(car.yaw)
+        cx, cy = car.x + c * fx - s * fy, car.y + s * fx + c * fy
+        dx, dy = ped_xy[:, 0] - cx, ped_xy[:, 1] - cy
+        dist = np.hypot(dx, dy)
+        bearing = np.arctan2(dy, dx) - (car.yaw + math.radians(yaw_deg))
+        bearing = np.abs((bearing + np.pi) % (2 * np.pi) - np.pi)
+        margin = np.arcsin(np.minimum(1.0, 0.6 / np.maximum(dist, 1e-6)))
+        visible = (dist < 1.0) | ((bearing < self._cull_half_angle + margin) & (dist < 60.0))
+        self._model.geom_rgba[self._ped_geom_ids, 3] = np.where(visible[self._geom_owner], self._ped_alpha, 0.0)
+
+    def render(self, car, ped_xy: np.ndarray, ped_velocity: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
+        """The three views as ``{"left", "center", "right"}`` uint8 (H, W, 3) arrays, top row first."""
+        mj = self._mj
+        self._pose(car, ped_xy, ped_velocity, dt_s)
+        self._gl.make_current()
+        for rect, cam, pose in zip(self._rects, self._cams, self._cam_poses, strict=True):
+            self._cull(car, ped_xy, pose)
+            mj.mjv_updateScene(self._model, self._data, self._opt, self._pert, cam, mj.mjtCatBit.mjCAT_ALL,
+                               self._scene)
+            mj.mjr_render(rect, self._scene, self._con)
+        mj.mjr_readPixels(self._buffer, None, self._full, self._con)
+        frame = self._buffer[::-1]
+        w = self.rig.width
+        return {name: np.ascontiguousarray(frame[:, i * w:(i + 1) * w]) for i, name in enumerate(CAMERAS)}
+
+    def close(self) -> None:
+        if self._con is not None:
+            self._con.free()
+            self._con = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass

@@ -1,0 +1,38 @@
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from crowdpilot.sim.regions import get_region
+from crowdpilot.sim.render import CameraRenderer
+from crowdpilot.sim.scenarios import Scenario
+from crowdpilot.sim.scene import CameraRig
+from crowdpilot.sim.world import World
+
+
+def test_a_person_ahead_is_mid_centre_view_and_towards_the_car_axis_in_the_side_views():
+    w = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 0, standing=((3.0, 0.0),))
+    empty = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 0)
+    r = CameraRenderer(CameraRig(width=96, height=72))
+    r.load(w.campus, w.specs, w.crowd.positions)
+    with_person = r.render(w.car, w.crowd.positions, w.crowd.velocities, 0.1)
+    r.load(empty.campus, empty.specs, empty.crowd.positions)
+    without = r.render(empty.car, empty.crowd.positions, empty.crowd.velocities, 0.1)
+    diff = {k: np.abs(with_person[k].astype(int) - without[k].astype(int)).sum(-1) > 30 for k in with_person}
+    cols = {k: np.flatnonzero(v.any(0)) for k, v in diff.items()}
+    assert cols["center"].size > 3 and abs(cols["center"].mean() - 48) < 8  # straight ahead: mid image
+    # the side cameras are turned outwards, so the same person sits towards their inner edge
+    assert cols["left"].mean() > 0.7 * 96 and cols["right"].mean() < 0.3 * 96
+    r.close()
+
+
+def test_unusable_backend_is_one_clear_line():
+    code = ("import os; os.environ['MUJOCO_GL']='nosuchgl'\n"
+            "from crowdpilot.sim.render import select_gl_backend\n"
+            "from crowdpilot.errors import RenderBackendError\n"
+            "try:\n    select_gl_backend()\nexcept RenderBackendError as e:\n    print(e)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("CROWDPILOT_GL_CHECKED", "MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.stdout.strip().startswith("MUJOCO_GL=nosuchgl cannot render offscreen here")
+    assert len(out.stdout.strip().splitlines()) == 1

@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+
+from crowdpilot.labels import Outcome, SubTask
+from crowdpilot.sim.regions import Layout, RegionConfig, get_region
+from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+from crowdpilot.sim.world import World, WorldConfig
+
+EMPTY = WorldConfig(scenario=ScenarioConfig(n_background=0))
+# a region is data: a straight, wide, bare street made on the spot
+STRAIGHT = RegionConfig("straight", "train", layout=Layout(path_width_m=(3.0, 3.0), max_curvature_per_m=0.0,
+                                                            tree_spacing_m=0.0, wall_fraction=0.0))
+
+
+def _drive_straight(world: World, speed: float, steps: int = 400):
+    for _ in range(steps):
+        terminated, truncated = world.step(0.0, speed)
+        if terminated or truncated:
+            break
+    return world
+
+
+def test_driving_into_a_standing_pedestrian_collides():
+    w = _drive_straight(World(Scenario.PATH_FOLLOWING, STRAIGHT, 0, EMPTY, standing=((6.0, 0.0),)), 1.0)
+    assert w.outcome is Outcome.COLLISION
+    assert "pedestrian 0" in w.outcome_detail
+    # contact happens when the footprint front reaches the person's surface, not earlier
+    r = w.crowd.radius[0]
+    assert w.car_s == pytest.approx(6.0 - r - w.cfg.car.half_length_m, abs=0.15)
+
+
+def test_passing_a_standing_pedestrian_at_one_metre_does_not_collide():
+    w = World(Scenario.PATH_FOLLOWING, STRAIGHT, 0, EMPTY, standing=((6.0, 1.0),))
+    closest = np.inf
+    for _ in range(200):
+        terminated, truncated = w.step(0.0, 1.0)
+        closest = min(closest, float(w._surface[0]))
+        if terminated or truncated or w.car_s > 8.0:
+            break
+    assert w.outcome is None or w.outcome is not Outcome.COLLISION
+    centre_gap = 1.0 - w.crowd.radius[0] - w.cfg.car.half_width_m
+    assert closest == pytest.approx(centre_gap, abs=0.05)
+
+
+def test_fast_crossing_pedestrian_is_caught_by_the_swept_test():
+    # a person moving 3 m in one step through the car's footprint: both end points are clear
+    w = World(Scenario.PATH_FOLLOWING, STRAIGHT, 0, EMPTY, standing=((0.3, 1.45),))
+    original = w.crowd.step
+
+    def push(pref, car_xy, car_v):
+        pref = pref.copy()
+        pref[0] = np.array([0.0, -30.0])  # 3 m across the path in 0.1 s
+        original(pref, car_xy, car_v)
+
+    w.crowd.step = push
+    w.step(0.0, 0.0)
+    assert w.outcome is Outcome.COLLISION
+
+
+def test_same_seed_same_episode_and_metrics():
+    def run(seed):
+        w = World(Scenario.MIXED, get_region("test-2"), seed)
+        trace = []
+        for k in range(300):
+            term, trunc = w.step(8.0 * np.sin(k / 9.0), 0.8)
+            trace.append((w.car.x, w.car.y, w.crowd.positions.copy()))
+            if term or trunc:
+                break
+        return trace, w.summary()
+
+    (t1, m1), (t2, m2), (t3, _) = run(7), run(7), run(8)
+    assert m1 == m2
+    assert all(a[0] == b[0] and a[1] == b[1] and np.array_equal(a[2], b[2]) for a, b in zip(t1, t2, strict=True))
+    assert not np.array_equal(t1[0][2], t3[0][2])
+
+
+def test_off_path_terminates():
+    w = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 1, EMPTY)
+    for _ in range(200):
+        term, _ = w.step(10.0, 1.0)
+        if term:
+            break
+    assert w.outcome is Outcome.OFF_PATH
+
+
+def test_time_limit_truncates():
+    w = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 1, WorldConfig(time_limit_s=2.0))
+    results = [w.step(0.0, 0.0) for _ in range(20)]
+    assert results[19] == (False, True)
+    assert w.outcome is Outcome.TIMEOUT
+    assert w.t_s == pytest.approx(2.0)
+
+
+def test_mixed_route_changes_sub_task_within_an_episode():
+    from crowdpilot.expert import ScriptedExpert
+
+    ex = ScriptedExpert()
+    seen = []
+    w = World(Scenario.MIXED, get_region("train-2"), 4)
+    while w.outcome is None:
+        w.step(*ex.act(w.privileged()))
+        if not seen or seen[-1] != w.subtask:
+            seen.append(w.subtask)
+    kinds = {e.kind for e in w.encounters}
+    assert len(w.encounters) >= 2
+    assert kinds <= set(seen)
+    assert seen[0] is SubTask.PATH_FOLLOWING and seen.count(SubTask.PATH_FOLLOWING) >= 2
