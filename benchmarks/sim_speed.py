@@ -30,7 +30,7 @@ def _chunks(fn, n_chunks: int, per_chunk: int) -> float:
     return statistics.median(times)
 
 
-def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: int) -> dict:
+def _env(render: bool, pedestrians: int, width: int, height: int):
     from crowdpilot.expert import ScriptedExpert
     from crowdpilot.sim.env import CampusEnv
     from crowdpilot.sim.scenarios import ScenarioConfig
@@ -40,12 +40,16 @@ def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: in
     world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
     env = CampusEnv(scenario="mixed", region="train", render_cameras=render, camera=CameraRig(width, height),
                     world=world)
-    expert = ScriptedExpert(car=world.car, scenario=world.scenario)
+    return env, ScriptedExpert(car=world.car, scenario=world.scenario)
+
+
+def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: int) -> dict:
+    """The expert drives; ``env.step`` and ``expert.act`` are timed apart, step by step."""
+    env, expert = _env(render, pedestrians, width, height)
     step_times, act_times = [], []
     seed = 0
     _, info = env.reset(seed=seed)
-    done_steps = 0
-    while done_steps < steps:
+    while len(step_times) < steps:
         t0 = time.perf_counter()
         action = expert.act(info["state"])
         t1 = time.perf_counter()
@@ -53,7 +57,6 @@ def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: in
         t2 = time.perf_counter()
         act_times.append(t1 - t0)
         step_times.append(t2 - t1)
-        done_steps += 1
         if term or trunc:
             seed += 1
             expert.reset()
@@ -61,8 +64,33 @@ def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: in
     env.close()
     step_times = step_times[20:]
     chunk = max(1, len(step_times) // 10)
-    medians = [statistics.fmean(step_times[i:i + chunk]) for i in range(0, len(step_times) - chunk + 1, chunk)]
-    return {"step_s": statistics.median(medians), "act_s": statistics.median(act_times), "episodes": seed + 1}
+    means = [statistics.fmean(step_times[i:i + chunk]) for i in range(0, len(step_times) - chunk + 1, chunk)]
+    return {"step_s": statistics.median(means), "act_s": statistics.median(act_times)}
+
+
+def bench_state_replay(episodes: int, pedestrians: int) -> float:
+    """``env.step`` alone, state only: record the expert's actions, then replay whole episodes."""
+    env, expert = _env(False, pedestrians, 128, 96)
+    recorded = []
+    for seed in range(episodes):
+        expert.reset()
+        _, info = env.reset(seed=seed)
+        actions = []
+        while True:
+            actions.append(expert.act(info["state"]))
+            _, _, term, trunc, info = env.step(actions[-1])
+            if term or trunc:
+                break
+        recorded.append((seed, actions))
+    rates = []
+    for _ in range(3):
+        for seed, actions in recorded:
+            env.reset(seed=seed)
+            t = time.perf_counter()
+            for a in actions:
+                env.step(a)
+            rates.append((time.perf_counter() - t) / len(actions))
+    return statistics.median(rates)
 
 
 def bench_bare_render(pedestrians: int, width: int, height: int) -> dict:
@@ -107,6 +135,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=600, help="rendered env steps to time")
     ap.add_argument("--state-steps", type=int, default=6000, help="state-only env steps to time")
+    ap.add_argument("--episodes", type=int, default=6, help="state-only episodes to replay")
     ap.add_argument("--pedestrians", type=int, default=20)
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--height", type=int, default=96)
@@ -119,12 +148,15 @@ def main() -> None:
     bare = bench_bare_render(args.pedestrians, args.width, args.height)
     rendered = bench_env(True, args.steps, args.pedestrians, args.width, args.height)
     state = bench_env(False, args.state_steps, args.pedestrians, args.width, args.height)
+    replay = bench_state_replay(args.episodes, args.pedestrians)
     cams = f"3 x {args.width}x{args.height}"
     print(f"backend {bare['backend']}, {args.pedestrians} background pedestrians, mixed route, "
           f"cores {len(os.sched_getaffinity(0))}, scene geoms {bare['ngeom']}")
     rows = [
         (f"env.step, {cams} cameras", rendered["step_s"], "goal >= 150/s"),
-        ("env.step, state only", state["step_s"], "goal >= 5000/s"),
+        ("env.step, state only (replayed actions)", replay, "goal >= 5000/s"),
+        ("env.step, state only (expert interleaved)", state["step_s"], "caches shared with the expert"),
+        ("expert act + env.step, state only", state["step_s"] + state["act_s"], "an expert-only rollout"),
         (f"bare mujoco.Renderer, {cams}", bare["bare_s"], "stock API, same scene"),
         (f"our renderer alone, {cams}", bare["ours_render_s"], "one buffer, three viewports"),
         ("expert act (not in env.step)", state["act_s"], ""),

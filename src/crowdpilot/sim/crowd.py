@@ -116,12 +116,13 @@ class Crowd:
             sim.set_agent_velocity(i, pv[i])
             sim.set_agent_pref_velocity(i, pv[i])
         sim.do_step()
-        new = self.positions.copy()
-        for i in self._aware_idx:
-            new[i] = sim.get_agent_position(i).to_tuple()
-        for i in self._kinematic_idx:
-            new[i] = self.positions[i] + self.dt_s * pref_velocity[i]
-            sim.set_agent_position(i, (float(new[i, 0]), float(new[i, 1])))
+        new = self.positions + self.dt_s * pref_velocity  # the unaware ones' positions; aware overwritten
+        if self._aware_idx:
+            new[self._aware_idx] = [sim.get_agent_position(i).to_tuple() for i in self._aware_idx]
+        if self._kinematic_idx:
+            moved = new[self._kinematic_idx].tolist()
+            for i, p in zip(self._kinematic_idx, moved, strict=True):
+                sim.set_agent_position(i, p)
         self.velocities = (new - self.positions) / self.dt_s
         self.positions = new
 
@@ -149,12 +150,14 @@ class BackgroundWalkers:
         self._hints = route.index(np.array([route.project(p)[0] for p in start_xy]))
         self._s_lo = float(route.s[0]) + 1.0
         self._s_hi = float(route.s[-1]) - 1.0
+        self._lookahead = int(round(2.0 / route.ds_m))
 
     def pref_velocity(self, positions: np.ndarray) -> np.ndarray:
-        """(M, 2) preferred velocities, m/s, for the walkers' current positions."""
-        s, _, self._hints = self.route.project_many(positions, self._hints, window=4)
+        """(M, 2) preferred velocities, m/s, towards the lane point 2 m ahead of each walker."""
+        route = self.route
+        s, _, self._hints = route.track_many(positions, self._hints, iterations=1)
         self.direction = np.where(s > self._s_hi, -1.0, np.where(s < self._s_lo, 1.0, self.direction))
-        target = self.route.to_world(s + 2.0 * self.direction, self.lane_d)
-        delta = target - positions
-        norm = np.maximum(np.hypot(delta[:, 0], delta[:, 1]), 1e-9)
+        j = np.clip(self._hints + self._lookahead * self.direction.astype(np.int64), 0, len(route.s) - 1)
+        delta = route.xy[j] + self.lane_d[:, None] * route.normal[j] - positions
+        norm = np.maximum(np.sqrt(np.einsum("ij,ij->i", delta, delta)), 1e-9)
         return delta * (self.speed / norm)[:, None]

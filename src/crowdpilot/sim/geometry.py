@@ -7,6 +7,7 @@ A route point is addressed by arc length ``s`` (metres from the route start) and
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,12 @@ class Route:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "normal", np.stack([-np.sin(self.heading), np.cos(self.heading)], axis=1))
+        object.__setattr__(self, "_cos", np.cos(self.heading))
+        object.__setattr__(self, "_sin", np.sin(self.heading))
+
+    @property
+    def s0_m(self) -> float:
+        return float(self.s[0])
 
     def index(self, s: float | np.ndarray) -> np.ndarray:
         """Nearest sample index for arc length ``s`` (clipped to the samples)."""
@@ -76,18 +83,38 @@ class Route:
         c, sn = np.cos(h), np.sin(h)
         return float(self.s[j] + c * dx + sn * dy), float(-sn * dx + c * dy), j
 
-    def project_many(self, xy: np.ndarray, hints: np.ndarray,
-                     window: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Vectorised :meth:`project` for (M, 2) points that move little between calls."""
-        offs = np.arange(-window, window + 1)
-        idx = np.clip(hints[:, None] + offs[None, :], 0, len(self.s) - 1)
-        diff = self.xy[idx] - xy[:, None, :]
-        j = idx[np.arange(len(xy)), np.argmin(np.einsum("mkj,mkj->mk", diff, diff), axis=1)]
-        h = self.heading[j]
-        dx = xy[:, 0] - self.xy[j, 0]
-        dy = xy[:, 1] - self.xy[j, 1]
-        c, sn = np.cos(h), np.sin(h)
-        return self.s[j] + c * dx + sn * dy, -sn * dx + c * dy, j
+    def track(self, x: float, y: float, hint: int) -> tuple[float, float, int]:
+        """:meth:`project` for a point near its previous sample ``hint``: two Newton steps along
+        the tangent instead of a search (exact on straights, valid closer than the turn radius)."""
+        xy, cos_h, sin_h, last = self._lists()
+        i = hint
+        for _ in range(2):
+            px, py = xy[i]
+            i = min(max(i + round(((x - px) * cos_h[i] + (y - py) * sin_h[i]) / self.ds_m), 0), last)
+        px, py = xy[i]
+        dx, dy = x - px, y - py
+        return (self.s0_m + i * self.ds_m + cos_h[i] * dx + sin_h[i] * dy, -sin_h[i] * dx + cos_h[i] * dy, i)
+
+    def track_many(self, xy: np.ndarray, hints: np.ndarray,
+                   iterations: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorised :meth:`track` for (M, 2) points and their previous sample indices."""
+        i = hints
+        last = len(self.s) - 1
+        for _ in range(iterations):
+            rel = xy - self.xy[i]
+            along = rel[:, 0] * self._cos[i] + rel[:, 1] * self._sin[i]
+            i = np.minimum(np.maximum(i + np.rint(along / self.ds_m).astype(np.int64), 0), last)
+        rel = xy - self.xy[i]
+        c, sn = self._cos[i], self._sin[i]
+        return self.s[i] + c * rel[:, 0] + sn * rel[:, 1], -sn * rel[:, 0] + c * rel[:, 1], i
+
+    def _lists(self):
+        """Python-list copies for the scalar fast paths (indexing numpy from Python is slow)."""
+        cache = self.__dict__.get("_list_cache")
+        if cache is None:
+            cache = (list(map(tuple, self.xy.tolist())), self._cos.tolist(), self._sin.tolist(), len(self.s) - 1)
+            object.__setattr__(self, "_list_cache", cache)
+        return cache
 
 
 def build_route(
@@ -117,10 +144,13 @@ def build_route(
 
 def to_car_frame(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
     """(M, 2) world points expressed in the car frame (x forward, y left), metres."""
-    c, s = np.cos(yaw), np.sin(yaw)
+    c, s = math.cos(yaw), math.sin(yaw)
     dx = points[..., 0] - x
     dy = points[..., 1] - y
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    out = np.empty(points.shape)
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = c * dy - s * dx
+    return out
 
 
 def box_distance(local: np.ndarray, half_length_m: float, half_width_m: float) -> np.ndarray:

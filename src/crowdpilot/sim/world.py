@@ -62,6 +62,12 @@ class EncounterInfo:
     heading_d: float = 0.0  # crossing: +1 walking to the left, -1 to the right
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
 def _same(a, b) -> bool:
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         return bool(np.array_equal(a, b))
@@ -128,6 +134,8 @@ class World:
                            math.hypot(car.half_length_m, car.half_width_m), car.dt_s, obstacles)
         self.walkers = (BackgroundWalkers(route, lanes, dirs, np.array([p.speed_mps for p in bg_specs]), bg_xy)
                         if bg_specs else None)
+        self._radius_ro, self._aware_ro = _frozen(self.crowd.radius), _frozen(self.crowd.aware)
+        self._obstacle_xy, self._obstacle_r = _frozen(self.campus.obstacle_xy), _frozen(self.campus.obstacle_radius)
         self.car = CarState()
         self.t_s = 0.0
         self.steps = 0
@@ -136,11 +144,10 @@ class World:
         self.outcome: Outcome | None = None
         self.outcome_detail = ""
         self.car_s, self.car_d, self._car_hint = route.project(np.array([0.0, 0.0]))
-        self._enc_hints = [route.project(self.crowd.positions[e.ped])[2] for e in self.encounters]
-        self._enc_sd = np.zeros((len(self.encounters), 2))
-        self._surface = np.full(len(self.specs), np.inf)
-        self._update_encounter_coords()
+        self._enc_peds = np.array([e.ped for e in self.encounters], dtype=int)
+        self._enc_hints = [route.project(self.crowd.positions[i])[2] for i in self._enc_peds]
         self._surface = self._surface_now()
+        self._refresh_views()
         self.subtask = self._label()
 
     # -- construction -------------------------------------------------------------------------
@@ -175,20 +182,20 @@ class World:
         local = to_car_frame(self.crowd.positions, self.car.x, self.car.y, self.car.yaw)
         return box_distance(local, c.half_length_m, c.half_width_m) - self.crowd.radius
 
-    def _update_encounter_coords(self) -> None:
-        for k, enc in enumerate(self.encounters):
-            s, d, self._enc_hints[k] = self.route.project(self.crowd.positions[enc.ped], self._enc_hints[k])
-            self._enc_sd[k] = (s, d)
-
-    def _view(self, k: int, enc: Encounter) -> EncounterView:
-        return EncounterView(self.t_s, self.car_s, self.car_d, float(self._enc_sd[k, 0]), float(self._enc_sd[k, 1]),
-                             float(self._surface[enc.ped]))
+    def _refresh_views(self) -> None:
+        """Route coordinates of the encounter people and what their rules see, once per step."""
+        self._views: list[EncounterView] = []
+        if not len(self._enc_peds):
+            return
+        positions = self.crowd.positions
+        for k, ped in enumerate(self._enc_peds.tolist()):
+            s, d, self._enc_hints[k] = self.route.track(positions[ped, 0], positions[ped, 1], self._enc_hints[k])
+            self._views.append(EncounterView(self.t_s, self.car_s, self.car_d, s, d, float(self._surface[ped])))
 
     def _label(self) -> SubTask:
         """The true sub-task: the nearest active encounter ahead, else path following."""
         best, best_gap = SubTask.PATH_FOLLOWING, math.inf
-        for k, enc in enumerate(self.encounters):
-            v = self._view(k, enc)
+        for enc, v in zip(self.encounters, self._views, strict=True):
             if enc.active(v):
                 anchor = enc.cross_s if isinstance(enc, Crossing) else v.ped_s
                 if anchor - self.car_s < best_gap:
@@ -225,15 +232,17 @@ class World:
         old_pos = self.crowd.positions
         pref = np.zeros_like(old_pos)
         if self.walkers is not None:
-            pref[: self.n_background] = self.walkers.pref_velocity(old_pos[: self.n_background])
+            # background people re-plan at 5 Hz; ORCA still avoids at every step
+            if self.steps % 2 == 0:
+                self._walker_pref = self.walkers.pref_velocity(old_pos[: self.n_background])
+            pref[: self.n_background] = self._walker_pref
         for k, enc in enumerate(self.encounters):
-            pref[enc.ped] = enc.pref_velocity(self.route, old_pos[enc.ped], self._view(k, enc))
+            pref[enc.ped] = enc.pref_velocity(self.route, old_pos[enc.ped], self._views[k])
         self.crowd.step(pref, (car0.x, car0.y), (vx, vy))
         self.car = step_car(car0, steer_deg, speed_mps, c)
         self.t_s = round(self.t_s + c.dt_s, 9)
         self.steps += 1
-        self.car_s, self.car_d, self._car_hint = self.route.project(np.array([self.car.x, self.car.y]), self._car_hint)
-        self._update_encounter_coords()
+        self.car_s, self.car_d, self._car_hint = self.route.track(self.car.x, self.car.y, self._car_hint)
 
         # swept test: each person's motion relative to the car, in the car frame; only for those
         # whose end distance is within their relative displacement (a lower bound on the swept one)
@@ -246,14 +255,15 @@ class World:
             swept = box_segment_distance(p0[near], p1[near], c.half_length_m, c.half_width_m) - self.crowd.radius[near]
             if swept.min() < 0.0:
                 hit = int(near[np.argmin(swept)])
+        self._refresh_views()
         closest = float(self._surface.min()) if len(self._surface) else math.inf
         moved = math.hypot(self.car.x - car0.x, self.car.y - car0.y)
         self.metrics.update(moved, self.car.speed_mps, self.car_d, closest)
 
         self.subtask = self._label()
         violation = None
-        for k, enc in enumerate(self.encounters):
-            violation = violation or enc.check(self._view(k, enc))
+        for enc, v in zip(self.encounters, self._views, strict=True):
+            violation = violation or enc.check(v)
         if hit is not None:
             self._end(Outcome.COLLISION, f"hit pedestrian {hit} ({self._role(hit)})")
         elif self._hits_static():
@@ -285,8 +295,7 @@ class World:
     # -- views ----------------------------------------------------------------------------------
     def encounter_infos(self) -> tuple[EncounterInfo, ...]:
         out = []
-        for k, enc in enumerate(self.encounters):
-            v = self._view(k, enc)
+        for enc, v in zip(self.encounters, self._views, strict=True):
             if isinstance(enc, Confronting):
                 info = EncounterInfo(enc.kind, enc.ped, v.ped_s, v.ped_d, enc.start_s, enc.active(v), enc.started,
                                      enc.passed)
@@ -300,12 +309,13 @@ class World:
         return tuple(out)
 
     def privileged(self) -> PrivilegedState:
+        """A snapshot for the expert; its arrays are read-only views (the world replaces, never
+        mutates, its position and velocity arrays)."""
         return PrivilegedState(
             t_s=self.t_s, car=self.car.copy(), car_s=self.car_s, car_d=self.car_d, route=self.route,
-            ped_xy=self.crowd.positions.copy(), ped_velocity=self.crowd.velocities.copy(),
-            ped_radius=self.crowd.radius, ped_aware=self.crowd.aware, subtask=self.subtask,
-            encounters=self.encounter_infos(), obstacle_xy=self.campus.obstacle_xy,
-            obstacle_radius=self.campus.obstacle_radius,
+            ped_xy=_frozen(self.crowd.positions), ped_velocity=_frozen(self.crowd.velocities),
+            ped_radius=self._radius_ro, ped_aware=self._aware_ro, subtask=self.subtask,
+            encounters=self.encounter_infos(), obstacle_xy=self._obstacle_xy, obstacle_radius=self._obstacle_r,
         )
 
     def summary(self) -> dict:
