@@ -24,6 +24,13 @@ def require(condition: bool, field: str, value: Any, expectation: str) -> None:
         raise ConfigError(f"{field}={value!r}: {expectation}")
 
 
+def require_positive(obj: Any, prefix: str, names: tuple[str, ...]) -> None:
+    """``require`` that each named field of ``obj`` is above zero; errors read ``prefix.field=value``."""
+    for name in names:
+        value = getattr(obj, name)
+        require(value > 0, f"{prefix}.{name}", value, "must be positive")
+
+
 def _convert(tp: Any, value: Any, where: str) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crowdpilot.config import require
+from crowdpilot.config import require, require_positive
 from crowdpilot.labels import SubTask
 from crowdpilot.sim.car import CarConfig, CarState, step_car
 from crowdpilot.sim.geometry import box_distance, to_car_frame
@@ -56,9 +56,8 @@ class ExpertConfig:
     reaction_delay_s: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("cruise_mps", "pass_speed_mps", "lookahead_m", "follow_gap_m", "gate_horizon_s",
-                     "safety_horizon_s", "gate_error_duration_s"):
-            require(getattr(self, name) > 0, f"expert.{name}", getattr(self, name), "must be positive")
+        require_positive(self, "expert", ("cruise_mps", "pass_speed_mps", "lookahead_m", "follow_gap_m",
+                                          "gate_horizon_s", "safety_horizon_s", "gate_error_duration_s"))
         require(self.reaction_delay_s >= 0, "expert.reaction_delay_s", self.reaction_delay_s, "must not be negative")
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from crowdpilot.config import require
+from crowdpilot.config import require, require_positive
 
 
 @dataclass(frozen=True)
@@ -28,8 +28,7 @@ class CarConfig:
     substeps: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("wheelbase_m", "length_m", "width_m", "max_steer_deg", "max_speed_mps", "dt_s"):
-            require(getattr(self, name) > 0, f"car.{name}", getattr(self, name), "must be positive")
+        require_positive(self, "car", ("wheelbase_m", "length_m", "width_m", "max_steer_deg", "max_speed_mps", "dt_s"))
         require(self.wheelbase_m <= self.length_m, "car.wheelbase_m", self.wheelbase_m, "at most car.length_m")
         require(self.max_steer_deg < 80, "car.max_steer_deg", self.max_steer_deg, "below 80")
         require(self.steer_lag_s >= 0 and self.speed_lag_s >= 0, "car.*_lag_s", (self.steer_lag_s, self.speed_lag_s),

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crowdpilot.config import require
+from crowdpilot.config import require, require_positive
 from crowdpilot.errors import UnknownNameError
 from crowdpilot.labels import SubTask
 from crowdpilot.sim.crowd import PedestrianSpec, random_pedestrian
@@ -72,9 +72,8 @@ class ScenarioConfig:
         require(0 <= self.n_background <= 20, "scenario.n_background", self.n_background, "within 0..20")
         for name in ("background_aware_fraction", "confront_aware_probability"):
             require(0.0 <= getattr(self, name) <= 1.0, f"scenario.{name}", getattr(self, name), "within 0..1")
-        for name in ("confront_clearance_m", "cross_clearance_m", "follow_min_gap_m", "follow_lost_s",
-                     "crossing_cruise_mps", "min_speed_for_time_limit_mps"):
-            require(getattr(self, name) > 0, f"scenario.{name}", getattr(self, name), "must be positive")
+        require_positive(self, "scenario", ("confront_clearance_m", "cross_clearance_m", "follow_min_gap_m",
+                                            "follow_lost_s", "crossing_cruise_mps", "min_speed_for_time_limit_mps"))
         require(self.follow_max_gap_m > self.follow_min_gap_m, "scenario.follow_max_gap_m", self.follow_max_gap_m,
                 "above follow_min_gap_m")
         lo, hi = self.mixed_encounters
@@ -117,7 +116,6 @@ class Confronting:
     kind: SubTask = SubTask.CONFRONTING
     started: bool = False
     passed: bool = False
-    min_surface_m: float = np.inf
 
     def pref_velocity(self, route: Route, pos: np.ndarray, v: EncounterView) -> tuple[float, float]:
         if not self.started and self.start_s - v.car_s <= self.trigger_m:
@@ -132,7 +130,6 @@ class Confronting:
         return not self.passed and v.ped_s - v.car_s <= ACTIVE_AHEAD_M
 
     def check(self, v: EncounterView) -> str | None:
-        self.min_surface_m = min(self.min_surface_m, v.surface_m)
         if v.surface_m < self.clearance_m:
             return f"passed the oncoming walker at {v.surface_m:.2f} m, under the {self.clearance_m:.2f} m clearance"
         return None
