@@ -12,6 +12,7 @@ viewports, one pixel read), which is what keeps rendering near the cost of the d
 from __future__ import annotations
 
 import atexit
+import importlib
 import math
 import os
 import subprocess
@@ -74,13 +75,15 @@ class CameraRenderer:
     """Renders the car's three cameras for successive episodes; ``load`` a layout, then ``render``."""
 
     def __init__(self, rig: CameraRig = CameraRig(), car: CarConfig = CarConfig()):
-        select_gl_backend()
+        backend = select_gl_backend()
         import mujoco  # after the backend is fixed
 
         self._mj = mujoco
         self.rig = rig
         self.car = car
-        self._gl = mujoco.GLContext(3 * rig.width, rig.height)
+        # the backend's own context class, whatever mujoco picked when it was first imported
+        gl_context = importlib.import_module(f"mujoco.{backend}").GLContext
+        self._gl = gl_context(3 * rig.width, rig.height)
         self._gl.make_current()
         self._con = None
         self._model = None
