@@ -49,7 +49,8 @@ def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrian
     expert = ScriptedExpert(car=world.car, scenario=world.scenario)
     writer = composer = None
     if out is not None:
-        from crowdpilot.sim.video import FrameComposer, Mp4Writer
+        from crowdpilot.data.video import Mp4Writer
+        from crowdpilot.sim.video import FrameComposer
 
         if out.suffix.lower() != ".mp4":
             raise CrowdpilotError(f"--out {out}: the video must be an .mp4 file")
@@ -59,13 +60,13 @@ def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrian
                       TimeElapsedColumn(), console=err, transient=True) as progress:
             task = progress.add_task(f"{scenario} in {region}, seed {seed}", total=None)
 
-            def on_step(obs: dict, info: dict) -> None:
+            def on_frame(obs: dict, info: dict, action) -> None:
                 progress.advance(task)
                 if writer is not None:
                     views = {k: obs[k] for k in ("left", "center", "right")} if cameras else None
                     writer.write(composer.compose(env.world, views))
 
-            info = expert_episode(env, expert, seed, on_step)
+            info = expert_episode(env, expert, seed, on_frame)
     finally:
         if writer is not None:
             writer.close()
@@ -115,6 +116,85 @@ def demo(out: Path = typer.Option(Path("crowdpilot-demo"), help="folder for the 
         rows.append((scenario.value, _run_sim(scenario.value, region, seed, path, 12, 128, 96, True)))
     console.print(_metrics_table(rows))
     console.print(f"videos written to {out}/")
+
+
+@app.command()
+def collect(
+    out: Path = typer.Option(..., help="episode store folder (created if new, appended to if not)"),
+    episodes: int = typer.Option(20, help="episodes to record"),
+    scenarios: str = typer.Option("path_following,confronting,pedestrian_following,crossing,mixed",
+                                  help="comma-separated scenarios, cycled through"),
+    regions: str = typer.Option("train", help="comma-separated regions or a split (train, test)"),
+    seed: int = typer.Option(0, help="seed of the first episode; episode k uses seed + k"),
+    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
+    width: int = typer.Option(128, help="camera image width, pixels"),
+    height: int = typer.Option(96, help="camera image height, pixels"),
+) -> None:
+    """The expert drives and the store fills: demonstrations for behaviour cloning (Algorithm 1)."""
+    from crowdpilot.data.collect import collect_expert
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.sim.env import resolve_regions
+    from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+    from crowdpilot.sim.scene import CameraRig
+    from crowdpilot.sim.world import WorldConfig
+
+    if episodes < 1:
+        raise CrowdpilotError(f"--episodes {episodes}: must be at least 1")
+    chosen = [Scenario.parse(name.strip()) for name in scenarios.split(",") if name.strip()]
+    region_list = resolve_regions([r.strip() for r in regions.split(",") if r.strip()])
+    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    rig = CameraRig(width=width, height=height)
+    store = EpisodeStore.create(out, rig.width, rig.height)
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f} frames"),
+                  TimeElapsedColumn(), console=err, transient=True) as progress:
+        task = progress.add_task(f"recording {episodes} expert episodes", total=None)
+        ids = collect_expert(store, chosen, region_list, episodes, seed, world, rig,
+                             on_frame=lambda: progress.advance(task))
+    console.print(f"{len(ids)} new episodes ({episodes - len(ids)} already there) in {out}")
+
+
+data_app = typer.Typer(no_args_is_help=True, help="Inspect and tidy episode stores.")
+app.add_typer(data_app, name="data")
+
+
+@data_app.command("info")
+def data_info(path: Path = typer.Argument(..., help="episode store folder"),
+              skip_corrupt: bool = typer.Option(False, help="list corrupt episodes and count the rest")) -> None:
+    """Episodes and frames per sub-task, per source and per iteration."""
+    from crowdpilot.data.store import EpisodeStore, summarize
+
+    store = EpisodeStore.open(path)
+    info = summarize(store, skip_corrupt=skip_corrupt)
+    console.print(f"{path}: format_version {info['format_version']}, {info['episodes']} episodes, "
+                  f"{info['frames']} frames ({info['duration_s'] / 60:.1f} min at {store.info['fps']} Hz), "
+                  f"{store.info['width']}x{store.info['height']} x {len(store.info['cameras'])} cameras, "
+                  f"version {info['fingerprint']}")
+    table = Table("sub-task (mu*)", "episodes", "frames")
+    for name, c in info["per_subtask"].items():
+        table.add_row(name, str(c["episodes"]), str(c["frames"]))
+    console.print(table)
+    table = Table("source", "frames")
+    for name, n in info["per_source"].items():
+        table.add_row(name + (" (takeover frames)" if name == "intervention" else " driving"), str(n))
+    console.print(table)
+    table = Table("iteration", "episodes", "frames")
+    for it, c in info["per_iteration"].items():
+        table.add_row(str(it), str(c["episodes"]), str(c["frames"]))
+    console.print(table)
+    for line in info["corrupt"]:
+        console.print(f"skipped: {line}", markup=False, highlight=False)
+    if info["unfinished"]:
+        console.print(f"{len(info['unfinished'])} unfinished episode(s) left by stopped writers "
+                      f"(never read; `crowdpilot data clean {path}` removes them)")
+
+
+@data_app.command("clean")
+def data_clean(path: Path = typer.Argument(..., help="episode store folder")) -> None:
+    """Remove the unfinished episodes that stopped writers left behind."""
+    from crowdpilot.data.store import EpisodeStore
+
+    n = EpisodeStore.open(path).remove_unfinished()
+    console.print(f"removed {n} unfinished episode(s) from {path}")
 
 
 def main() -> None:

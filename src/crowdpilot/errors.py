@@ -23,3 +23,7 @@ class ActionError(CrowdpilotError, ValueError):
 
 class RenderBackendError(CrowdpilotError, RuntimeError):
     """No OpenGL backend could render offscreen (message says what to install)."""
+
+
+class StoreError(CrowdpilotError, RuntimeError):
+    """An episode store is missing, of another format version, or holds a corrupt episode (named)."""

@@ -34,3 +34,14 @@ class Outcome(enum.StrEnum):
     OFF_PATH = "off_path"
     VIOLATION = "violation"
     TIMEOUT = "timeout"
+
+
+class Driver(enum.IntEnum):
+    """Who was driving at a frame."""
+
+    EXPERT = 0
+    LEARNER = 1
+
+    @property
+    def slug(self) -> str:
+        return self.name.lower()

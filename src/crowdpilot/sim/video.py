@@ -1,11 +1,10 @@
 """Pictures of an episode for people: the three camera views side by side over a top-down map,
-with the sub-task and outcome written on it, encoded to MP4 with PyAV (libx264).
+with the sub-task and outcome written on it (encode them with :class:`crowdpilot.data.video.Mp4Writer`).
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -125,42 +124,3 @@ class FrameComposer:
         if caption or world.outcome:
             draw.text((6, self.map_height - 20), caption or world.outcome_detail, fill=(255, 255, 255), font=self._font)
         return np.asarray(img)
-
-
-class Mp4Writer:
-    """H.264 MP4 of RGB frames at ``fps``; the first frame fixes the size. A context manager."""
-
-    def __init__(self, path: str | Path, fps: int = 10, crf: int = 20):
-        import av
-
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._av = av
-        self._container = av.open(str(self.path), mode="w")
-        self._fps = fps
-        self._crf = crf
-        self._stream = None
-        self.frames = 0
-
-    def write(self, frame: np.ndarray) -> None:
-        if self._stream is None:
-            self._stream = self._container.add_stream("libx264", rate=self._fps)
-            self._stream.width, self._stream.height = frame.shape[1], frame.shape[0]
-            self._stream.pix_fmt = "yuv420p"
-            self._stream.options = {"crf": str(self._crf)}
-        vf = self._av.VideoFrame.from_ndarray(frame, format="rgb24")
-        for packet in self._stream.encode(vf):
-            self._container.mux(packet)
-        self.frames += 1
-
-    def close(self) -> None:
-        if self._stream is not None:
-            for packet in self._stream.encode():
-                self._container.mux(packet)
-        self._container.close()
-
-    def __enter__(self) -> Mp4Writer:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

@@ -1,0 +1,1 @@
+"""The versioned on-disk episode store and the media codecs it uses."""

@@ -1,0 +1,352 @@
+"""The episode store: every recorded episode of the simulator or the robot, frozen and versioned.
+
+Layout (``format_version`` 1)::
+
+    STORE/
+      store.json                  format_version, fps, cameras and image size, codec, the frame schema
+      episodes/
+        ep-000000/
+          meta.json               scenario, region, seed, source, iteration, outcome, metrics, and the
+                                  size and SHA-256 of every file below
+          frames.parquet          one row per frame (columns: FRAME_FIELDS)
+          left.mp4 center.mp4 right.mp4   the camera images, H.264 4:4:4, one frame per row
+        .tmp-<uuid>/              an episode being written: never read
+
+Crash safety: an episode is written into a ``.tmp-*`` folder, its files are flushed and hashed,
+and only then is the folder renamed to its ``ep-NNNNNN`` name (atomic on POSIX; the index is taken
+under a file lock, so parallel writers never collide). A writer killed mid-episode leaves a
+``.tmp-*`` folder that readers ignore (``EpisodeStore.unfinished`` lists it); every earlier episode
+is untouched. A complete episode whose file no longer matches its recorded hash is corrupt and
+named in the error.
+
+Frame ``t`` pairs the images seen at ``t`` with the actions chosen from them. The layout maps onto
+LeRobotDataset v3 one to one (per-episode Parquet rows and one MP4 per camera key), so an export
+only renames columns and writes LeRobot's ``meta/`` files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from crowdpilot.data.video import Mp4Writer, read_mp4
+from crowdpilot.errors import StoreError
+from crowdpilot.labels import Driver
+
+FORMAT_VERSION = 1
+CAMERAS = ("left", "center", "right")
+NAN = float("nan")
+
+
+@dataclass
+class Frame:
+    """One row of ``frames.parquet``. Units: seconds, m/s, degrees; NaN where a value does not exist
+    (no learner was driving, no relabelled target); ``subtask_learner`` -1 without a learner."""
+
+    timestamp_s: float
+    speed_mps: float
+    expert_steer_deg: float = NAN
+    expert_speed_mps: float = NAN
+    learner_steer_deg: float = NAN
+    learner_speed_mps: float = NAN
+    executed_steer_deg: float = NAN
+    executed_speed_mps: float = NAN
+    driver: int = int(Driver.EXPERT)
+    subtask_expert: int = -1
+    subtask_learner: int = -1
+    intervention: bool = False
+    target_steer_deg: float = NAN
+    target_speed_mps: float = NAN
+    weight: float = 1.0
+    t_left_s: float = NAN
+    t_center_s: float = NAN
+    t_right_s: float = NAN
+
+
+# The frozen frame schema of format_version 1 (times are float64 so clocks keep microseconds).
+FRAME_FIELDS: dict[str, pa.DataType] = {
+    "frame_index": pa.int32(), "timestamp_s": pa.float64(), "speed_mps": pa.float32(),
+    "expert_steer_deg": pa.float32(), "expert_speed_mps": pa.float32(),
+    "learner_steer_deg": pa.float32(), "learner_speed_mps": pa.float32(),
+    "executed_steer_deg": pa.float32(), "executed_speed_mps": pa.float32(),
+    "driver": pa.int8(), "subtask_expert": pa.int8(), "subtask_learner": pa.int8(), "intervention": pa.bool_(),
+    "target_steer_deg": pa.float32(), "target_speed_mps": pa.float32(), "weight": pa.float32(),
+    "t_left_s": pa.float64(), "t_center_s": pa.float64(), "t_right_s": pa.float64(),
+}
+assert set(FRAME_FIELDS) == {"frame_index"} | {f.name for f in fields(Frame)}
+FRAME_SCHEMA = pa.schema(list(FRAME_FIELDS.items()))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=True) + "\n")
+
+
+class EpisodeWriter:
+    """Writes one episode; ``add`` frames, then ``commit``. Leaving the ``with`` block without a
+    commit (an exception, say) removes the partial episode."""
+
+    def __init__(self, store: EpisodeStore, meta: dict[str, Any]):
+        self.store = store
+        self.meta = dict(meta)
+        self.tmp = store.episodes_dir / f".tmp-{uuid.uuid4().hex}"
+        self.tmp.mkdir(parents=True)
+        info = store.info
+        self._videos = {c: Mp4Writer(self.tmp / f"{c}.mp4", fps=info["fps"], crf=info["crf"], pix_fmt="yuv444p")
+                        for c in CAMERAS}
+        self._rows: list[dict[str, Any]] = []
+        self.episode_id: str | None = None
+
+    def add(self, frame: Frame, images: dict[str, np.ndarray]) -> None:
+        h, w = self.store.info["height"], self.store.info["width"]
+        for c in CAMERAS:
+            img = images[c]
+            if img.shape != (h, w, 3) or img.dtype != np.uint8:
+                raise StoreError(f"{self.store.root}: camera {c!r} image {img.shape} {img.dtype}, "
+                                 f"the store holds ({h}, {w}, 3) uint8")
+            self._videos[c].write(img)
+        row = asdict(frame)
+        row["frame_index"] = len(self._rows)
+        self._rows.append(row)
+
+    def commit(self, **final_meta: Any) -> str:
+        """Finish the files, hash them and make the episode visible; returns its id."""
+        for v in self._videos.values():
+            v.close()
+        table = pa.Table.from_pylist(self._rows, schema=FRAME_SCHEMA)
+        pq.write_table(table, self.tmp / "frames.parquet", compression="zstd")
+        files = {}
+        for path in sorted(self.tmp.iterdir()):
+            _fsync(path)
+            files[path.name] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+        meta = {**self.meta, **final_meta, "n_frames": len(self._rows), "files": files,
+                "format_version": FORMAT_VERSION, "created_unix_s": time.time()}
+        with self.store.lock():
+            index = self.store.next_index()
+            episode_id = f"ep-{index:06d}"
+            meta["episode_id"], meta["episode_index"] = episode_id, index
+            _write_json(self.tmp / "meta.json", meta)
+            _fsync(self.tmp / "meta.json")
+            os.rename(self.tmp, self.store.episodes_dir / episode_id)
+            _fsync(self.store.episodes_dir)
+        self.episode_id = episode_id
+        return episode_id
+
+    def abort(self) -> None:
+        for v in self._videos.values():
+            with contextlib.suppress(Exception):
+                v.close()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.episode_id is None:
+            self.abort()
+
+
+class EpisodeStore:
+    """A folder of episodes; ``create`` or ``open`` it, then write with ``writer`` and read back."""
+
+    def __init__(self, root: Path, info: dict[str, Any]):
+        self.root = root
+        self.info = info
+        self.episodes_dir = root / "episodes"
+
+    # -- opening ----------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, root: str | Path, width: int, height: int, fps: int = 10, crf: int = 17) -> EpisodeStore:
+        """A new store, or the existing one at ``root`` if it holds the same image size and rate."""
+        root = Path(root)
+        if (root / "store.json").exists():
+            store = cls.open(root)
+            have = (store.info["width"], store.info["height"], store.info["fps"])
+            if have != (width, height, fps):
+                raise StoreError(f"{root}: holds {have[0]}x{have[1]} images at {have[2]} Hz, "
+                                 f"not {width}x{height} at {fps} Hz")
+            return store
+        if root.exists() and any(root.iterdir()):
+            raise StoreError(f"{root}: exists and is not an episode store (no store.json)")
+        info = {"format_version": FORMAT_VERSION, "fps": fps, "width": width, "height": height, "crf": crf,
+                "cameras": list(CAMERAS), "codec": "h264 yuv444p",
+                "features": {k: str(v) for k, v in FRAME_FIELDS.items()}}
+        (root / "episodes").mkdir(parents=True, exist_ok=True)
+        _write_json(root / "store.json", info)
+        return cls(root, info)
+
+    @classmethod
+    def open(cls, root: str | Path) -> EpisodeStore:
+        root = Path(root)
+        path = root / "store.json"
+        if not path.exists():
+            raise StoreError(f"{root}: not an episode store (no store.json)")
+        try:
+            info = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise StoreError(f"{path}: not valid JSON ({exc})") from None
+        version = info.get("format_version")
+        if version != FORMAT_VERSION:
+            raise StoreError(f"{path}: format_version={version!r}, this crowdpilot reads {FORMAT_VERSION}")
+        return cls(root, info)
+
+    @contextlib.contextmanager
+    def lock(self):
+        with (self.root / ".lock").open("a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    # -- writing ----------------------------------------------------------------------------------
+    def writer(self, **meta: Any) -> EpisodeWriter:
+        """A writer for one episode; ``meta`` (scenario, region, seed, source, iteration...) is kept."""
+        return EpisodeWriter(self, meta)
+
+    def next_index(self) -> int:
+        ids = self.episode_ids()
+        return int(ids[-1][3:]) + 1 if ids else 0
+
+    # -- reading ----------------------------------------------------------------------------------
+    def episode_ids(self) -> list[str]:
+        """Complete episodes, in index order."""
+        if not self.episodes_dir.is_dir():
+            return []
+        return sorted(p.name for p in self.episodes_dir.iterdir() if p.name.startswith("ep-") and p.is_dir())
+
+    def unfinished(self) -> list[Path]:
+        """Folders left by writers that stopped before committing (safe to delete)."""
+        return sorted(p for p in self.episodes_dir.glob(".tmp-*"))
+
+    def remove_unfinished(self) -> int:
+        paths = self.unfinished()
+        for p in paths:
+            shutil.rmtree(p, ignore_errors=True)
+        return len(paths)
+
+    def meta(self, episode_id: str) -> dict[str, Any]:
+        path = self.episodes_dir / episode_id / "meta.json"
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            raise StoreError(f"{path}: missing; episode {episode_id} is corrupt") from None
+        except json.JSONDecodeError as exc:
+            raise StoreError(f"{path}: not valid JSON ({exc}); episode {episode_id} is corrupt") from None
+
+    def verify(self, episode_id: str) -> dict[str, Any]:
+        """The episode's meta after checking every file's size and hash; StoreError names the culprit."""
+        meta = self.meta(episode_id)
+        folder = self.episodes_dir / episode_id
+        for name, want in meta.get("files", {}).items():
+            path = folder / name
+            if not path.exists():
+                raise StoreError(f"{path}: missing; episode {episode_id} is corrupt")
+            size = path.stat().st_size
+            if size != want["bytes"]:
+                raise StoreError(f"{path}: {size} bytes, {want['bytes']} were written; episode {episode_id} is corrupt")
+            if _sha256(path) != want["sha256"]:
+                raise StoreError(f"{path}: contents changed since written (SHA-256); episode {episode_id} is corrupt")
+        return meta
+
+    def frames(self, episode_id: str) -> pa.Table:
+        path = self.episodes_dir / episode_id / "frames.parquet"
+        try:
+            return pq.read_table(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise StoreError(f"{path}: unreadable ({exc}); episode {episode_id} is corrupt") from None
+
+    def images(self, episode_id: str, camera: str) -> np.ndarray:
+        """(N, H, W, 3) uint8 frames of one camera."""
+        if camera not in CAMERAS:
+            raise StoreError(f"unknown camera {camera!r} (known: {', '.join(CAMERAS)})")
+        path = self.episodes_dir / episode_id / f"{camera}.mp4"
+        try:
+            frames = read_mp4(path)
+        except Exception as exc:  # noqa: BLE001 - any decoder failure means a damaged file
+            raise StoreError(f"{path}: undecodable ({exc}); episode {episode_id} is corrupt") from None
+        n = self.meta(episode_id)["n_frames"]
+        if len(frames) != n:
+            raise StoreError(f"{path}: {len(frames)} frames, meta.json says {n}; episode {episode_id} is corrupt")
+        return frames
+
+    def fingerprint(self, episode_ids: list[str] | None = None) -> str:
+        """A short dataset version: the hash of the episodes' ids and file hashes."""
+        h = hashlib.sha256()
+        for ep in episode_ids if episode_ids is not None else self.episode_ids():
+            files = self.meta(ep).get("files", {})
+            h.update(ep.encode())
+            for name in sorted(files):
+                h.update(files[name]["sha256"].encode())
+        return h.hexdigest()[:16]
+
+
+def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]:
+    """Counts for ``crowdpilot data info``: episodes and frames per sub-task, source and iteration.
+
+    A corrupt episode raises StoreError naming it, unless ``skip_corrupt``, which lists and skips it.
+    """
+    from crowdpilot.labels import SubTask
+
+    per_task = {t.slug: {"episodes": 0, "frames": 0} for t in SubTask}
+    per_source = {"expert": 0, "learner": 0, "intervention": 0}
+    per_iteration: dict[int, dict[str, int]] = {}
+    corrupt: list[str] = []
+    episodes = frames = 0
+    for ep in store.episode_ids():
+        try:
+            meta = store.verify(ep)
+            table = store.frames(ep)
+        except StoreError as exc:
+            if not skip_corrupt:
+                raise
+            corrupt.append(str(exc))
+            continue
+        episodes += 1
+        n = table.num_rows
+        frames += n
+        it = per_iteration.setdefault(int(meta.get("iteration", 0)), {"episodes": 0, "frames": 0})
+        it["episodes"] += 1
+        it["frames"] += n
+        task = np.asarray(table.column("subtask_expert"))
+        for t in SubTask:
+            k = int(np.sum(task == int(t)))
+            if k:
+                per_task[t.slug]["episodes"] += 1
+                per_task[t.slug]["frames"] += k
+        driver = np.asarray(table.column("driver"))
+        per_source["expert"] += int(np.sum(driver == int(Driver.EXPERT)))
+        per_source["learner"] += int(np.sum(driver == int(Driver.LEARNER)))
+        per_source["intervention"] += int(np.sum(np.asarray(table.column("intervention"))))
+    return {"episodes": episodes, "frames": frames, "per_subtask": per_task, "per_source": per_source,
+            "per_iteration": dict(sorted(per_iteration.items())), "corrupt": corrupt,
+            "unfinished": [p.name for p in store.unfinished()], "format_version": store.info["format_version"],
+            "fingerprint": store.fingerprint() if not corrupt else None, "duration_s": frames / store.info["fps"]}

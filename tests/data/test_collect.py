@@ -1,0 +1,50 @@
+import subprocess
+import sys
+
+import numpy as np
+
+from crowdpilot.data.collect import collect_expert
+from crowdpilot.data.store import EpisodeStore, summarize
+from crowdpilot.labels import Driver, SubTask
+from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+from crowdpilot.sim.world import WorldConfig
+
+
+def test_collect_records_expert_frames_and_resumes(tmp_path):
+    store = EpisodeStore.create(tmp_path / "demos", 32, 24)
+    world = WorldConfig(scenario=ScenarioConfig(n_background=2))
+    ids = collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 2, seed=5, world=world)
+    assert ids == ["ep-000000", "ep-000001"]
+    meta = store.verify("ep-000000")
+    assert (meta["scenario"], meta["seed"], meta["region"], meta["outcome"]) == ("crossing", 5, "test-1", "success")
+    table = store.frames("ep-000000")
+    n = table.num_rows
+    assert n == meta["n_frames"] == round(meta["metrics"]["time_s"] / 0.1)
+    assert set(table.column("driver").to_pylist()) == {int(Driver.EXPERT)}
+    assert set(table.column("subtask_expert").to_pylist()) == {int(SubTask.PATH_FOLLOWING), int(SubTask.CROSSING)}
+    exp = table.column("expert_speed_mps").to_numpy()
+    assert np.array_equal(exp, table.column("executed_speed_mps").to_numpy())
+    assert exp.min() < 0.3  # yielded to the crosser
+    assert np.allclose(np.diff(table.column("timestamp_s").to_numpy()), 0.1)
+    assert store.images("ep-000000", "left").shape == (n, 24, 32, 3)
+    # the same call again records nothing new; one more episode continues the numbering
+    assert collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 2, seed=5,
+                          world=world) == []
+    assert collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 3, seed=5,
+                          world=world) == ["ep-000002"]
+    assert summarize(store)["episodes"] == 3
+
+
+def test_collect_and_data_info_commands(tmp_path):
+    out = tmp_path / "demos"
+    run = [sys.executable, "-m", "crowdpilot.cli"]
+    res = subprocess.run([*run, "collect", "--out", str(out), "--episodes", "1", "--scenarios", "confronting",
+                          "--width", "32", "--height", "24", "--pedestrians", "0"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "1 new episodes" in res.stdout
+    res = subprocess.run([*run, "data", "info", str(out)], capture_output=True, text=True)
+    assert res.returncode == 0 and "1 episodes" in res.stdout and "confronting" in res.stdout
+    (out / "episodes" / "ep-000000" / "meta.json").write_text("{not json")
+    res = subprocess.run([*run, "data", "info", str(out)], capture_output=True, text=True)
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and "ep-000000" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1

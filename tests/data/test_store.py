@@ -1,0 +1,147 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from crowdpilot.data.store import FORMAT_VERSION, FRAME_FIELDS, EpisodeStore, Frame, summarize
+from crowdpilot.errors import StoreError
+from crowdpilot.labels import Driver, SubTask
+
+W, H = 64, 48
+
+
+def synthetic_images(k: int) -> dict[str, np.ndarray]:
+    """Smooth pictures (gradients and a moving block) like rendered frames, different per camera."""
+    v, u = np.mgrid[0:H, 0:W]
+    out = {}
+    for c, name in enumerate(("left", "center", "right")):
+        img = np.stack([(u * 3 + 40 * c) % 256, (v * 4 + k) % 256, np.full_like(u, 90 + 50 * c)], -1).astype(np.uint8)
+        img[10:20, (k * 2) % (W - 8):(k * 2) % (W - 8) + 8] = (250, 30, 30)
+        out[name] = img
+    return out
+
+
+def write_episode(store: EpisodeStore, n: int, seed: int, driver=Driver.EXPERT) -> str:
+    with store.writer(source="expert", scenario="crossing", seed=seed, iteration=0) as w:
+        for k in range(n):
+            w.add(Frame(timestamp_s=0.1 * k, speed_mps=0.01 * k, expert_steer_deg=float(k), expert_speed_mps=1.0,
+                        driver=int(driver), subtask_expert=int(SubTask.CROSSING if k % 2 else SubTask.PATH_FOLLOWING),
+                        intervention=(k == n - 1)), synthetic_images(k))
+        return w.commit(outcome="success")
+
+
+def test_round_trip_of_frames_images_and_meta(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    ep = write_episode(store, 12, seed=4)
+    assert ep == "ep-000000" and store.episode_ids() == [ep]
+    meta = store.verify(ep)
+    assert meta["n_frames"] == 12 and meta["seed"] == 4 and meta["format_version"] == FORMAT_VERSION
+    table = store.frames(ep)
+    assert table.column_names == list(FRAME_FIELDS)
+    assert table.column("expert_steer_deg").to_pylist() == [float(k) for k in range(12)]
+    assert np.isnan(table.column("learner_steer_deg").to_numpy()).all()
+    assert table.column("subtask_learner").to_pylist() == [-1] * 12
+    for cam in ("left", "center", "right"):
+        imgs = store.images(ep, cam)
+        assert imgs.shape == (12, H, W, 3)
+        want = np.stack([synthetic_images(k)[cam] for k in range(12)])
+        assert np.abs(imgs.astype(int) - want).mean() < 2.0  # H.264 4:4:4 at crf 17: near-lossless
+    info = summarize(store)
+    assert info["frames"] == 12 and info["per_subtask"]["crossing"]["frames"] == 6
+    assert info["per_source"] == {"expert": 12, "learner": 0, "intervention": 1}
+
+
+def test_episode_indices_follow_and_fingerprint_changes(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    write_episode(store, 3, 0)
+    f1 = store.fingerprint()
+    write_episode(store, 3, 1, Driver.LEARNER)
+    assert store.episode_ids() == ["ep-000000", "ep-000001"]
+    assert store.fingerprint() != f1
+    assert summarize(store)["per_source"]["learner"] == 3
+
+
+def test_failed_episode_leaves_nothing(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    with pytest.raises(RuntimeError), store.writer(source="expert") as w:
+        w.add(Frame(timestamp_s=0.0, speed_mps=0.0), synthetic_images(0))
+        raise RuntimeError("simulated failure")
+    assert store.episode_ids() == [] and store.unfinished() == []
+
+
+def test_wrong_image_size_is_refused(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    with store.writer() as w, pytest.raises(StoreError, match=r"camera 'left' image \(10, 10, 3\)"):
+        w.add(Frame(0.0, 0.0), {"left": np.zeros((10, 10, 3), np.uint8), "center": None, "right": None})
+
+
+def test_writer_killed_mid_episode_leaves_earlier_episodes_intact(tmp_path):
+    root = tmp_path / "s"
+    code = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_store import EpisodeStore, Frame, synthetic_images, write_episode
+        store = EpisodeStore.create({str(root)!r}, {W}, {H})
+        write_episode(store, 8, 0)
+        write_episode(store, 9, 1)
+        w = store.writer(source="expert", seed=2)
+        for k in range(10**6):
+            w.add(Frame(0.1 * k, 0.0), synthetic_images(k))
+            if k == 20:
+                print("mid-episode", flush=True)
+        """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "mid-episode"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    store = EpisodeStore.open(root)
+    assert store.episode_ids() == ["ep-000000", "ep-000001"]
+    assert len(store.unfinished()) == 1
+    for ep, n in (("ep-000000", 8), ("ep-000001", 9)):
+        store.verify(ep)
+        assert store.frames(ep).num_rows == n
+        assert store.images(ep, "center").shape == (n, H, W, 3)
+    assert summarize(store)["unfinished"]
+    # the next writer carries on after the dead one
+    assert write_episode(store, 2, 3) == "ep-000002"
+    assert store.remove_unfinished() == 1 and store.unfinished() == []
+
+
+def test_corrupt_files_are_named_and_skipped_only_on_request(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    good = write_episode(store, 4, 0)
+    bad = write_episode(store, 4, 1)
+    video = store.episodes_dir / bad / "center.mp4"
+    data = bytearray(video.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    video.write_bytes(bytes(data))
+    with pytest.raises(StoreError, match=f"{bad}/center.mp4: contents changed.*{bad} is corrupt"):
+        summarize(store)
+    info = summarize(store, skip_corrupt=True)
+    assert info["episodes"] == 1 and len(info["corrupt"]) == 1 and bad in info["corrupt"][0]
+    (store.episodes_dir / good / "frames.parquet").unlink()
+    with pytest.raises(StoreError, match=f"{good}/frames.parquet: missing"):
+        store.verify(good)
+
+
+def test_store_of_another_format_version_or_size_is_refused(tmp_path):
+    root = tmp_path / "s"
+    EpisodeStore.create(root, W, H)
+    with pytest.raises(StoreError, match="holds 64x48 images at 10 Hz, not 128x96"):
+        EpisodeStore.create(root, 128, 96)
+    info = json.loads((root / "store.json").read_text())
+    info["format_version"] = 99
+    (root / "store.json").write_text(json.dumps(info))
+    with pytest.raises(StoreError, match="store.json: format_version=99, this crowdpilot reads 1"):
+        EpisodeStore.open(root)
+    with pytest.raises(StoreError, match="not an episode store"):
+        EpisodeStore.open(tmp_path / "elsewhere")
