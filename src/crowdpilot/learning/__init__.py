@@ -1,0 +1,1 @@
+"""Augmentation, backtracking, behaviour cloning, learn-from-intervention DAgger and the baselines."""

@@ -1,0 +1,1 @@
+"""The policy: action bins and soft labels, the shared backbone with meta and task heads, export."""

@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+
+from crowdpilot.errors import ConfigError
+from crowdpilot.policy.actions import ActionBins, cross_entropy, decode_argmax, decode_expected, soft_labels
+
+
+def test_soft_labels_sum_to_one_and_peak_at_the_right_bin():
+    bins = ActionBins()
+    steer = np.array([-50.0, -33.0, 0.0, 4.9, 27.0, 50.0])
+    q = bins.steer_labels(steer)
+    assert q.shape == (6, 11)
+    assert q.sum(axis=1) == pytest.approx(np.ones(6))
+    assert np.argmax(q, axis=1).tolist() == [0, 2, 5, 5, 8, 10]
+    speed = bins.speed_labels(np.array([0.0, 0.6, 1.5]))
+    assert np.argmax(speed, axis=1).tolist() == [0, 2, 6] and speed.sum(1) == pytest.approx(np.ones(3))
+
+
+def test_soft_label_is_the_integrated_gaussian():
+    from math import erf, sqrt
+
+    q = soft_labels(np.array([3.0]), (-10.0, 0.0, 10.0), sigma=4.0)[0]
+
+    def cdf(x):
+        return 0.5 * (1 + erf((x - 3.0) / (4.0 * sqrt(2))))
+
+    assert q == pytest.approx([cdf(-5.0), cdf(5.0) - cdf(-5.0), 1 - cdf(5.0)])
+
+
+def test_one_hot_when_sigma_is_zero():
+    q = soft_labels(np.array([-7.0, 12.0]), (-10.0, 0.0, 10.0), sigma=0.0)
+    assert q.tolist() == [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def test_cross_entropy_equals_the_hand_computed_value():
+    p = np.array([[0.7, 0.2, 0.1]])
+    q = np.array([[0.5, 0.5, 0.0]])
+    assert cross_entropy(np.log(p), q)[0] == pytest.approx(-(0.5 * np.log(0.7) + 0.5 * np.log(0.2)))
+
+
+def test_decoding_argmax_and_expected_value():
+    centres = (-10.0, 0.0, 10.0)
+    p = np.array([[0.45, 0.1, 0.45 + 1e-9], [0.2, 0.6, 0.2]])
+    assert decode_argmax(p, centres).tolist() == [10.0, 0.0]
+    assert decode_expected(p, centres) == pytest.approx([0.0, 0.0], abs=1e-6)  # two modes average out
+
+
+def test_bad_bins_are_refused():
+    with pytest.raises(ConfigError, match="bins.steer_centres_deg"):
+        ActionBins(steer_centres_deg=(1.0, 0.0))
+    with pytest.raises(ConfigError, match="must not be negative"):
+        ActionBins(steer_sigma_deg=-1.0)
