@@ -197,6 +197,109 @@ def data_clean(path: Path = typer.Argument(..., help="episode store folder")) ->
     console.print(f"removed {n} unfinished episode(s) from {path}")
 
 
+@app.command()
+def train(
+    data: Path = typer.Argument(..., help="episode store to learn from"),
+    out: Path = typer.Option(..., help="checkpoint to write (its per-epoch log goes to OUT.csv)"),
+    epochs: int = typer.Option(8, help="passes over the samples"),
+    backbone: str = typer.Option("resnet18", help="any torchvision classification model by name"),
+    weights: str = typer.Option(None, help="'imagenet' (torchvision's weights API) or a .pth file; none: scratch"),
+    freeze_until: str = typer.Option("layer3", help="last frozen stage (its outputs are cached), or 'none'"),
+    side_cameras: bool = typer.Option(True, help="three-camera recovery samples"),
+    flip: bool = typer.Option(True, help="mirrored samples"),
+    one_hot: bool = typer.Option(False, help="one-hot action targets instead of the soft ones"),
+    seed: int = typer.Option(0, help="training seed"),
+) -> None:
+    """Hierarchical behaviour cloning (Algorithm 1): the meta-controller and the four sub-task policies."""
+    import dataclasses
+
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.learning.augment import AugmentConfig
+    from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+    from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.policy.model import PolicyConfig
+
+    store = EpisodeStore.open(data)
+    episodes = store.episode_ids()
+    if not episodes:
+        raise CrowdpilotError(f"{data}: holds no episodes; record some with `crowdpilot collect`")
+    policy_cfg = PolicyConfig(backbone=backbone, weights=weights, freeze_until=freeze_until,
+                              image_height=store.info["height"], image_width=store.info["width"])
+    train_cfg = TrainConfig(epochs=epochs, seed=seed, one_hot=one_hot)
+    augment = AugmentConfig(side_cameras=side_cameras, flip=flip)
+    model = new_policy(policy_cfg, seed)
+    if weights is None:
+        err.print(f"no pretrained weights: {backbone} trains from scratch (pass --weights imagenet or a file)")
+    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
+               TimeElapsedColumn())
+    with Progress(*columns, console=err, transient=True) as progress:
+        task = progress.add_task("decoding and caching features", total=len(episodes))
+        samples = cache_samples(store, episodes, model, augment, seed=seed, on_episode=lambda: progress.advance(task))
+        steps = (len(samples) + train_cfg.batch_size - 1) // train_cfg.batch_size
+        task = progress.add_task(f"training on {len(samples)} samples", total=steps * epochs)
+        rows = train_bc(model, samples, out, train_cfg, store.fingerprint(episodes),
+                        on_batch=lambda e, b: progress.update(task, completed=e * steps + b + 1))
+    table = Table(*(k for k in rows[0]))
+    for r in rows:
+        table.add_row(*(f"{v:.3f}" if isinstance(v, float) else str(v) for v in r.values()))
+    console.print(table)
+    console.print(f"checkpoint written to {out}; per-epoch log in {out}.csv; "
+                  f"{len(samples)} samples from {len(episodes)} episodes ({dataclasses.asdict(augment)})")
+
+
+@app.command("eval")
+def evaluate_cmd(
+    checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
+    episodes: int = typer.Option(5, help="episodes per scenario and split"),
+    scenarios: str = typer.Option("path_following,confronting,pedestrian_following,crossing,mixed"),
+    splits: str = typer.Option("train,test", help="region splits (or region names) to drive in"),
+    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
+) -> None:
+    """The policy drives alone in the simulator; success per scenario on training and test regions."""
+    from crowdpilot.evaluation.closed_loop import evaluate
+    from crowdpilot.policy.checkpoint import load_checkpoint
+    from crowdpilot.sim.env import resolve_regions
+    from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+    from crowdpilot.sim.world import WorldConfig
+
+    model, _ = load_checkpoint(checkpoint)
+    chosen = [Scenario.parse(n.strip()) for n in scenarios.split(",") if n.strip()]
+    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    table = Table("split", "scenario", "success", "outcomes", "meta agreement")
+    for split in [x.strip() for x in splits.split(",") if x.strip()]:
+        regions = resolve_regions(split)
+        with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=err,
+                      transient=True) as progress:
+            task = progress.add_task(f"driving in {split}", total=episodes * len(chosen))
+            results = evaluate(model, chosen, regions, episodes, world=world,
+                               on_episode=lambda *_, task=task: progress.advance(task))
+        for name, r in results.items():
+            table.add_row(split, name, f"{r['success']}/{r['episodes']}",
+                          ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items())), f"{r['meta_agreement']:.2f}")
+    console.print(table)
+
+
+@app.command("export")
+def export_cmd(checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
+               out: Path = typer.Option(..., help="ONNX file to write")) -> None:
+    """Write the policy as ONNX and check ONNX Runtime against PyTorch on a frame."""
+    import numpy as np
+    import torch
+
+    from crowdpilot.policy.checkpoint import load_checkpoint
+    from crowdpilot.policy.export import export_onnx, onnx_probabilities, onnx_session
+
+    model, _ = load_checkpoint(checkpoint)
+    export_onnx(model, out)
+    cfg = model.cfg
+    frame = np.random.default_rng(0).integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8)
+    with torch.no_grad():
+        ref = [t.softmax(-1).numpy() for t in model(torch.from_numpy(frame)[None])]
+    got = onnx_probabilities(onnx_session(out), frame)
+    diff = max(float(np.abs(a - b).max()) for a, b in zip(ref, got, strict=True))
+    console.print(f"ONNX model written to {out}; largest difference from PyTorch {diff:.2e}")
+
+
 def main() -> None:
     try:
         app()

@@ -27,3 +27,7 @@ class RenderBackendError(CrowdpilotError, RuntimeError):
 
 class StoreError(CrowdpilotError, RuntimeError):
     """An episode store is missing, of another format version, or holds a corrupt episode (named)."""
+
+
+class CheckpointError(CrowdpilotError, RuntimeError):
+    """A checkpoint is missing, not crowdpilot's, or made for another setting (field and values named)."""

@@ -2,16 +2,23 @@ import numpy as np
 import pytest
 
 from crowdpilot.errors import ConfigError
-from crowdpilot.policy.actions import ActionBins, cross_entropy, decode_argmax, decode_expected, soft_labels
+from crowdpilot.policy.actions import (
+    ActionBins,
+    cross_entropy,
+    decode_argmax,
+    decode_expected,
+    decode_peak,
+    soft_labels,
+)
 
 
 def test_soft_labels_sum_to_one_and_peak_at_the_right_bin():
     bins = ActionBins()
     steer = np.array([-50.0, -33.0, 0.0, 4.9, 27.0, 50.0])
     q = bins.steer_labels(steer)
-    assert q.shape == (6, 11)
+    assert q.shape == (6, 21)
     assert q.sum(axis=1) == pytest.approx(np.ones(6))
-    assert np.argmax(q, axis=1).tolist() == [0, 2, 5, 5, 8, 10]
+    assert np.argmax(q, axis=1).tolist() == [0, 3, 10, 11, 15, 20]
     speed = bins.speed_labels(np.array([0.0, 0.6, 1.5]))
     assert np.argmax(speed, axis=1).tolist() == [0, 2, 6] and speed.sum(1) == pytest.approx(np.ones(3))
 
@@ -43,6 +50,9 @@ def test_decoding_argmax_and_expected_value():
     p = np.array([[0.45, 0.1, 0.45 + 1e-9], [0.2, 0.6, 0.2]])
     assert decode_argmax(p, centres).tolist() == [10.0, 0.0]
     assert decode_expected(p, centres) == pytest.approx([0.0, 0.0], abs=1e-6)  # two modes average out
+    wide = (-20.0, -10.0, 0.0, 10.0, 20.0)
+    bimodal = np.array([[0.45, 0.05, 0.0, 0.05, 0.45 + 1e-3], [0.0, 0.0, 0.2, 0.6, 0.2]])
+    assert decode_peak(bimodal, wide) == pytest.approx([(0.05 * 10 + (0.45 + 1e-3) * 20) / (0.5 + 1e-3), 10.0])
 
 
 def test_bad_bins_are_refused():

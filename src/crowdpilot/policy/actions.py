@@ -7,9 +7,9 @@ discretised Gaussian that sums to 1 and peaks at the bin holding ``a`` (the pape
 assumption). ``sigma = 0`` gives a one-hot label, for comparison.
 
 Decoding a predicted distribution ``p`` over centres ``c``: ``argmax`` returns the centre of the most
-likely bin (what the robot executes by default: it never averages two modes, e.g. passing left and
-passing right, into driving straight at someone); ``expected`` returns sum(p * c), smoother but
-mode-averaging.
+likely bin; ``expected`` returns sum(p * c), smooth but mode-averaging (passing left and passing
+right average into driving straight at someone); ``peak`` (the default) is the expectation over the
+most likely bin and its two neighbours: finer than a bin, yet it never mixes two separate modes.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ def _even(lo: float, hi: float, n: int) -> tuple[float, ...]:
 class ActionBins:
     """Bin centres for steering (degrees) and speed (m/s), and the soft-label widths."""
 
-    steer_centres_deg: tuple[float, ...] = _even(-50.0, 50.0, 11)
+    steer_centres_deg: tuple[float, ...] = _even(-50.0, 50.0, 21)
     speed_centres_mps: tuple[float, ...] = _even(0.0, 1.5, 7)
-    steer_sigma_deg: float = 5.0
+    steer_sigma_deg: float = 4.0
     speed_sigma_mps: float = 0.12
 
     def __post_init__(self) -> None:
@@ -45,8 +45,8 @@ class ActionBins:
                 (self.steer_sigma_deg, self.speed_sigma_mps), "must not be negative (0 means one-hot)")
 
     @classmethod
-    def even(cls, steer_bins: int = 11, speed_bins: int = 7, max_steer_deg: float = 50.0,
-             max_speed_mps: float = 1.5, steer_sigma_deg: float = 5.0, speed_sigma_mps: float = 0.12) -> ActionBins:
+    def even(cls, steer_bins: int = 21, speed_bins: int = 7, max_steer_deg: float = 50.0,
+             max_speed_mps: float = 1.5, steer_sigma_deg: float = 4.0, speed_sigma_mps: float = 0.12) -> ActionBins:
         return cls(_even(-max_steer_deg, max_steer_deg, steer_bins), _even(0.0, max_speed_mps, speed_bins),
                    steer_sigma_deg, speed_sigma_mps)
 
@@ -100,3 +100,17 @@ def decode_expected(probs: np.ndarray, centres: tuple[float, ...]) -> np.ndarray
     """The mean of the predicted distribution, per row."""
     p = probs / probs.sum(axis=-1, keepdims=True)
     return p @ np.asarray(centres, float)
+
+
+def decode_peak(probs: np.ndarray, centres: tuple[float, ...]) -> np.ndarray:
+    """The mean over the most likely bin and its neighbours, per row."""
+    probs = np.atleast_2d(probs)
+    c = np.asarray(centres, float)
+    k = np.argmax(probs, axis=-1)
+    lo, hi = np.maximum(k - 1, 0), np.minimum(k + 1, len(c) - 1)
+    mask = (np.arange(len(c))[None, :] >= lo[:, None]) & (np.arange(len(c))[None, :] <= hi[:, None])
+    p = np.where(mask, probs, 0.0)
+    return (p @ c) / p.sum(axis=-1)
+
+
+DECODERS = {"argmax": decode_argmax, "expected": decode_expected, "peak": decode_peak}

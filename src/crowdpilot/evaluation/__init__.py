@@ -1,0 +1,1 @@
+"""The paper's evaluation protocol, the navigation metrics and the report."""

@@ -1,0 +1,58 @@
+"""Closed-loop evaluation of a policy alone in the simulator: it drives from the centre camera,
+nobody takes over, and each episode ends in its outcome.
+
+This is the quick check after behaviour cloning (``crowdpilot eval``): success per scenario on
+training and on test regions. The paper's full protocol (successful attempts per road, time
+without intervention) builds on the drive loop with the expert's gate.
+"""
+
+from __future__ import annotations
+
+import collections
+from collections.abc import Callable, Sequence
+
+from crowdpilot.policy.model import HierarchicalPolicy, act
+from crowdpilot.sim.env import CampusEnv
+from crowdpilot.sim.scenarios import Scenario
+from crowdpilot.sim.scene import CameraRig
+from crowdpilot.sim.world import WorldConfig
+
+
+def policy_episode(env: CampusEnv, model: HierarchicalPolicy, seed: int) -> dict:
+    """One episode driven by ``model``; returns the final info (outcome, metrics) plus how often the
+    meta-controller agreed with ``mu*``."""
+    obs, info = env.reset(seed=seed)
+    agree = steps = 0
+    while True:
+        out = act(model, obs["center"])
+        agree += out.subtask == info["subtask"]
+        steps += 1
+        obs, _, terminated, truncated, info = env.step((out.steer_deg, out.speed_mps))
+        if terminated or truncated:
+            info["meta_agreement"] = agree / steps
+            return info
+
+
+def evaluate(model: HierarchicalPolicy, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
+             seed: int = 10_000, world: WorldConfig = WorldConfig(),
+             on_episode: Callable[[str, dict], None] | None = None) -> dict[str, dict]:
+    """Per scenario: episodes, successes, the outcome counts and the mean meta-controller agreement."""
+    cfg = model.cfg
+    rig = CameraRig(width=cfg.image_width, height=cfg.image_height)
+    results: dict[str, dict] = {}
+    for scenario in scenarios:
+        env = CampusEnv(scenario=scenario.value, region=list(regions), camera=rig, world=world)
+        outcomes: collections.Counter = collections.Counter()
+        agreement = 0.0
+        try:
+            for k in range(episodes):
+                info = policy_episode(env, model, seed + k)
+                outcomes[info["outcome"]] += 1
+                agreement += info["meta_agreement"]
+                if on_episode:
+                    on_episode(scenario.value, info)
+        finally:
+            env.close()
+        results[scenario.value] = {"episodes": episodes, "success": outcomes["success"],
+                                   "outcomes": dict(outcomes), "meta_agreement": agreement / episodes}
+    return results

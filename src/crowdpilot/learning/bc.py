@@ -1,0 +1,159 @@
+"""Hierarchical behaviour cloning (Algorithm 1): train mu on D_h and each pi_g on D_g.
+
+One loss per sample: the cross-entropy of the meta-controller against the one-hot ``mu*`` label,
+plus, for samples with an action target, the cross-entropies of the steering and speed heads *of
+the sample's sub-task g* against the soft (discretised Gaussian) targets; the other heads get no
+gradient from it. Samples carry weights (1 for demonstrations; learn-from-intervention may lower
+them). Only the trunk and heads train, on cached stem features, in bfloat16 autocast when asked.
+
+Training is resumable: after every epoch the checkpoint is written with the optimizer state, the
+epoch and ``complete: false``; a later call with the same data and config continues from it, and a
+complete checkpoint is returned as is.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from crowdpilot.config import require, require_positive
+from crowdpilot.errors import CheckpointError
+from crowdpilot.learning.dataset import CachedSamples
+from crowdpilot.policy.actions import ActionBins
+from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_checkpoint
+from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings."""
+
+    epochs: int = 8
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    bf16: bool = True
+    one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
+
+    def __post_init__(self) -> None:
+        require_positive(self, "train", ("epochs", "batch_size", "lr"))
+        require(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must not be negative")
+
+
+def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
+    """A freshly initialised policy; the same seed gives the same initial weights."""
+    torch.manual_seed(seed)
+    return HierarchicalPolicy(cfg)
+
+
+def _soft(values: torch.Tensor, centres: tuple[float, ...], sigma: float) -> torch.Tensor:
+    """Torch twin of :func:`crowdpilot.policy.actions.soft_labels` (rows sum to 1)."""
+    c = torch.tensor(centres, dtype=torch.float32)
+    edges = torch.cat([torch.tensor([-torch.inf]), (c[1:] + c[:-1]) / 2, torch.tensor([torch.inf])])
+    if sigma == 0:
+        idx = torch.bucketize(values, edges[1:-1], right=True)
+        return F.one_hot(idx, len(centres)).float()
+    cdf = 0.5 * (1 + torch.erf((edges[None, :] - values[:, None]) / (sigma * 2**0.5)))
+    return cdf[:, 1:] - cdf[:, :-1]
+
+
+def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Tensor, steer: torch.Tensor,
+               speed: torch.Tensor, weight: torch.Tensor, bins: ActionBins, one_hot: bool = False):
+    """(loss, stats) of one batch; stats are summed counts for accuracies."""
+    meta, steer_logits, speed_logits = model.heads(feats)
+    meta, steer_logits, speed_logits = meta.float(), steer_logits.float(), speed_logits.float()
+    rows = torch.arange(len(subtask))
+    has_action = ~torch.isnan(steer)
+    meta_ce = F.cross_entropy(meta, subtask, reduction="none")
+    s_target = _soft(torch.nan_to_num(steer), bins.steer_centres_deg, 0.0 if one_hot else bins.steer_sigma_deg)
+    v_target = _soft(torch.nan_to_num(speed), bins.speed_centres_mps, 0.0 if one_hot else bins.speed_sigma_mps)
+    s_logp = steer_logits[rows, subtask].log_softmax(-1)
+    v_logp = speed_logits[rows, subtask].log_softmax(-1)
+    action_ce = -(s_target * s_logp).sum(-1) - (v_target * v_logp).sum(-1)
+    per_sample = meta_ce + torch.where(has_action, action_ce, torch.zeros_like(action_ce))
+    loss = (weight * per_sample).sum() / weight.sum().clamp_min(1e-9)
+    with torch.no_grad():
+        stats = {
+            "n": len(subtask), "n_action": int(has_action.sum()),
+            "meta_ce": float(meta_ce.sum()), "action_ce": float(action_ce[has_action].sum()),
+            "meta_correct": int((meta.argmax(-1) == subtask).sum()),
+            "steer_correct": int(((s_logp.argmax(-1) == s_target.argmax(-1)) & has_action).sum()),
+            "speed_correct": int(((v_logp.argmax(-1) == v_target.argmax(-1)) & has_action).sum()),
+        }
+    return loss, stats
+
+
+def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
+    n, na = max(stats["n"], 1), max(stats["n_action"], 1)
+    return {"epoch": epoch, "meta_ce": stats["meta_ce"] / n, "action_ce": stats["action_ce"] / na,
+            "meta_acc": stats["meta_correct"] / n, "steer_acc": stats["steer_correct"] / na,
+            "speed_acc": stats["speed_correct"] / na, "samples_per_s": stats["n"] / max(seconds, 1e-9),
+            "seconds": seconds}
+
+
+def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path, cfg: TrainConfig = TrainConfig(),
+             dataset_fingerprint: str | None = None,
+             on_batch: Callable[[int, int], None] | None = None) -> list[dict]:
+    """Train ``model`` on ``samples``; writes ``out`` (checkpoint) and ``out``.csv (per-epoch log).
+
+    Returns the per-epoch log rows (those of earlier, resumed epochs included).
+    """
+    out = Path(out)
+    log_path = out.with_suffix(out.suffix + ".csv")
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start, rows = 0, []
+    if out.exists():
+        payload = read_checkpoint(out)
+        training = payload.get("training", {})
+        if policy_config(payload, out) != model.cfg or payload.get("dataset_fingerprint") != dataset_fingerprint:
+            raise CheckpointError(f"{out}: exists for other data or another config; choose another --out")
+        if training.get("complete"):
+            model.load_state_dict(payload["state_dict"])
+            return training.get("log", [])
+        model.load_state_dict(payload["state_dict"])
+        opt.load_state_dict(payload["optimizer"])
+        start, rows = int(training.get("epoch", 0)), list(training.get("log", []))
+    n = len(samples)
+    for epoch in range(start, cfg.epochs):
+        torch.manual_seed(cfg.seed * 1000 + epoch)
+        order = torch.from_numpy(np.random.default_rng(cfg.seed * 1000 + epoch).permutation(n))
+        model.train()
+        totals: dict[str, float] = {}
+        t0 = time.perf_counter()
+        steps = (n + cfg.batch_size - 1) // cfg.batch_size
+        for b in range(steps):
+            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                loss, stats = batch_loss(model, samples.features[idx].float(), samples.subtask[idx],
+                                         samples.steer_deg[idx], samples.speed_mps[idx], samples.weight[idx],
+                                         model.cfg.bins, cfg.one_hot)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            for k, v in stats.items():
+                totals[k] = totals.get(k, 0) + v
+            if on_batch:
+                on_batch(epoch, b)
+        rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
+        _write_log(log_path, rows)
+        save_checkpoint(out, model, dataset_fingerprint,
+                        training={"epoch": epoch + 1, "complete": epoch + 1 == cfg.epochs, "log": rows,
+                                  "config": asdict(cfg), "samples": n},
+                        optimizer=opt.state_dict())
+    return rows
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)

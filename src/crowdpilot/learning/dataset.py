@@ -1,0 +1,93 @@
+"""Training samples from the episode store, with the backbone's frozen part applied once.
+
+Each stored frame gives up to six samples: the centre image and, with three-camera recovery, the
+side images with corrected steering; with mirroring, each of those flipped. Samples keep the
+sub-task label ``mu*`` (for ``D_h``, the meta-controller) and the action target (for ``D_g``, the
+head of that sub-task): the relabelled target where one was stored, else the expert's action.
+Frames without an action target (NaN) still teach the meta-controller.
+
+The frozen stem runs once per sample here; training then reads its cached outputs (float16),
+which is what makes training on 2 CPU cores practical.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from crowdpilot.data.store import EpisodeStore
+from crowdpilot.learning.augment import AugmentConfig, camera_steer_labels, mirror, side_camera_correction_deg
+from crowdpilot.policy.model import HierarchicalPolicy
+from crowdpilot.sim.car import CarConfig
+from crowdpilot.sim.scene import CameraRig
+
+
+@dataclass
+class CachedSamples:
+    """Stem features (N, C, h, w) float16 and per-sample labels."""
+
+    features: torch.Tensor
+    subtask: torch.Tensor  # (N,) int64, mu*
+    steer_deg: torch.Tensor  # (N,) float32, NaN where no action target
+    speed_mps: torch.Tensor  # (N,) float32
+    weight: torch.Tensor  # (N,) float32
+
+    def __len__(self) -> int:
+        return len(self.subtask)
+
+
+def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfig, correction_deg: float,
+                     max_steer_deg: float, rng: np.random.Generator):
+    table = store.frames(episode_id)
+    cols = {k: table.column(k).to_numpy(zero_copy_only=False) for k in
+            ("subtask_expert", "expert_steer_deg", "expert_speed_mps", "target_steer_deg", "target_speed_mps",
+             "weight")}
+    steer = np.where(np.isnan(cols["target_steer_deg"]), cols["expert_steer_deg"], cols["target_steer_deg"])
+    speed = np.where(np.isnan(cols["target_speed_mps"]), cols["expert_speed_mps"], cols["target_speed_mps"])
+    cameras = ("left", "center", "right") if augment.side_cameras else ("center",)
+    for cam in cameras:
+        images = store.images(episode_id, cam)
+        cam_steer = camera_steer_labels(steer, cam, correction_deg, max_steer_deg)
+        yield images, cam_steer, speed, cols["subtask_expert"], cols["weight"]
+        if augment.flip:
+            # a flipped left image stands for the right camera of the mirrored world, and its
+            # mirrored label, -(centre + left correction), is exactly that camera's label
+            flipped, flipped_steer = mirror(images, cam_steer, rng, augment.flip_noise_deg)
+            yield flipped, np.clip(flipped_steer, -max_steer_deg, max_steer_deg), speed, cols["subtask_expert"], \
+                cols["weight"]
+
+
+@torch.no_grad()
+def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: HierarchicalPolicy,
+                  augment: AugmentConfig = AugmentConfig(), rig: CameraRig | None = None,
+                  car: CarConfig = CarConfig(), seed: int = 0, batch: int = 256, bf16: bool = True,
+                  on_episode: Callable[[], None] | None = None) -> CachedSamples:
+    """Decode, augment and run the frozen stem over every sample of ``episode_ids``."""
+    rig = rig or CameraRig(width=store.info["width"], height=store.info["height"])
+    correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
+    rng = np.random.default_rng(seed)
+    model.eval()
+    feats, tasks, steers, speeds, weights = [], [], [], [], []
+    for ep in episode_ids:
+        for images, steer, speed, task, weight in _episode_samples(store, ep, augment, correction,
+                                                                   car.max_steer_deg, rng):
+            for i in range(0, len(images), batch):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    f = model.stem_features(torch.from_numpy(images[i:i + batch]))
+                feats.append(f.to(torch.float16))
+            tasks.append(task)
+            steers.append(steer)
+            speeds.append(speed)
+            weights.append(weight)
+        if on_episode:
+            on_episode()
+    return CachedSamples(
+        features=torch.cat(feats),
+        subtask=torch.from_numpy(np.concatenate(tasks).astype(np.int64)),
+        steer_deg=torch.from_numpy(np.concatenate(steers).astype(np.float32)),
+        speed_mps=torch.from_numpy(np.concatenate(speeds).astype(np.float32)),
+        weight=torch.from_numpy(np.concatenate(weights).astype(np.float32)),
+    )

@@ -1,0 +1,54 @@
+"""Deployment export: the policy as an ONNX model for ONNX Runtime (the robot's Jetson or a CPU).
+
+The exported graph takes one raw centre-camera frame, uint8 (1, H, W, 3), and returns the three
+probability tensors: meta (1, 4), steer (1, 4, n_steer), speed (1, 4, n_speed); decoding (choose
+g, then the action) stays in Python, as in :func:`crowdpilot.policy.model.act`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from crowdpilot.policy.model import HierarchicalPolicy
+
+
+class _Probabilities(nn.Module):
+    def __init__(self, model: HierarchicalPolicy):
+        super().__init__()
+        self.model = model
+
+    def forward(self, frames: torch.Tensor):
+        meta, steer, speed = self.model(frames)
+        return meta.softmax(-1), steer.softmax(-1), speed.softmax(-1)
+
+
+def export_onnx(model: HierarchicalPolicy, path: str | Path) -> Path:
+    """Write ``model`` as ONNX (``torch.onnx.export(dynamo=True)``) to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.eval()
+    cfg = model.cfg
+    example = torch.zeros(1, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8)
+    program = torch.onnx.export(_Probabilities(model).eval(), (example,), dynamo=True, input_names=["frames"],
+                                output_names=["meta", "steer", "speed"], verbose=False)
+    program.save(str(path))
+    return path
+
+
+def onnx_session(path: str | Path, threads: int = 2):
+    """An ONNX Runtime CPU session with ``threads`` intra-op threads."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def onnx_probabilities(session, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    meta, steer, speed = session.run(None, {"frames": frame[None]})
+    return meta, steer, speed

@@ -1,0 +1,173 @@
+"""The hierarchical policy network: one torchvision backbone, a meta-controller head and four
+sub-task heads, each predicting a steering and a speed distribution over the action bins.
+
+The backbone is any torchvision classification model by name (ResNet-18 by default) whose stages
+can be split, so the lower ones can be frozen (the paper retrains only the last layers). The frozen
+part is the *stem* of the split: its outputs can be cached once per image, and training then runs
+only the *trunk* (the remaining stages, pooling) and the heads.
+
+Inputs are raw camera frames, uint8 (B, H, W, 3); the model crops ``crop_top`` rows (sky),
+normalises with ImageNet statistics and runs in NCHW, so the exported ONNX model takes the frames
+exactly as a camera gives them.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from crowdpilot.config import require
+from crowdpilot.errors import ConfigError
+from crowdpilot.labels import SubTask
+from crowdpilot.policy.actions import ActionBins
+
+log = logging.getLogger(__name__)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+N_TASKS = len(SubTask)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Network and input settings; stored in every checkpoint."""
+
+    backbone: str = "resnet18"
+    weights: str | None = None  # None (from scratch), "imagenet" (torchvision's default weights) or a .pth path
+    freeze_until: str = "layer2"  # last frozen stage, or "none"
+    image_height: int = 96
+    image_width: int = 128
+    crop_top: int = 16
+    hidden: int = 128
+    dropout: float = 0.1
+    bins: ActionBins = field(default_factory=ActionBins)
+
+    def __post_init__(self) -> None:
+        require(self.image_height > 0 and self.image_width > 0, "policy.image_size",
+                (self.image_height, self.image_width), "must be positive")
+        require(0 <= self.crop_top < self.image_height // 2, "policy.crop_top", self.crop_top,
+                "at least 0 and under half the image height")
+        require(self.hidden > 0, "policy.hidden", self.hidden, "must be positive")
+        require(0.0 <= self.dropout < 1.0, "policy.dropout", self.dropout, "within 0..1")
+
+
+def _stages(model: nn.Module) -> list[tuple[str, nn.Module]]:
+    """The backbone as an ordered list of named stages, ending before pooling and classifier."""
+    names = dict(model.named_children())
+    if all(k in names for k in ("conv1", "layer1", "layer4")):  # the ResNet family
+        stem = nn.Sequential(*(names[k] for k in ("conv1", "bn1", "relu", "maxpool")))
+        return [("stem", stem)] + [(f"layer{i}", names[f"layer{i}"]) for i in range(1, 5)]
+    if "features" in names and isinstance(names["features"], nn.Sequential):  # MobileNet, EfficientNet, ...
+        return [(f"features.{i}", m) for i, m in enumerate(names["features"])]
+    raise ConfigError(f"policy.backbone: cannot split {type(model).__name__} into stages "
+                      "(use a ResNet, MobileNet, EfficientNet or similar torchvision model)")
+
+
+def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
+    """(stem, trunk): the frozen stages and the trainable ones (with global average pooling)."""
+    import torchvision
+
+    if cfg.backbone not in torchvision.models.list_models(module=torchvision.models):
+        raise ConfigError(f"policy.backbone={cfg.backbone!r}: not a torchvision classification model")
+    weights = None
+    if cfg.weights == "imagenet":
+        weights = torchvision.models.get_model_weights(cfg.backbone).DEFAULT
+    model = torchvision.models.get_model(cfg.backbone, weights=weights)
+    if cfg.weights not in (None, "imagenet"):
+        path = Path(cfg.weights)
+        if not path.is_file():
+            raise ConfigError(f"policy.weights={cfg.weights!r}: no such file")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        log.info("loaded %s (%d missing, %d unexpected keys)", path, len(missing), len(unexpected))
+    elif cfg.weights is None:
+        log.info("no pretrained weights: %s trains from scratch", cfg.backbone)
+    stages = _stages(model)
+    names = [n for n, _ in stages]
+    if cfg.freeze_until != "none" and cfg.freeze_until not in names:
+        raise ConfigError(f"policy.freeze_until={cfg.freeze_until!r}: one of none, {', '.join(names)}")
+    cut = 0 if cfg.freeze_until == "none" else names.index(cfg.freeze_until) + 1
+    stem = nn.Sequential(*(m for _, m in stages[:cut]))
+    trunk = nn.Sequential(*(m for _, m in stages[cut:]), nn.AdaptiveAvgPool2d(1), nn.Flatten())
+    for p in stem.parameters():
+        p.requires_grad_(False)
+    return stem, trunk
+
+
+class HierarchicalPolicy(nn.Module):
+    """mu(s) and pi_g(s) for all g from one backbone. ``forward`` returns three logit tensors:
+    meta (B, 4), steer (B, 4, n_steer) and speed (B, 4, n_speed)."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.stem, self.trunk = build_backbone(cfg)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
+        with torch.no_grad():
+            dim = self.trunk(self.stem(torch.zeros(1, 3, cfg.image_height - cfg.crop_top, cfg.image_width))).shape[1]
+        self.feature_dim = int(dim)
+        bins = cfg.bins
+        self.meta = nn.Sequential(nn.Dropout(cfg.dropout), nn.Linear(dim, cfg.hidden), nn.ReLU(),
+                                  nn.Linear(cfg.hidden, N_TASKS))
+        self.tasks = nn.Sequential(nn.Dropout(cfg.dropout), nn.Linear(dim, N_TASKS * cfg.hidden), nn.ReLU())
+        # one block-diagonal layer: task g's hidden units feed only task g's outputs
+        self.task_out = nn.Conv1d(N_TASKS * cfg.hidden, N_TASKS * (bins.n_steer + bins.n_speed), 1, groups=N_TASKS)
+
+    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, H, W, 3) frames to normalised float (B, 3, H - crop_top, W)."""
+        x = frames[:, self.cfg.crop_top:].permute(0, 3, 1, 2).float()
+        return (x - self.mean) / self.std
+
+    def stem_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """The frozen part's output: what training caches per image."""
+        return self.stem(self.preprocess(frames))
+
+    def heads(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Logits from stem features (B, C, h, w)."""
+        z = self.trunk(features)
+        b, bins = z.shape[0], self.cfg.bins
+        out = self.task_out(self.tasks(z).unsqueeze(-1)).view(b, N_TASKS, bins.n_steer + bins.n_speed)
+        return self.meta(z), out[..., : bins.n_steer], out[..., bins.n_steer:]
+
+    def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.heads(self.stem_features(frames))
+
+    def train(self, mode: bool = True) -> HierarchicalPolicy:
+        super().train(mode)
+        self.stem.eval()  # frozen: batch-norm statistics stay as loaded
+        return self
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    """One decision: the meta-controller's sub-task and that sub-task's action, with the
+    distributions, so a learn-from-intervention loop can compare both levels with the expert."""
+
+    subtask: SubTask
+    steer_deg: float
+    speed_mps: float
+    meta_probs: tuple[float, ...]
+    steer_probs: tuple[float, ...]
+    speed_probs: tuple[float, ...]
+
+
+@torch.no_grad()
+def act(model: HierarchicalPolicy, frame, decode: str = "peak") -> PolicyOutput:
+    """Run the policy on one centre-camera frame (H, W, 3) uint8: mu picks g, pi_g gives the action
+    (decoded by ``decode``: "peak", "argmax" or "expected", see :mod:`crowdpilot.policy.actions`)."""
+    from crowdpilot.policy.actions import DECODERS
+
+    model.eval()
+    x = torch.as_tensor(frame).unsqueeze(0)
+    meta, steer, speed = model(x)
+    g = int(meta[0].argmax())
+    ps, pv = steer[0, g].softmax(-1).numpy(), speed[0, g].softmax(-1).numpy()
+    decoder = DECODERS[decode]
+    bins = model.cfg.bins
+    return PolicyOutput(SubTask(g), float(decoder(ps[None], bins.steer_centres_deg)[0]),
+                        float(decoder(pv[None], bins.speed_centres_mps)[0]), tuple(meta[0].softmax(-1).tolist()),
+                        tuple(ps.tolist()), tuple(pv.tolist()))

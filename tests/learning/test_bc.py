@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+import torch
+
+from crowdpilot.data.store import EpisodeStore, Frame
+from crowdpilot.errors import CheckpointError
+from crowdpilot.labels import SubTask
+from crowdpilot.learning.augment import AugmentConfig
+from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+from crowdpilot.learning.dataset import cache_samples
+from crowdpilot.policy.checkpoint import load_checkpoint
+from crowdpilot.policy.model import PolicyConfig
+
+W, H = 64, 48
+CFG = PolicyConfig(image_height=H, image_width=W, crop_top=8, hidden=32, freeze_until="layer1", dropout=0.0)
+COLOURS = {SubTask.PATH_FOLLOWING: (230, 40, 40), SubTask.CONFRONTING: (40, 230, 40),
+           SubTask.PEDESTRIAN_FOLLOWING: (40, 40, 230), SubTask.CROSSING: (230, 230, 40)}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A learnable toy: the block's colour is the sub-task, its column the steering, its row the speed."""
+    rng = np.random.default_rng(0)
+    s = EpisodeStore.create(tmp_path_factory.mktemp("toy"), W, H)
+    for ep in range(4):
+        with s.writer(source="expert", seed=ep) as w:
+            for _ in range(40):
+                task = SubTask(int(rng.integers(4)))
+                col, row = int(rng.integers(0, W - 10)), int(rng.integers(12, H - 10))
+                img = np.full((H, W, 3), 90, np.uint8)
+                img[row:row + 10, col:col + 10] = COLOURS[task]
+                steer = (col + 5 - W / 2) / (W / 2) * 40.0
+                speed = (row - 12) / (H - 22) * 1.5
+                w.add(Frame(timestamp_s=0.0, speed_mps=0.0, expert_steer_deg=steer, expert_speed_mps=speed,
+                            subtask_expert=int(task)), {"left": img, "center": img, "right": img})
+            w.commit()
+    return s
+
+
+def _samples(store, model):
+    return cache_samples(store, store.episode_ids(), model, AugmentConfig(side_cameras=False, flip=True))
+
+
+def test_training_lowers_the_loss_and_fits_the_toy(store, tmp_path):
+    model = new_policy(CFG, seed=0)
+    samples = _samples(store, model)
+    assert len(samples) == 4 * 40 * 2  # centre images and their mirror images
+    rows = train_bc(model, samples, tmp_path / "p.pt", TrainConfig(epochs=15, lr=3e-3, bf16=False))
+    assert rows[-1]["meta_ce"] < 0.2 * rows[0]["meta_ce"]
+    assert rows[-1]["action_ce"] < 0.8 * rows[0]["action_ce"]
+    assert rows[-1]["meta_acc"] > 0.95
+    assert (tmp_path / "p.pt.csv").read_text().splitlines()[0].startswith("epoch,meta_ce,action_ce")
+
+
+def test_two_seeded_runs_give_identical_weights(store, tmp_path):
+    weights = []
+    for run in ("a", "b"):
+        model = new_policy(CFG, seed=7)
+        train_bc(model, _samples(store, model), tmp_path / f"{run}.pt", TrainConfig(epochs=2, seed=7))
+        weights.append(load_checkpoint(tmp_path / f"{run}.pt")[0].state_dict())
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_interrupted_training_resumes_to_the_same_weights(store, tmp_path):
+    full = new_policy(CFG, seed=1)
+    train_bc(full, _samples(store, full), tmp_path / "full.pt", TrainConfig(epochs=3, seed=1), "data-v1")
+    part = new_policy(CFG, seed=1)
+    samples = _samples(store, part)
+
+    def interrupt(epoch, batch):
+        if epoch == 1 and batch == 1:
+            raise KeyboardInterrupt  # Ctrl-C in the second epoch
+
+    with pytest.raises(KeyboardInterrupt):
+        train_bc(part, samples, tmp_path / "part.pt", TrainConfig(epochs=3, seed=1), "data-v1", on_batch=interrupt)
+    assert load_checkpoint(tmp_path / "part.pt")[1]["training"]["epoch"] == 1
+    resumed = new_policy(CFG, seed=99)  # weights come from the checkpoint
+    rows = train_bc(resumed, samples, tmp_path / "part.pt", TrainConfig(epochs=3, seed=1), "data-v1")
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+    a, b = load_checkpoint(tmp_path / "full.pt")[0].state_dict(), load_checkpoint(tmp_path / "part.pt")[0].state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(CheckpointError, match="exists for other data"):
+        train_bc(new_policy(CFG), samples, tmp_path / "part.pt", TrainConfig(epochs=3), "data-v2")

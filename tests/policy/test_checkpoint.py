@@ -1,0 +1,58 @@
+import dataclasses
+
+import pytest
+import torch
+
+from crowdpilot.errors import CheckpointError
+from crowdpilot.policy.actions import ActionBins
+from crowdpilot.policy.checkpoint import check_compatible, load_checkpoint, save_checkpoint
+from crowdpilot.policy.export import export_onnx, onnx_probabilities, onnx_session
+from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+
+SMALL = PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32)
+
+
+def test_round_trip_keeps_weights_config_and_dataset(tmp_path):
+    torch.manual_seed(0)
+    m = HierarchicalPolicy(SMALL).eval()
+    save_checkpoint(tmp_path / "p.pt", m, dataset_fingerprint="abc123", training={"epoch": 3})
+    loaded, payload = load_checkpoint(tmp_path / "p.pt")
+    assert loaded.cfg == SMALL and payload["dataset_fingerprint"] == "abc123" and payload["training"]["epoch"] == 3
+    frames = torch.randint(0, 256, (2, 48, 64, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        for a, b in zip(m(frames), loaded(frames), strict=True):
+            assert torch.equal(a, b)
+
+
+def test_mismatched_settings_and_foreign_files_are_refused(tmp_path):
+    m = HierarchicalPolicy(SMALL)
+    save_checkpoint(tmp_path / "p.pt", m)
+    cfg = load_checkpoint(tmp_path / "p.pt")[0].cfg
+    with pytest.raises(CheckpointError, match="trained on 64x48 images, given 128x96"):
+        check_compatible(cfg, 96, 128)
+    other = dataclasses.replace(SMALL.bins, speed_centres_mps=(0.0, 0.5, 1.0, 1.5))
+    with pytest.raises(CheckpointError, match="bins.speed_centres_mps="):
+        check_compatible(cfg, 48, 64, other)
+    check_compatible(cfg, 48, 64, ActionBins())
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt: not a crowdpilot checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"checkpoint_version": 99}, tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="checkpoint_version=99, this crowdpilot reads 1"):
+        load_checkpoint(tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_onnx_runtime_agrees_with_pytorch(tmp_path):
+    torch.manual_seed(1)
+    m = HierarchicalPolicy(SMALL).eval()
+    path = export_onnx(m, tmp_path / "p.onnx")
+    session = onnx_session(path)
+    frame = torch.randint(0, 256, (48, 64, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        ref = [t.softmax(-1).numpy() for t in m(frame[None])]
+    got = onnx_probabilities(session, frame.numpy())
+    for a, b in zip(ref, got, strict=True):
+        assert a.shape == b.shape
+        assert abs(a - b).max() < 1e-5

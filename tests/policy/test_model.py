@@ -1,0 +1,56 @@
+import numpy as np
+import pytest
+import torch
+import torchvision
+
+from crowdpilot.errors import ConfigError
+from crowdpilot.labels import SubTask
+from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, act
+
+SMALL = PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32)
+
+
+def test_outputs_and_frozen_stem():
+    m = HierarchicalPolicy(SMALL)
+    frames = torch.randint(0, 256, (3, 48, 64, 3), dtype=torch.uint8)
+    meta, steer, speed = m(frames)
+    bins = SMALL.bins
+    assert meta.shape == (3, 4) and steer.shape == (3, 4, bins.n_steer) and speed.shape == (3, 4, bins.n_speed)
+    assert all(not p.requires_grad for p in m.stem.parameters())
+    assert m.stem_features(frames).shape[1] == 128  # resnet18 cut after layer2
+    out = act(m, frames[0].numpy())
+    assert out.subtask in SubTask and -50 <= out.steer_deg <= 50 and 0 <= out.speed_mps <= 1.5
+    assert sum(out.meta_probs) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_backbone_by_name_and_freeze_choices():
+    m = HierarchicalPolicy(PolicyConfig(backbone="mobilenet_v3_small", freeze_until="features.3", image_height=48,
+                                        image_width=64, crop_top=8, hidden=16))
+    assert m.feature_dim == 576
+    with pytest.raises(ConfigError, match="policy.backbone='resnet9000'"):
+        HierarchicalPolicy(PolicyConfig(backbone="resnet9000"))
+    with pytest.raises(ConfigError, match="policy.freeze_until='layer7': one of none, stem, layer1"):
+        HierarchicalPolicy(PolicyConfig(freeze_until="layer7"))
+    with pytest.raises(ConfigError, match="policy.weights='/nonexistent.pth': no such file"):
+        HierarchicalPolicy(PolicyConfig(weights="/nonexistent.pth"))
+
+
+def test_local_weights_file_is_loaded(tmp_path):
+    torch.manual_seed(3)
+    reference = torchvision.models.resnet18()
+    torch.save(reference.state_dict(), tmp_path / "resnet18.pth")
+    torch.manual_seed(4)  # a different initialisation, overwritten by the file
+    m = HierarchicalPolicy(PolicyConfig(weights=str(tmp_path / "resnet18.pth"), image_height=48, image_width=64,
+                                        crop_top=8))
+    assert torch.equal(m.stem[0][0].weight, reference.conv1.weight)
+    assert torch.equal(m.trunk[-3][0].conv1.weight, reference.layer4[0].conv1.weight)
+
+
+def test_crop_removes_the_top_rows():
+    m = HierarchicalPolicy(SMALL)
+    frames = torch.zeros(1, 48, 64, 3, dtype=torch.uint8)
+    assert m.preprocess(frames).shape == (1, 3, 40, 64)
+    sky = frames.clone()
+    sky[:, :8] = 255  # only the cropped rows differ
+    assert torch.equal(m.preprocess(frames), m.preprocess(sky))
+    np.testing.assert_allclose(m.preprocess(frames)[0, :, 0, 0].numpy(), [-2.1179, -2.0357, -1.8044], atol=1e-3)
