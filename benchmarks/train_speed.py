@@ -1,0 +1,128 @@
+"""Training and inference speed of the default policy, against this machine's own limit.
+
+Prints, in one run:
+- the measured matrix-multiply rate (fp32 and bf16, GFLOP/s) of this CPU with torch;
+- the FLOPs per sample of the trainable part (trunk and heads; training ~ 3x forward) and of the
+  frozen stem (run once per sample, when features are cached), counted by torch's FlopCounterMode;
+- measured samples/s for caching and for training, and their ratio to the limit the matmul rate
+  sets (the goal is at least half);
+- batch-1 inference latency on one centre frame, PyTorch eager and ONNX Runtime (2 threads),
+  p50 and p99;
+- peak resident memory of the process.
+
+    python benchmarks/train_speed.py [--samples 4096] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import tempfile
+import time
+import warnings
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+
+def matmul_gflops(dtype: torch.dtype, n: int = 1024, reps: int = 20) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def flops(fn, *args) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn(*args)
+    return counter.get_total_flops()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=4096, help="cached samples to train one epoch on")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    warnings.simplefilter("ignore")
+
+    from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+    from crowdpilot.learning.dataset import CachedSamples
+    from crowdpilot.policy.export import export_onnx, onnx_session
+    from crowdpilot.policy.model import PolicyConfig
+
+    cfg = PolicyConfig()
+    model = new_policy(cfg)
+    frames = torch.randint(0, 256, (64, cfg.image_height, cfg.image_width, 3), dtype=torch.uint8)
+    feats = model.stem_features(frames[:1])
+    stem_flops = flops(model.stem_features, frames[:1])
+    head_flops = flops(model.heads, feats)
+    fp32, bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
+
+    with torch.no_grad():
+        for dtype, enabled in (("bf16", True), ("fp32", False)):
+            t = time.perf_counter()
+            for _ in range(2):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled):
+                    model.stem_features(frames)
+            rate = 2 * len(frames) / (time.perf_counter() - t)
+            limit = (bf16 if enabled else fp32) * 1e9 / stem_flops
+            print(f"caching (frozen stem fwd), {dtype}: {rate:7.0f} samples/s, limit {limit:7.0f}, "
+                  f"ratio {rate / limit:.2f}")
+
+    rng = np.random.default_rng(0)
+    n = args.samples
+    samples = CachedSamples(
+        features=torch.randn(n, *feats.shape[1:]).to(torch.float16),
+        subtask=torch.from_numpy(rng.integers(0, 4, n)),
+        steer_deg=torch.from_numpy(rng.uniform(-30, 30, n).astype(np.float32)),
+        speed_mps=torch.from_numpy(rng.uniform(0, 1.5, n).astype(np.float32)),
+        weight=torch.ones(n))
+    for dtype, enabled in (("bf16", True), ("fp32", False)):
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = train_bc(new_policy(cfg), samples, f"{tmp}/p.pt", TrainConfig(epochs=1, bf16=enabled))
+        rate = rows[0]["samples_per_s"]
+        limit = (bf16 if enabled else fp32) * 1e9 / (3 * head_flops)
+        print(f"training (trunk + heads), {dtype}: {rate:7.0f} samples/s, limit {limit:7.0f}, ratio {rate / limit:.2f}")
+
+    model.eval()
+    frame = frames[0].numpy()
+    times = []
+    with torch.no_grad():
+        x = torch.from_numpy(frame)[None]
+        for _ in range(10):
+            model(x)
+        for _ in range(200):
+            t = time.perf_counter()
+            model(x)
+            times.append(time.perf_counter() - t)
+    with tempfile.TemporaryDirectory() as tmp:
+        session = onnx_session(export_onnx(model, f"{tmp}/p.onnx"), threads=args.threads)
+        ort_times = []
+        for _ in range(10):
+            session.run(None, {"frames": frame[None]})
+        for _ in range(500):
+            t = time.perf_counter()
+            session.run(None, {"frames": frame[None]})
+            ort_times.append(time.perf_counter() - t)
+
+    def pct(ts, q):
+        return 1e3 * float(np.percentile(ts, q))
+
+    print(f"matmul: fp32 {fp32:.0f} GFLOP/s, bf16 {bf16:.0f} GFLOP/s ({args.threads} threads)")
+    print(f"FLOPs per sample: stem {stem_flops / 1e6:.0f} M (once, cached), trunk+heads {head_flops / 1e6:.0f} M fwd; "
+          f"cache {feats[0].numel() * 2 / 1024:.0f} KiB per sample (float16)")
+    print(f"inference batch 1, {cfg.image_width}x{cfg.image_height}: PyTorch p50 {pct(times, 50):.2f} ms "
+          f"p99 {pct(times, 99):.2f} ms; ONNX Runtime p50 {pct(ort_times, 50):.2f} ms p99 {pct(ort_times, 99):.2f} ms "
+          f"(median ratio {statistics.median(times) / statistics.median(ort_times):.1f}x)")
+    print(f"peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB "
+          f"({n} cached samples)")
+
+
+if __name__ == "__main__":
+    main()

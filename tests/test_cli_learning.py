@@ -1,0 +1,46 @@
+"""collect -> train -> eval -> export from the command line, at a tiny size."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from crowdpilot.policy.checkpoint import load_checkpoint
+from crowdpilot.policy.export import onnx_session
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "crowdpilot.cli", *args], capture_output=True, text=True, timeout=900)
+
+
+def test_behaviour_cloning_pipeline(tmp_path):
+    store, ckpt, onnx = tmp_path / "demos", tmp_path / "bc.pt", tmp_path / "bc.onnx"
+    res = _cli("collect", "--out", str(store), "--episodes", "2", "--scenarios", "path_following,crossing",
+               "--width", "64", "--height", "48", "--pedestrians", "0")
+    assert res.returncode == 0, res.stderr
+    res = _cli("train", str(store), "--out", str(ckpt), "--epochs", "1", "--freeze-until", "layer3")
+    assert res.returncode == 0, res.stderr
+    assert "checkpoint written to" in res.stdout and "trains from scratch" in res.stderr
+    model, payload = load_checkpoint(ckpt)
+    assert (model.cfg.image_width, model.cfg.image_height) == (64, 48)
+    assert payload["training"]["complete"] and payload["dataset_fingerprint"]
+    res = _cli("eval", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1")
+    assert res.returncode == 0, res.stderr
+    assert "test-1" in res.stdout and "crossing" in res.stdout and "/1" in res.stdout
+    res = _cli("export", str(ckpt), "--out", str(onnx))
+    assert res.returncode == 0, res.stderr
+    diff = float(res.stdout.split("largest difference from PyTorch")[1].split()[0])
+    assert diff < 1e-4
+    meta, steer, speed = onnx_session(onnx).run(None, {"frames": np.zeros((1, 48, 64, 3), np.uint8)})
+    assert meta.shape == (1, 4) and steer.shape[:2] == (1, 4)
+
+
+def test_training_refuses_an_empty_store_and_a_foreign_checkpoint(tmp_path):
+    from crowdpilot.data.store import EpisodeStore
+
+    EpisodeStore.create(tmp_path / "empty", 64, 48)
+    res = _cli("train", str(tmp_path / "empty"), "--out", str(tmp_path / "x.pt"))
+    assert res.returncode == 2 and "holds no episodes" in res.stderr
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    res = _cli("eval", str(tmp_path / "junk.pt"))
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and "not a crowdpilot checkpoint" in res.stderr
