@@ -36,3 +36,19 @@ def test_unusable_backend_is_one_clear_line():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert out.stdout.strip().startswith("MUJOCO_GL=nosuchgl cannot render offscreen here")
     assert len(out.stdout.strip().splitlines()) == 1
+
+
+def test_torchvision_imports_after_rendering():
+    """Mesa's LLVM loaded first used to crash Triton's import (a segmentation fault)."""
+    code = ("from crowdpilot.sim.render import CameraRenderer\n"
+            "from crowdpilot.sim.regions import get_region\n"
+            "from crowdpilot.sim.scenarios import Scenario\n"
+            "from crowdpilot.sim.world import World\n"
+            "w = World(Scenario.PATH_FOLLOWING, get_region('train-1'), 0)\n"
+            "r = CameraRenderer()\n"
+            "r.load(w.campus, w.specs, w.crowd.positions)\n"
+            "r.render(w.car, w.crowd.positions, w.crowd.velocities, 0.1)\n"
+            "import torchvision\n"
+            "print('fine')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "fine", out.stderr[-2000:]

@@ -14,6 +14,7 @@ complete checkpoint is returned as is.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -54,30 +55,16 @@ def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
     return HierarchicalPolicy(cfg)
 
 
-def _soft(values: torch.Tensor, centres: tuple[float, ...], sigma: float) -> torch.Tensor:
-    """Torch twin of :func:`crowdpilot.policy.actions.soft_labels` (rows sum to 1)."""
-    c = torch.tensor(centres, dtype=torch.float32)
-    edges = torch.cat([torch.tensor([-torch.inf]), (c[1:] + c[:-1]) / 2, torch.tensor([torch.inf])])
-    if sigma == 0:
-        idx = torch.bucketize(values, edges[1:-1], right=True)
-        return F.one_hot(idx, len(centres)).float()
-    cdf = 0.5 * (1 + torch.erf((edges[None, :] - values[:, None]) / (sigma * 2**0.5)))
-    return cdf[:, 1:] - cdf[:, :-1]
-
-
-def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Tensor, steer: torch.Tensor,
-               speed: torch.Tensor, weight: torch.Tensor, bins: ActionBins, one_hot: bool = False):
-    """(loss, stats) of one batch; stats are summed counts for accuracies."""
+def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Tensor, steer_target: torch.Tensor,
+               speed_target: torch.Tensor, has_action: torch.Tensor, weight: torch.Tensor):
+    """(loss, stats) of one batch; targets are soft-label rows, stats are summed counts for accuracies."""
     meta, steer_logits, speed_logits = model.heads(feats)
     meta, steer_logits, speed_logits = meta.float(), steer_logits.float(), speed_logits.float()
     rows = torch.arange(len(subtask))
-    has_action = ~torch.isnan(steer)
     meta_ce = F.cross_entropy(meta, subtask, reduction="none")
-    s_target = _soft(torch.nan_to_num(steer), bins.steer_centres_deg, 0.0 if one_hot else bins.steer_sigma_deg)
-    v_target = _soft(torch.nan_to_num(speed), bins.speed_centres_mps, 0.0 if one_hot else bins.speed_sigma_mps)
     s_logp = steer_logits[rows, subtask].log_softmax(-1)
     v_logp = speed_logits[rows, subtask].log_softmax(-1)
-    action_ce = -(s_target * s_logp).sum(-1) - (v_target * v_logp).sum(-1)
+    action_ce = -(steer_target * s_logp).sum(-1) - (speed_target * v_logp).sum(-1)
     per_sample = meta_ce + torch.where(has_action, action_ce, torch.zeros_like(action_ce))
     loss = (weight * per_sample).sum() / weight.sum().clamp_min(1e-9)
     with torch.no_grad():
@@ -85,10 +72,21 @@ def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Te
             "n": len(subtask), "n_action": int(has_action.sum()),
             "meta_ce": float(meta_ce.sum()), "action_ce": float(action_ce[has_action].sum()),
             "meta_correct": int((meta.argmax(-1) == subtask).sum()),
-            "steer_correct": int(((s_logp.argmax(-1) == s_target.argmax(-1)) & has_action).sum()),
-            "speed_correct": int(((v_logp.argmax(-1) == v_target.argmax(-1)) & has_action).sum()),
+            "steer_correct": int(((s_logp.argmax(-1) == steer_target.argmax(-1)) & has_action).sum()),
+            "speed_correct": int(((v_logp.argmax(-1) == speed_target.argmax(-1)) & has_action).sum()),
         }
     return loss, stats
+
+
+def soft_targets(samples: CachedSamples, bins: ActionBins, one_hot: bool = False):
+    """(steer, speed, has_action): the samples' soft-label rows (float32) and which have a target."""
+    if one_hot:
+        bins = dataclasses.replace(bins, steer_sigma_deg=0.0, speed_sigma_mps=0.0)
+    steer, speed = samples.steer_deg.numpy(), samples.speed_mps.numpy()
+    has_action = ~np.isnan(steer)
+    s = torch.from_numpy(bins.steer_labels(np.nan_to_num(steer)).astype(np.float32))
+    v = torch.from_numpy(bins.speed_labels(np.nan_to_num(speed)).astype(np.float32))
+    return s, v, torch.from_numpy(has_action)
 
 
 def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
@@ -123,6 +121,7 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         opt.load_state_dict(payload["optimizer"])
         start, rows = int(training.get("epoch", 0)), list(training.get("log", []))
     n = len(samples)
+    steer_t, speed_t, has_action = soft_targets(samples, model.cfg.bins, cfg.one_hot)
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
         order = torch.from_numpy(np.random.default_rng(cfg.seed * 1000 + epoch).permutation(n))
@@ -133,9 +132,8 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         for b in range(steps):
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                loss, stats = batch_loss(model, samples.features[idx].float(), samples.subtask[idx],
-                                         samples.steer_deg[idx], samples.speed_mps[idx], samples.weight[idx],
-                                         model.cfg.bins, cfg.one_hot)
+                loss, stats = batch_loss(model, samples.features[idx].float(), samples.subtask[idx], steer_t[idx],
+                                         speed_t[idx], has_action[idx], samples.weight[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import atexit
 import importlib
+import importlib.util
 import math
 import os
 import subprocess
@@ -71,10 +72,22 @@ def _close_all() -> None:
         renderer.close()
 
 
+def _load_triton_first() -> None:
+    """Import Triton (shipped with CUDA builds of PyTorch) before Mesa's llvmpipe is loaded.
+
+    Both carry an LLVM; when Mesa's is in the process first, importing Triton afterwards (as
+    ``torch._dynamo`` does, e.g. on ``import torchvision``) crashes the interpreter with a
+    segmentation fault. In the other order both work.
+    """
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        importlib.import_module("triton")
+
+
 class CameraRenderer:
     """Renders the car's three cameras for successive episodes; ``load`` a layout, then ``render``."""
 
     def __init__(self, rig: CameraRig = CameraRig(), car: CarConfig = CarConfig()):
+        _load_triton_first()
         backend = select_gl_backend()
         import mujoco  # after the backend is fixed
 
