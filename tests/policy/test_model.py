@@ -17,7 +17,7 @@ def test_outputs_and_frozen_stem():
     bins = SMALL.bins
     assert meta.shape == (3, 4) and steer.shape == (3, 4, bins.n_steer) and speed.shape == (3, 4, bins.n_speed)
     assert all(not p.requires_grad for p in m.stem.parameters())
-    assert m.stem_features(frames).shape[1] == 128  # resnet18 cut after layer2
+    assert m.stem_features(frames).shape[1] == 256  # resnet18 cut after layer3
     out = act(m, frames[0].numpy())
     assert out.subtask in SubTask and -50 <= out.steer_deg <= 50 and 0 <= out.speed_mps <= 1.5
     assert sum(out.meta_probs) == pytest.approx(1.0, abs=1e-5)

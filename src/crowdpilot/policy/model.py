@@ -37,7 +37,7 @@ class PolicyConfig:
 
     backbone: str = "resnet18"
     weights: str | None = None  # None (from scratch), "imagenet" (torchvision's default weights) or a .pth path
-    freeze_until: str = "layer2"  # last frozen stage, or "none"
+    freeze_until: str = "layer3"  # last frozen stage, or "none"
     image_height: int = 96
     image_width: int = 128
     crop_top: int = 16
