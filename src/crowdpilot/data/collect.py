@@ -31,7 +31,7 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
     """
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
     done = {(m.get("source"), m.get("scenario"), m.get("seed")) for m in map(store.meta, store.episode_ids())}
-    envs = {sc: CampusEnv(scenario=sc.value, region=list(regions), camera=camera, world=world) for sc in scenarios}
+    env = CampusEnv(scenario=scenarios[0].value, region=list(regions), camera=camera, world=world)
     expert = ScriptedExpert(car=world.car, scenario=world.scenario)
     new_ids: list[str] = []
     try:
@@ -39,7 +39,6 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
             scenario, ep_seed = scenarios[k % len(scenarios)], seed + k
             if (SOURCE, scenario.value, ep_seed) in done:
                 continue
-            env = envs[scenario]
             with store.writer(source=SOURCE, iteration=0, scenario=scenario.value, seed=ep_seed) as writer:
 
                 def record(obs: dict, info: dict, action, writer=writer) -> None:
@@ -55,10 +54,9 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
                     if on_frame:
                         on_frame()
 
-                final = expert_episode(env, expert, ep_seed, record)
+                final = expert_episode(env, expert, ep_seed, record, options={"scenario": scenario.value})
                 new_ids.append(writer.commit(region=final["region"], outcome=final["outcome"],
                                              metrics=final["metrics"]))
     finally:
-        for env in envs.values():
-            env.close()
+        env.close()
     return new_ids

@@ -18,10 +18,10 @@ from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
 
-def policy_episode(env: CampusEnv, model: HierarchicalPolicy, seed: int) -> dict:
+def policy_episode(env: CampusEnv, model: HierarchicalPolicy, seed: int, options: dict | None = None) -> dict:
     """One episode driven by ``model``; returns the final info (outcome, metrics) plus how often the
     meta-controller agreed with ``mu*``."""
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=options)
     agree = steps = 0
     while True:
         out = act(model, obs["center"])
@@ -40,19 +40,19 @@ def evaluate(model: HierarchicalPolicy, scenarios: Sequence[Scenario], regions: 
     cfg = model.cfg
     rig = CameraRig(width=cfg.image_width, height=cfg.image_height)
     results: dict[str, dict] = {}
-    for scenario in scenarios:
-        env = CampusEnv(scenario=scenario.value, region=list(regions), camera=rig, world=world)
-        outcomes: collections.Counter = collections.Counter()
-        agreement = 0.0
-        try:
+    env = CampusEnv(scenario=scenarios[0].value, region=list(regions), camera=rig, world=world)
+    try:
+        for scenario in scenarios:
+            outcomes: collections.Counter = collections.Counter()
+            agreement = 0.0
             for k in range(episodes):
-                info = policy_episode(env, model, seed + k)
+                info = policy_episode(env, model, seed + k, options={"scenario": scenario.value})
                 outcomes[info["outcome"]] += 1
                 agreement += info["meta_agreement"]
                 if on_episode:
                     on_episode(scenario.value, info)
-        finally:
-            env.close()
-        results[scenario.value] = {"episodes": episodes, "success": outcomes["success"],
-                                   "outcomes": dict(outcomes), "meta_agreement": agreement / episodes}
+            results[scenario.value] = {"episodes": episodes, "success": outcomes["success"],
+                                       "outcomes": dict(outcomes), "meta_agreement": agreement / episodes}
+    finally:
+        env.close()
     return results
