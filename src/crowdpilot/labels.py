@@ -41,7 +41,3 @@ class Driver(enum.IntEnum):
 
     EXPERT = 0
     LEARNER = 1
-
-    @property
-    def slug(self) -> str:
-        return self.name.lower()

@@ -4,7 +4,6 @@ import pytest
 from crowdpilot.errors import ConfigError
 from crowdpilot.policy.actions import (
     ActionBins,
-    cross_entropy,
     decode_argmax,
     decode_expected,
     decode_peak,
@@ -39,10 +38,36 @@ def test_one_hot_when_sigma_is_zero():
     assert q.tolist() == [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
 
 
-def test_cross_entropy_equals_the_hand_computed_value():
-    p = np.array([[0.7, 0.2, 0.1]])
-    q = np.array([[0.5, 0.5, 0.0]])
-    assert cross_entropy(np.log(p), q)[0] == pytest.approx(-(0.5 * np.log(0.7) + 0.5 * np.log(0.2)))
+def test_training_loss_equals_the_hand_computed_cross_entropy():
+    """batch_loss: meta CE against mu*, plus the soft-target CEs of the sample's own sub-task head."""
+    import torch
+
+    from crowdpilot.learning.bc import batch_loss
+
+    bins = ActionBins(steer_centres_deg=(-10.0, 0.0, 10.0), speed_centres_mps=(0.0, 1.0), steer_sigma_deg=4.0,
+                      speed_sigma_mps=0.3)
+    meta = torch.tensor([[2.0, 0.0, 0.0, -1.0]])
+    steer = torch.zeros(1, 4, 3)
+    steer[0, 2] = torch.tensor([0.5, 1.0, -0.5])  # only head 2 (the sample's sub-task) matters
+    speed = torch.zeros(1, 4, 2)
+    speed[0, 2] = torch.tensor([0.0, 1.0])
+
+    class Fixed:
+        def heads(self, feats):
+            return meta, steer, speed
+
+    q_steer, q_speed = bins.steer_labels(np.array([3.0])), bins.speed_labels(np.array([0.8]))
+    loss, stats = batch_loss(Fixed(), None, torch.tensor([2]), torch.tensor(q_steer, dtype=torch.float32),
+                             torch.tensor(q_speed, dtype=torch.float32), torch.tensor([True]), torch.ones(1))
+
+    def log_softmax(x):
+        x = np.asarray(x, float)
+        return x - np.log(np.exp(x).sum())
+
+    expected = (-log_softmax([2.0, 0.0, 0.0, -1.0])[2] - (q_steer[0] * log_softmax([0.5, 1.0, -0.5])).sum()
+                - (q_speed[0] * log_softmax([0.0, 1.0])).sum())
+    assert float(loss) == pytest.approx(expected, rel=1e-5)
+    assert stats["meta_correct"] == 0 and stats["steer_correct"] == 1
 
 
 def test_decoding_argmax_and_expected_value():

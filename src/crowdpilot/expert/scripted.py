@@ -71,7 +71,7 @@ class Takeover:
 
 
 @dataclass
-class _GateMemory:
+class _Memory:
     danger_since: float | None = None
     error_since: float | None = None
     bypass_side: dict[int, float] = field(default_factory=dict)
@@ -85,10 +85,10 @@ class ScriptedExpert:
         self.cfg = cfg
         self.car = car
         self.rules = scenario
-        self._mem = _GateMemory()
+        self._mem = _Memory()
 
     def reset(self) -> None:
-        self._mem = _GateMemory()
+        self._mem = _Memory()
 
     # -- mu* --------------------------------------------------------------------------------------
     def subtask(self, state: PrivilegedState) -> SubTask:

@@ -44,12 +44,6 @@ class ActionBins:
         require(self.steer_sigma_deg >= 0 and self.speed_sigma_mps >= 0, "bins.*_sigma",
                 (self.steer_sigma_deg, self.speed_sigma_mps), "must not be negative (0 means one-hot)")
 
-    @classmethod
-    def even(cls, steer_bins: int = 21, speed_bins: int = 7, max_steer_deg: float = 50.0,
-             max_speed_mps: float = 1.5, steer_sigma_deg: float = 4.0, speed_sigma_mps: float = 0.12) -> ActionBins:
-        return cls(_even(-max_steer_deg, max_steer_deg, steer_bins), _even(0.0, max_speed_mps, speed_bins),
-                   steer_sigma_deg, speed_sigma_mps)
-
     @property
     def n_steer(self) -> int:
         return len(self.steer_centres_deg)
@@ -84,11 +78,6 @@ def soft_labels(values: np.ndarray, centres: tuple[float, ...], sigma: float) ->
     z = (edges[None, :] - values[:, None]) / (sigma * math.sqrt(2.0))
     cdf = 0.5 * (1.0 + erf(z))
     return np.diff(cdf, axis=1)
-
-
-def cross_entropy(predicted_log_probs: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Per-row cross-entropy -sum(target * log p) (nats); the training loss, for checks."""
-    return -(target * predicted_log_probs).sum(axis=-1)
 
 
 def decode_argmax(probs: np.ndarray, centres: tuple[float, ...]) -> np.ndarray:
