@@ -82,7 +82,7 @@ def main() -> None:
         subtask=torch.from_numpy(rng.integers(0, 4, n)),
         steer_deg=torch.from_numpy(rng.uniform(-30, 30, n).astype(np.float32)),
         speed_mps=torch.from_numpy(rng.uniform(0, 1.5, n).astype(np.float32)),
-        weight=torch.ones(n))
+        weight=torch.ones(n), meta_weight=torch.ones(n))
     for dtype, enabled in (("bf16", True), ("fp32", False)):
         with tempfile.TemporaryDirectory() as tmp:
             rows = train_bc(new_policy(cfg), samples, f"{tmp}/p.pt", TrainConfig(epochs=1, bf16=enabled))

@@ -247,6 +247,40 @@ def train(
                   f"{len(samples)} samples from {len(episodes)} episodes ({dataclasses.asdict(augment)})")
 
 
+@app.command()
+def dagger(
+    data: Path = typer.Argument(..., help="episode store with the demonstrations; new episodes are added to it"),
+    init: Path = typer.Option(..., help="behaviour-cloning checkpoint (policy 0)"),
+    out: Path = typer.Option(..., help="run folder: policy-000.pt .. policy-NNN.pt and iterations.json"),
+    iterations: int = typer.Option(5, help="learn-from-intervention iterations"),
+    episodes: int = typer.Option(10, help="learner episodes per iteration"),
+    backtrack_length: int = typer.Option(10, help="L: learner steps relabelled before an intervention"),
+    weight: str = typer.Option("linear", help="backtrack weight: linear, exponential or logarithmic"),
+    takeover: str = typer.Option("restart", help="restart: episode ends after the correction; return: hand back"),
+    epochs: int = typer.Option(2, help="fine-tuning epochs per iteration"),
+    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
+) -> None:
+    """Hierarchical learn-from-intervention DAgger (Algorithm 2), resumable."""
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.learning.bc import TrainConfig
+    from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.sim.scenarios import ScenarioConfig
+    from crowdpilot.sim.world import WorldConfig
+
+    cfg = DaggerConfig(iterations=iterations, episodes_per_iteration=episodes, backtrack_length=backtrack_length,
+                       weight=weight, takeover=takeover, train=TrainConfig(epochs=epochs))
+    store = EpisodeStore.open(data)
+    stats = run_dagger(store, init, out, cfg, WorldConfig(scenario=ScenarioConfig(n_background=pedestrians)),
+                       log=lambda line: err.print(line, markup=False, highlight=False))
+    table = Table("iteration", "episodes", "interventions", "added to D_h", "added to D_g (per sub-task)",
+                  "expert-labelled frames")
+    for row in stats:
+        table.add_row(str(row["iteration"]), str(row["episodes"]), str(row["interventions"]), str(row["added_d_h"]),
+                      ", ".join(f"{k} {v}" for k, v in row["added_d_g"].items()), str(row["expert_labelled_frames"]))
+    console.print(table)
+    console.print(f"checkpoints and iterations.json in {out}/")
+
+
 @app.command("eval")
 def evaluate_cmd(
     checkpoint: Path = typer.Argument(..., help="policy checkpoint"),

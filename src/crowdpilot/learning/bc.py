@@ -56,7 +56,8 @@ def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
 
 
 def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Tensor, steer_target: torch.Tensor,
-               speed_target: torch.Tensor, has_action: torch.Tensor, weight: torch.Tensor):
+               speed_target: torch.Tensor, has_action: torch.Tensor, weight: torch.Tensor,
+               meta_weight: torch.Tensor | None = None):
     """(loss, stats) of one batch; targets are soft-label rows, stats are summed counts for accuracies."""
     meta, steer_logits, speed_logits = model.heads(feats)
     meta, steer_logits, speed_logits = meta.float(), steer_logits.float(), speed_logits.float()
@@ -65,13 +66,14 @@ def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Te
     s_logp = steer_logits[rows, subtask].log_softmax(-1)
     v_logp = speed_logits[rows, subtask].log_softmax(-1)
     action_ce = -(steer_target * s_logp).sum(-1) - (speed_target * v_logp).sum(-1)
-    per_sample = meta_ce + torch.where(has_action, action_ce, torch.zeros_like(action_ce))
+    meta_w = torch.ones_like(meta_ce) if meta_weight is None else meta_weight
+    per_sample = meta_w * meta_ce + torch.where(has_action, action_ce, torch.zeros_like(action_ce))
     loss = (weight * per_sample).sum() / weight.sum().clamp_min(1e-9)
     with torch.no_grad():
         stats = {
-            "n": len(subtask), "n_action": int(has_action.sum()),
-            "meta_ce": float(meta_ce.sum()), "action_ce": float(action_ce[has_action].sum()),
-            "meta_correct": int((meta.argmax(-1) == subtask).sum()),
+            "n": len(subtask), "n_action": int(has_action.sum()), "n_meta": float(meta_w.sum()),
+            "meta_ce": float((meta_w * meta_ce).sum()), "action_ce": float(action_ce[has_action].sum()),
+            "meta_correct": float((meta_w * (meta.argmax(-1) == subtask)).sum()),
             "steer_correct": int(((s_logp.argmax(-1) == steer_target.argmax(-1)) & has_action).sum()),
             "speed_correct": int(((v_logp.argmax(-1) == speed_target.argmax(-1)) & has_action).sum()),
         }
@@ -90,9 +92,9 @@ def soft_targets(samples: CachedSamples, bins: ActionBins, one_hot: bool = False
 
 
 def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
-    n, na = max(stats["n"], 1), max(stats["n_action"], 1)
-    return {"epoch": epoch, "meta_ce": stats["meta_ce"] / n, "action_ce": stats["action_ce"] / na,
-            "meta_acc": stats["meta_correct"] / n, "steer_acc": stats["steer_correct"] / na,
+    na, nm = max(stats["n_action"], 1), max(stats["n_meta"], 1)
+    return {"epoch": epoch, "meta_ce": stats["meta_ce"] / nm, "action_ce": stats["action_ce"] / na,
+            "meta_acc": stats["meta_correct"] / nm, "steer_acc": stats["steer_correct"] / na,
             "speed_acc": stats["speed_correct"] / na, "samples_per_s": stats["n"] / max(seconds, 1e-9),
             "seconds": seconds}
 
@@ -133,7 +135,7 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, stats = batch_loss(model, samples.features[idx].float(), samples.subtask[idx], steer_t[idx],
-                                         speed_t[idx], has_action[idx], samples.weight[idx])
+                                         speed_t[idx], has_action[idx], samples.weight[idx], samples.meta_weight[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

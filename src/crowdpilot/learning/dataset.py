@@ -34,30 +34,52 @@ class CachedSamples:
     steer_deg: torch.Tensor  # (N,) float32, NaN where no action target
     speed_mps: torch.Tensor  # (N,) float32
     weight: torch.Tensor  # (N,) float32
+    meta_weight: torch.Tensor  # (N,) float32: 1 where the sample teaches the meta-controller
 
     def __len__(self) -> int:
         return len(self.subtask)
 
+    @staticmethod
+    def concat(parts: list[CachedSamples]) -> CachedSamples:
+        return CachedSamples(*(torch.cat([getattr(p, f) for p in parts]) for f in
+                               ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+
 
 def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfig, correction_deg: float,
                      max_steer_deg: float, rng: np.random.Generator):
+    """(images, steer, speed, subtask, weight, meta_weight) per camera (and mirror) of one episode.
+
+    Demonstrations (source "expert") teach both levels on every frame, with the expert's action as
+    the target unless a relabelled one was stored. Learn-from-intervention episodes (source "lfi")
+    teach mu only on frames where it disagreed with mu* (D_h) and pi_g only on relabelled frames
+    (D_g); their other frames are left out.
+    """
     table = store.frames(episode_id)
     cols = {k: table.column(k).to_numpy(zero_copy_only=False) for k in
-            ("subtask_expert", "expert_steer_deg", "expert_speed_mps", "target_steer_deg", "target_speed_mps",
-             "weight")}
-    steer = np.where(np.isnan(cols["target_steer_deg"]), cols["expert_steer_deg"], cols["target_steer_deg"])
-    speed = np.where(np.isnan(cols["target_speed_mps"]), cols["expert_speed_mps"], cols["target_speed_mps"])
+            ("subtask_expert", "subtask_learner", "expert_steer_deg", "expert_speed_mps", "target_steer_deg",
+             "target_speed_mps", "weight")}
+    if store.meta(episode_id).get("source") == "lfi":
+        steer, speed = cols["target_steer_deg"], cols["target_speed_mps"]
+        meta_weight = (cols["subtask_learner"] != cols["subtask_expert"]).astype(np.float32)
+    else:
+        steer = np.where(np.isnan(cols["target_steer_deg"]), cols["expert_steer_deg"], cols["target_steer_deg"])
+        speed = np.where(np.isnan(cols["target_speed_mps"]), cols["expert_speed_mps"], cols["target_speed_mps"])
+        meta_weight = np.ones(len(steer), np.float32)
+    keep = ~np.isnan(steer) | (meta_weight > 0)
+    if not keep.any():
+        return
+    task, weight = cols["subtask_expert"][keep], cols["weight"][keep]
+    steer, speed, meta_weight = steer[keep], speed[keep], meta_weight[keep]
     cameras = ("left", "center", "right") if augment.side_cameras else ("center",)
     for cam in cameras:
-        images = store.images(episode_id, cam)
+        images = store.images(episode_id, cam)[keep]
         cam_steer = camera_steer_labels(steer, cam, correction_deg, max_steer_deg)
-        yield images, cam_steer, speed, cols["subtask_expert"], cols["weight"]
+        yield images, cam_steer, speed, task, weight, meta_weight
         if augment.flip:
             # a flipped left image stands for the right camera of the mirrored world, and its
             # mirrored label, -(centre + left correction), is exactly that camera's label
             flipped, flipped_steer = mirror(images, cam_steer, rng, augment.flip_noise_deg)
-            yield flipped, np.clip(flipped_steer, -max_steer_deg, max_steer_deg), speed, cols["subtask_expert"], \
-                cols["weight"]
+            yield flipped, np.clip(flipped_steer, -max_steer_deg, max_steer_deg), speed, task, weight, meta_weight
 
 
 @torch.no_grad()
@@ -70,10 +92,10 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
     correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
     rng = np.random.default_rng(seed)
     model.eval()
-    feats, tasks, steers, speeds, weights = [], [], [], [], []
+    feats, tasks, steers, speeds, weights, metas = [], [], [], [], [], []
     for ep in episode_ids:
-        for images, steer, speed, task, weight in _episode_samples(store, ep, augment, correction,
-                                                                   car.max_steer_deg, rng):
+        for images, steer, speed, task, weight, meta_w in _episode_samples(store, ep, augment, correction,
+                                                                           car.max_steer_deg, rng):
             for i in range(0, len(images), batch):
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     f = model.stem_features(torch.from_numpy(images[i:i + batch]))
@@ -82,12 +104,19 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
             steers.append(steer)
             speeds.append(speed)
             weights.append(weight)
+            metas.append(meta_w)
         if on_episode:
             on_episode()
+    if not feats:
+        shape = model.stem_features(torch.zeros(1, store.info["height"], store.info["width"], 3,
+                                                dtype=torch.uint8)).shape[1:]
+        return CachedSamples(torch.zeros(0, *shape, dtype=torch.float16), torch.zeros(0, dtype=torch.int64),
+                             *(torch.zeros(0) for _ in range(4)))
     return CachedSamples(
         features=torch.cat(feats),
         subtask=torch.from_numpy(np.concatenate(tasks).astype(np.int64)),
         steer_deg=torch.from_numpy(np.concatenate(steers).astype(np.float32)),
         speed_mps=torch.from_numpy(np.concatenate(speeds).astype(np.float32)),
         weight=torch.from_numpy(np.concatenate(weights).astype(np.float32)),
+        meta_weight=torch.from_numpy(np.concatenate(metas).astype(np.float32)),
     )

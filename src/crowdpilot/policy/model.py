@@ -156,18 +156,20 @@ class PolicyOutput:
 
 
 @torch.no_grad()
-def act(model: HierarchicalPolicy, frame, decode: str = "peak") -> PolicyOutput:
+def act(model: HierarchicalPolicy, frame, decode: str = "peak", subtask: SubTask | None = None) -> PolicyOutput:
     """Run the policy on one centre-camera frame (H, W, 3) uint8: mu picks g, pi_g gives the action
-    (decoded by ``decode``: "peak", "argmax" or "expected", see :mod:`crowdpilot.policy.actions`)."""
+    (decoded by ``decode``: "peak", "argmax" or "expected", see :mod:`crowdpilot.policy.actions`).
+    With ``subtask``, that sub-task's head acts whatever mu says (``subtask`` in the output stays mu's)."""
     from crowdpilot.policy.actions import DECODERS
 
     model.eval()
     x = torch.as_tensor(frame).unsqueeze(0)
     meta, steer, speed = model(x)
-    g = int(meta[0].argmax())
+    chosen = int(meta[0].argmax())
+    g = chosen if subtask is None else int(subtask)
     ps, pv = steer[0, g].softmax(-1).numpy(), speed[0, g].softmax(-1).numpy()
     decoder = DECODERS[decode]
     bins = model.cfg.bins
-    return PolicyOutput(SubTask(g), float(decoder(ps[None], bins.steer_centres_deg)[0]),
+    return PolicyOutput(SubTask(chosen), float(decoder(ps[None], bins.steer_centres_deg)[0]),
                         float(decoder(pv[None], bins.speed_centres_mps)[0]), tuple(meta[0].softmax(-1).tolist()),
                         tuple(ps.tolist()), tuple(pv.tolist()))

@@ -1,0 +1,1 @@
+"""The one drive loop: world -> learner -> arbitration with the expert -> actuators -> recorder."""

@@ -1,0 +1,92 @@
+"""The drive loop shared by the simulator and (later) the robot.
+
+Each step: the world gives an observation; the learner (if any) proposes a sub-task and an action;
+the expert gives ``mu*`` and its own action and, while the learner drives, its takeover gate is
+asked; the arbiter decides who drives and the executed action goes to the world; every step is
+handed to ``on_tick`` (a recorder) as a :class:`Tick`.
+
+Choices, as Algorithm 2 leaves them open:
+
+- when the meta-controller disagrees with ``mu*``, the step's action comes from the head of
+  ``mu*`` (the expert's sub-task is used), and the tick is marked for D_h;
+- ``takeover="restart"`` (the paper's "go to line 3"): after the expert's corrective action the
+  episode ends; ``"return"``: the expert keeps control for ``correction_s`` and hands back.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from crowdpilot.config import require
+from crowdpilot.expert.scripted import ScriptedExpert
+from crowdpilot.labels import Driver, SubTask
+from crowdpilot.policy.model import PolicyOutput
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    takeover: str = "restart"
+    correction_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(self.takeover in ("restart", "return"), "drive.takeover", self.takeover, "restart or return")
+        require(self.correction_s > 0, "drive.correction_s", self.correction_s, "must be positive")
+
+
+@dataclass(frozen=True)
+class Tick:
+    """One step as a recorder sees it (actions are (steering_deg, speed_mps))."""
+
+    index: int
+    obs: dict[str, Any]
+    info: dict[str, Any]
+    subtask_expert: SubTask
+    expert_action: tuple[float, float]
+    learner: PolicyOutput | None  # mu's choice, and the action of the head that acted
+    executed: tuple[float, float]
+    driver: Driver
+    intervention: bool  # the expert took over at this step
+    meta_disagrees: bool
+
+
+Learner = Callable[[Any, SubTask | None], PolicyOutput]
+
+
+def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | None = None,
+                  cfg: DriveConfig = DriveConfig(), on_tick: Callable[[Tick], None] | None = None,
+                  options: dict | None = None) -> dict:
+    """Run one episode; returns the final info, with ``interventions`` and ``ended_by_takeover``."""
+    expert.reset()
+    obs, info = env.reset(seed=seed, options=options)
+    driver = Driver.LEARNER if learner is not None else Driver.EXPERT
+    expert_until = -1.0
+    interventions = 0
+    index = 0
+    while True:
+        state = info["state"]
+        mu_star = info["subtask"]
+        expert_action = expert.act(state)
+        out, disagrees, intervention = None, False, False
+        if learner is not None:
+            out = learner(obs["center"], None)
+            disagrees = out.subtask != mu_star
+            if disagrees:
+                out = learner(obs["center"], mu_star)
+        if driver is Driver.LEARNER:
+            verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)
+            if verdict.fire:
+                driver, intervention, expert_until = Driver.EXPERT, True, state.t_s + cfg.correction_s
+                interventions += 1
+        executed = expert_action if driver is Driver.EXPERT else (out.steer_deg, out.speed_mps)
+        if on_tick:
+            on_tick(Tick(index, obs, info, mu_star, expert_action, out, executed, driver, intervention, disagrees))
+        obs, _, terminated, truncated, info = env.step(executed)
+        index += 1
+        if intervention and cfg.takeover == "restart" or terminated or truncated:
+            info = dict(info, interventions=interventions, ended_by_takeover=intervention and cfg.takeover == "restart")
+            return info
+        if driver is Driver.EXPERT and learner is not None and info["state"].t_s >= expert_until:
+            driver = Driver.LEARNER
+            expert.reset()

@@ -1,0 +1,120 @@
+import numpy as np
+import pytest
+
+from crowdpilot.data.store import EpisodeStore
+from crowdpilot.drive.loop import DriveConfig, drive_episode
+from crowdpilot.expert import ScriptedExpert
+from crowdpilot.labels import Driver, SubTask
+from crowdpilot.learning.backtrack import WEIGHTS
+from crowdpilot.learning.dagger import _Recorder, iteration_stats
+from crowdpilot.policy.model import PolicyOutput
+from crowdpilot.sim.env import CampusEnv
+from crowdpilot.sim.scenarios import ScenarioConfig
+from crowdpilot.sim.scene import CameraRig
+from crowdpilot.sim.world import WorldConfig
+
+
+class StraightLearner:
+    """Drives straight at 1 m/s; claims ``wrong`` as its sub-task on odd steps."""
+
+    def __init__(self, wrong: SubTask | None = None):
+        self.calls = 0
+        self.wrong = wrong
+
+    def __call__(self, frame, subtask):
+        self.calls += subtask is None
+        g = self.wrong if self.wrong is not None and self.calls % 2 else SubTask.PATH_FOLLOWING
+        return PolicyOutput(g, 0.0, 1.0, (0.25,) * 4, (), ())
+
+
+@pytest.fixture
+def straight_region(tmp_path, monkeypatch):
+    (tmp_path / "straight.toml").write_text('split = "train"\n[layout]\nmax_curvature_per_m = 0.0\n'
+                                            'tree_spacing_m = 0.0\nwall_fraction = 0.0\n')
+    monkeypatch.setenv("CROWDPILOT_REGIONS", str(tmp_path))
+    return "straight"
+
+
+def test_gate_fires_at_a_known_step_and_exactly_delta_is_relabelled(straight_region, monkeypatch):
+    from crowdpilot.sim import world as world_mod
+
+    original = world_mod.World.__init__
+
+    def with_person(self, *args, **kwargs):  # a person standing 8 m ahead on the centre line
+        kwargs["standing"] = ((8.0, 0.0),)
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(world_mod.World, "__init__", with_person)
+    env = CampusEnv(scenario="path_following", region=straight_region, camera=CameraRig(width=32, height=24),
+                    world=WorldConfig(scenario=ScenarioConfig(n_background=0)))
+    expert = ScriptedExpert()
+    L = 5
+    rec = _Recorder(L, WEIGHTS["linear"])
+    final = drive_episode(env, 0, expert, StraightLearner(), DriveConfig(takeover="restart"), rec)
+    env.close()
+    assert final["ended_by_takeover"] and final["interventions"] == 1
+    frames = rec.frames
+    t = len(frames) - 1  # the intervention is the last recorded step under "restart"
+    assert frames[t].intervention and frames[t].driver == int(Driver.EXPERT)
+    assert all(f.driver == int(Driver.LEARNER) and not f.intervention for f in frames[:t])
+    # the gate fires once the predicted contact is within 1.5 s, after a 0.3 s reaction delay:
+    # at 1 m/s (after the speed lag) that is at about 8 - 0.2 - 0.28 - 1.5 - 0.3 = 5.7 m
+    assert 4.5 < frames[t].timestamp_s < 7.5
+    assert (frames[t].target_steer_deg, frames[t].target_speed_mps) == pytest.approx(
+        (frames[t].expert_steer_deg, frames[t].expert_speed_mps))
+    relabelled = [i for i, f in enumerate(frames) if not np.isnan(f.target_steer_deg)]
+    assert relabelled == list(range(t - L, t + 1))
+    err_speed = frames[t].expert_speed_mps - frames[t].learner_speed_mps
+    for k in range(1, L + 1):
+        f = frames[t - k]
+        assert f.target_speed_mps == pytest.approx(max(0.0, f.learner_speed_mps + (1 - k / L) * err_speed), abs=1e-6)
+
+
+def test_d_h_grows_only_on_meta_disagreement(straight_region, tmp_path):
+    env = CampusEnv(scenario="path_following", region=straight_region, camera=CameraRig(width=32, height=24),
+                    world=WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=3.0))
+    store = EpisodeStore.create(tmp_path / "s", 32, 24)
+    for learner, seed in ((StraightLearner(), 0), (StraightLearner(wrong=SubTask.CROSSING), 1)):
+        rec = _Recorder(5, WEIGHTS["linear"])
+        drive_episode(env, seed, ScriptedExpert(), learner, DriveConfig(), rec)
+        with store.writer(source="lfi", iteration=1, seed=seed) as w:
+            for f, im in zip(rec.frames, rec.images, strict=True):
+                w.add(f, im)
+            w.commit()
+    env.close()
+    stats = iteration_stats(store, 1)
+    assert stats["interventions"] == 0 and stats["added_d_g"]["path_following"] == 0
+    assert stats["added_d_h"] == 15  # every other step of the second 30-step episode disagreed
+    assert stats["expert_labelled_frames"] == 15
+
+
+def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
+    import json
+
+    from crowdpilot.data.collect import collect_expert
+    from crowdpilot.learning.augment import AugmentConfig
+    from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+    from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.policy.model import PolicyConfig
+    from crowdpilot.sim.scenarios import Scenario
+
+    world = WorldConfig(scenario=ScenarioConfig(n_background=0))
+    store = EpisodeStore.create(tmp_path / "s", 64, 48)
+    collect_expert(store, [Scenario.PATH_FOLLOWING, Scenario.CROSSING], ["train-1"], 2, world=world)
+    model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32))
+    augment = AugmentConfig(side_cameras=False, flip=False)
+    train_bc(model, cache_samples(store, store.episode_ids(), model, augment), tmp_path / "bc.pt",
+             TrainConfig(epochs=1))
+    cfg = DaggerConfig(iterations=2, episodes_per_iteration=2, scenarios=("path_following", "crossing"),
+                       regions=("train-1",), train=TrainConfig(epochs=1))
+    stats = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None)
+    assert [s["iteration"] for s in stats] == [1, 2]
+    assert all((tmp_path / "run" / f"policy-00{i}.pt").exists() for i in range(3))
+    recorded = json.loads((tmp_path / "run" / "iterations.json").read_text())["iterations"]
+    assert recorded == stats
+    n_episodes = len(store.episode_ids())
+    assert n_episodes == 2 + 4
+    # a second run finds every step done: no new episode, the same statistics
+    again = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None)
+    assert again == stats and len(store.episode_ids()) == n_episodes
