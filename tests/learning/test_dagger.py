@@ -118,3 +118,65 @@ def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
     # a second run finds every step done: no new episode, the same statistics
     again = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None)
     assert again == stats and len(store.episode_ids()) == n_episodes
+
+
+def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    script = textwrap.dedent(f"""
+        import sys
+        from crowdpilot.data.collect import collect_expert
+        from crowdpilot.data.store import EpisodeStore
+        from crowdpilot.learning.augment import AugmentConfig
+        from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+        from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+        from crowdpilot.learning.dataset import cache_samples
+        from crowdpilot.policy.model import PolicyConfig
+        from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+        from crowdpilot.sim.world import WorldConfig
+
+        root = {str(tmp_path)!r}
+        world = WorldConfig(scenario=ScenarioConfig(n_background=0))
+        augment = AugmentConfig(side_cameras=False, flip=False)
+        store = EpisodeStore.create(root + "/s", 64, 48)
+        if sys.argv[1] == "prepare":
+            collect_expert(store, [Scenario.PATH_FOLLOWING], ["train-1"], 1, world=world)
+            model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32))
+            train_bc(model, cache_samples(store, store.episode_ids(), model, augment), root + "/bc.pt",
+                     TrainConfig(epochs=1))
+        else:
+            cfg = DaggerConfig(iterations=2, episodes_per_iteration=2, scenarios=("path_following", "crossing"),
+                               regions=("train-1",), train=TrainConfig(epochs=1))
+            run_dagger(store, root + "/bc.pt", root + "/run", cfg, world, augment, log=lambda _: None)
+        """)
+    run = [sys.executable, "-c", script]
+    assert subprocess.run([*run, "prepare"], capture_output=True, timeout=300).returncode == 0
+    proc = subprocess.Popen([*run, "dagger"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    episodes_dir = tmp_path / "s" / "episodes"
+    deadline = time.monotonic() + 240
+    try:
+        # kill it inside iteration 2, once its first learner episode is stored
+        while sum(1 for p in episodes_dir.iterdir() if p.name.startswith("ep-")) < 1 + 2 + 1:
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (tmp_path / "run" / "policy-002.pt").exists()
+    assert subprocess.run([*run, "dagger"], capture_output=True, timeout=300).returncode == 0
+    store = EpisodeStore.open(tmp_path / "s")
+    metas = [store.verify(e) for e in store.episode_ids()]
+    keys = [(m["source"], m.get("iteration"), m["seed"]) for m in metas]
+    assert len(keys) == len(set(keys)) == 1 + 2 * 2  # nothing duplicated
+    for i in (1, 2):
+        assert sum(1 for m in metas if m["source"] == "lfi" and m["iteration"] == i) == 2  # nothing lost
+    for m, ep in zip(metas, store.episode_ids(), strict=True):
+        assert store.frames(ep).num_rows == m["n_frames"]
+    assert (tmp_path / "run" / "policy-002.pt").exists()
