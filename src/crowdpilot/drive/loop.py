@@ -84,9 +84,9 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
             on_tick(Tick(index, obs, info, mu_star, expert_action, out, executed, driver, intervention, disagrees))
         obs, _, terminated, truncated, info = env.step(executed)
         index += 1
-        if intervention and cfg.takeover == "restart" or terminated or truncated:
-            info = dict(info, interventions=interventions, ended_by_takeover=intervention and cfg.takeover == "restart")
-            return info
+        restart = intervention and cfg.takeover == "restart"
+        if restart or terminated or truncated:
+            return dict(info, interventions=interventions, ended_by_takeover=restart)
         if driver is Driver.EXPERT and learner is not None and info["state"].t_s >= expert_until:
             driver = Driver.LEARNER
             expert.reset()
