@@ -41,3 +41,10 @@ class Driver(enum.IntEnum):
 
     EXPERT = 0
     LEARNER = 1
+
+
+class Source(enum.StrEnum):
+    """How an episode in the store was made (its ``source`` in meta.json)."""
+
+    EXPERT = "expert"  # demonstrations: the expert drove and labelled every frame
+    LFI = "lfi"  # learn-from-intervention: the learner drove, the expert took over

@@ -12,13 +12,13 @@ from collections.abc import Callable, Sequence
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
-from crowdpilot.labels import Driver
+from crowdpilot.labels import Driver, Source
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
-SOURCE = "expert"
+SOURCE = Source.EXPERT.value
 
 
 def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,

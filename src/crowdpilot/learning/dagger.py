@@ -32,7 +32,7 @@ from crowdpilot.config import require
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.loop import DriveConfig, Tick, drive_episode
 from crowdpilot.expert.scripted import ScriptedExpert
-from crowdpilot.labels import Driver, SubTask
+from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.backtrack import WEIGHTS, LearnerQueue, Queued, backtrack
 from crowdpilot.learning.bc import TrainConfig, train_bc
@@ -44,7 +44,7 @@ from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
-SOURCE = "lfi"
+SOURCE = Source.LFI.value
 
 
 @dataclass(frozen=True)

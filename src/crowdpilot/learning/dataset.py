@@ -3,8 +3,8 @@
 Each stored frame gives up to six samples: the centre image and, with three-camera recovery, the
 side images with corrected steering; with mirroring, each of those flipped. Samples keep the
 sub-task label ``mu*`` (for ``D_h``, the meta-controller) and the action target (for ``D_g``, the
-head of that sub-task): the relabelled target where one was stored, else the expert's action.
-Frames without an action target (NaN) still teach the meta-controller.
+head of that sub-task); what a frame teaches depends on its episode's source (see
+``_episode_samples``).
 
 The frozen stem runs once per sample here; training then reads its cached outputs (float16),
 which is what makes training on 2 CPU cores practical.
@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from crowdpilot.data.store import EpisodeStore
+from crowdpilot.labels import Source
 from crowdpilot.learning.augment import AugmentConfig, camera_steer_labels, mirror, side_camera_correction_deg
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.sim.car import CarConfig
@@ -58,7 +59,7 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     cols = {k: table.column(k).to_numpy(zero_copy_only=False) for k in
             ("subtask_expert", "subtask_learner", "expert_steer_deg", "expert_speed_mps", "target_steer_deg",
              "target_speed_mps", "weight")}
-    if store.meta(episode_id).get("source") == "lfi":
+    if store.meta(episode_id).get("source") == Source.LFI:
         steer, speed = cols["target_steer_deg"], cols["target_speed_mps"]
         meta_weight = (cols["subtask_learner"] != cols["subtask_expert"]).astype(np.float32)
     else:
