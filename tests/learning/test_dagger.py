@@ -22,7 +22,7 @@ class StraightLearner:
         self.wrong = wrong
 
     def __call__(self, frame, subtask):
-        self.calls += subtask is None
+        self.calls += 1
         g = self.wrong if self.wrong is not None and self.calls % 2 else SubTask.PATH_FOLLOWING
         return PolicyOutput(g, 0.0, 1.0, (0.25,) * 4, (), ())
 

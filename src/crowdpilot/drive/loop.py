@@ -70,10 +70,9 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
         expert_action = expert.act(state)
         out, disagrees, intervention = None, False, False
         if learner is not None:
-            out = learner(obs["center"], None)
+            # one forward pass: mu's choice, and the action of mu*'s head (mu's own when they agree)
+            out = learner(obs["center"], mu_star)
             disagrees = out.subtask != mu_star
-            if disagrees:
-                out = learner(obs["center"], mu_star)
         if driver is Driver.LEARNER:
             verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)
             if verdict.fire:

@@ -116,10 +116,9 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         training = payload.get("training", {})
         if policy_config(payload, out) != model.cfg or payload.get("dataset_fingerprint") != dataset_fingerprint:
             raise CheckpointError(f"{out}: exists for other data or another config; choose another --out")
-        if training.get("complete"):
-            model.load_state_dict(payload["state_dict"])
-            return training.get("log", [])
         model.load_state_dict(payload["state_dict"])
+        if training.get("complete"):
+            return training.get("log", [])
         opt.load_state_dict(payload["optimizer"])
         start, rows = int(training.get("epoch", 0)), list(training.get("log", []))
     n = len(samples)

@@ -185,7 +185,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
                     if store.meta(e).get("source") != SOURCE or store.meta(e).get("iteration", 0) <= i]
         for ep in episodes:
             if ep not in cache:
-                cache[ep] = cache_samples(store, [ep], model, augment)
+                cache[ep] = cache_samples(store, [ep], model, augment, seed=cfg.seed + int(ep[3:]))
         samples = CachedSamples.concat([cache[e] for e in episodes])
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))
         log(f"iteration {i}: trained on {len(samples)} samples, last epoch {rows[-1]}")
