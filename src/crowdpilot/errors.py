@@ -31,3 +31,7 @@ class StoreError(CrowdpilotError, RuntimeError):
 
 class CheckpointError(CrowdpilotError, RuntimeError):
     """A checkpoint is missing, not crowdpilot's, or made for another setting (field and values named)."""
+
+
+class RunError(CrowdpilotError, RuntimeError):
+    """A run directory is missing, half-written, or made by another configuration (path and field named)."""
