@@ -48,3 +48,6 @@ class Source(enum.StrEnum):
 
     EXPERT = "expert"  # demonstrations: the expert drove and labelled every frame
     LFI = "lfi"  # learn-from-intervention: the learner drove, the expert took over
+    DAGGER = "dagger"  # DAgger: a beta mixture drove, the expert labelled every state
+    HG_DAGGER = "hg_dagger"  # HG-DAgger: the learner drove, the expert's corrective segments were kept
+    SIRIUS = "sirius"  # as lfi, pre-intervention steps down-weighted instead of relabelled

@@ -1,55 +1,27 @@
 import numpy as np
 import pytest
+from helpers import StraightLearner, person_ahead
 
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.drive.loop import DriveConfig, drive_episode
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.labels import Driver, SubTask
 from crowdpilot.learning.backtrack import WEIGHTS
-from crowdpilot.learning.dagger import _Recorder, iteration_stats
-from crowdpilot.policy.model import PolicyOutput
+from crowdpilot.learning.dagger import EpisodeRecorder, iteration_stats
+from crowdpilot.learning.methods import Backtracking
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
 
-class StraightLearner:
-    """Drives straight at 1 m/s; claims ``wrong`` as its sub-task on odd steps."""
-
-    def __init__(self, wrong: SubTask | None = None):
-        self.calls = 0
-        self.wrong = wrong
-
-    def __call__(self, frame, subtask):
-        self.calls += 1
-        g = self.wrong if self.wrong is not None and self.calls % 2 else SubTask.PATH_FOLLOWING
-        return PolicyOutput(g, 0.0, 1.0, (0.25,) * 4, (), ())
-
-
-@pytest.fixture
-def straight_region(tmp_path, monkeypatch):
-    (tmp_path / "straight.toml").write_text('split = "train"\n[layout]\nmax_curvature_per_m = 0.0\n'
-                                            'tree_spacing_m = 0.0\nwall_fraction = 0.0\n')
-    monkeypatch.setenv("CROWDPILOT_REGIONS", str(tmp_path))
-    return "straight"
-
-
 def test_gate_fires_at_a_known_step_and_exactly_delta_is_relabelled(straight_region, monkeypatch):
-    from crowdpilot.sim import world as world_mod
-
-    original = world_mod.World.__init__
-
-    def with_person(self, *args, **kwargs):  # a person standing 8 m ahead on the centre line
-        kwargs["standing"] = ((8.0, 0.0),)
-        original(self, *args, **kwargs)
-
-    monkeypatch.setattr(world_mod.World, "__init__", with_person)
+    person_ahead(monkeypatch)
     env = CampusEnv(scenario="path_following", region=straight_region, camera=CameraRig(width=32, height=24),
                     world=WorldConfig(scenario=ScenarioConfig(n_background=0)))
     expert = ScriptedExpert()
     L = 5
-    rec = _Recorder(L, WEIGHTS["linear"])
+    rec = EpisodeRecorder(Backtracking(L, WEIGHTS["linear"]))
     final = drive_episode(env, 0, expert, StraightLearner(), DriveConfig(takeover="restart"), rec)
     env.close()
     assert final["ended_by_takeover"] and final["interventions"] == 1
@@ -75,7 +47,7 @@ def test_d_h_grows_only_on_meta_disagreement(straight_region, tmp_path):
                     world=WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=3.0))
     store = EpisodeStore.create(tmp_path / "s", 32, 24)
     for learner, seed in ((StraightLearner(), 0), (StraightLearner(wrong=SubTask.CROSSING), 1)):
-        rec = _Recorder(5, WEIGHTS["linear"])
+        rec = EpisodeRecorder(Backtracking(5, WEIGHTS["linear"]))
         drive_episode(env, seed, ScriptedExpert(), learner, DriveConfig(), rec)
         with store.writer(source="lfi", iteration=1, seed=seed) as w:
             for f, im in zip(rec.frames, rec.images, strict=True):

@@ -11,6 +11,11 @@ Choices, as Algorithm 2 leaves them open:
   ``mu*`` (the expert's sub-task is used), and the tick is marked for D_h;
 - ``takeover="restart"`` (the paper's "go to line 3"): after the expert's corrective action the
   episode ends; ``"return"``: the expert keeps control for ``correction_s`` and hands back.
+
+The baselines are settings of the same loop: ``gate=False`` lets nobody take over (DAgger, where
+the expert only labels), ``beta`` executes the expert's action instead of the learner's on each
+step with that probability (DAgger's mixture policy, Ross et al. 2011; drawn from the episode seed,
+and such steps are recorded as driven by the expert, not as interventions).
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from crowdpilot.config import require
 from crowdpilot.expert.scripted import ScriptedExpert
@@ -29,10 +36,13 @@ from crowdpilot.policy.model import PolicyOutput
 class DriveConfig:
     takeover: str = "restart"
     correction_s: float = 1.0
+    gate: bool = True  # the expert may take over
+    beta: float = 0.0  # per-step probability that the expert's action is executed (DAgger's mixture)
 
     def __post_init__(self) -> None:
         require(self.takeover in ("restart", "return"), "drive.takeover", self.takeover, "restart or return")
         require(self.correction_s > 0, "drive.correction_s", self.correction_s, "must be positive")
+        require(0.0 <= self.beta <= 1.0, "drive.beta", self.beta, "within 0..1")
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,7 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
     expert_until = -1.0
     interventions = 0
     index = 0
+    mixture = np.random.default_rng([seed, 0xBE7A])
     while True:
         state = info["state"]
         mu_star = info["subtask"]
@@ -73,14 +84,18 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
             # one forward pass: mu's choice, and the action of mu*'s head (mu's own when they agree)
             out = learner(obs["center"], mu_star)
             disagrees = out.subtask != mu_star
-        if driver is Driver.LEARNER:
+        if driver is Driver.LEARNER and cfg.gate:
             verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)
             if verdict.fire:
                 driver, intervention, expert_until = Driver.EXPERT, True, state.t_s + cfg.correction_s
                 interventions += 1
-        executed = expert_action if driver is Driver.EXPERT else (out.steer_deg, out.speed_mps)
+        step_driver = driver
+        if driver is Driver.LEARNER and cfg.beta > 0 and mixture.random() < cfg.beta:
+            step_driver = Driver.EXPERT
+        executed = expert_action if step_driver is Driver.EXPERT else (out.steer_deg, out.speed_mps)
         if on_tick:
-            on_tick(Tick(index, obs, info, mu_star, expert_action, out, executed, driver, intervention, disagrees))
+            on_tick(Tick(index, obs, info, mu_star, expert_action, out, executed, step_driver, intervention,
+                         disagrees))
         obs, _, terminated, truncated, info = env.step(executed)
         index += 1
         restart = intervention and cfg.takeover == "restart"

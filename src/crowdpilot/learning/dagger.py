@@ -1,8 +1,9 @@
-"""Hierarchical learn-from-intervention DAgger (Algorithm 2), iterated.
+"""Hierarchical learn-from-intervention DAgger (Algorithm 2), iterated, and the baselines run the
+same way.
 
 Iteration i (1..n): the policy of iteration i-1 drives episodes in the training regions through the
 drive loop; the scripted expert's gate takes over before a mistake. Each episode is stored with
-source "lfi" and iteration i:
+its method's source ("lfi" for Algorithm 2) and iteration i:
 
 - every frame where the meta-controller disagreed with ``mu*`` joins D_h (``subtask_learner`` and
   ``subtask_expert`` differ on it);
@@ -11,17 +12,22 @@ source "lfi" and iteration i:
   joins D_g of the frames' sub-task (their ``target_*`` columns);
 - all other frames are kept in the store (who drove, what each side did) but teach nothing.
 
-Then the policy is fine-tuned on everything stored so far (the demonstrations and all iterations)
-and written as ``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning start. Every step is
-keyed (episodes by iteration and seed, checkpoints by name), so a killed run resumes where it
-stopped without losing or duplicating data. ``iterations.json`` records, per iteration, what the
-paper's Fig. 8 shows: frames added to D_h and to each D_g, interventions, expert-labelled frames.
+Then the policy is fine-tuned on everything its method has gathered so far (the demonstrations and
+its own iterations) and written as ``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning
+start. The baselines (:mod:`crowdpilot.learning.methods`) change only who drives and what is
+labelled; behaviour cloning adds demonstrations up to ``label_budget`` frames per iteration (cut at
+the budget, so its expert-labelled frames equal the budget exactly). Every step is keyed (episodes
+by source, iteration and seed, checkpoints by name), so a killed run resumes where it stopped
+without losing or duplicating data. ``iterations.json`` records, per iteration, what the paper's
+Fig. 8 shows (frames added to D_h and to each D_g, interventions, expert-labelled frames) and the
+wall time of collection and training.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,13 +36,14 @@ import numpy as np
 
 from crowdpilot.config import require
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
-from crowdpilot.drive.loop import DriveConfig, Tick, drive_episode
+from crowdpilot.drive.loop import Tick, drive_episode
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.augment import AugmentConfig
-from crowdpilot.learning.backtrack import WEIGHTS, LearnerQueue, Queued, backtrack
+from crowdpilot.learning.backtrack import WEIGHTS
 from crowdpilot.learning.bc import TrainConfig, train_bc
 from crowdpilot.learning.dataset import CachedSamples, cache_samples
+from crowdpilot.learning.methods import METHODS, Labeller, Method, MethodSettings, get_method, meta_mask
 from crowdpilot.policy.checkpoint import load_checkpoint, read_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, act
 from crowdpilot.sim.env import CampusEnv
@@ -44,37 +51,59 @@ from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
-SOURCE = Source.LFI.value
-
 
 @dataclass(frozen=True)
 class DaggerConfig:
-    """Algorithm 2's parameters and the per-iteration budget."""
+    """Algorithm 2's parameters, the method run through them and the per-iteration budget."""
 
+    method: str = "lfi"
     iterations: int = 5
     episodes_per_iteration: int = 10
     backtrack_length: int = 10  # L, steps (1 s at 10 Hz)
     weight: str = "linear"
     takeover: str = "restart"
+    correction_s: float = 1.0  # seconds the expert keeps control under takeover "return"
+    dagger_beta0: float = 0.5
+    dagger_beta_decay: float = 0.5
+    sirius_steps: int = 15
+    sirius_weight: float = 0.2
+    label_budget: tuple[int, ...] = ()  # bc: expert-labelled frames to add in iteration 1, 2, ...
     scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     regions: tuple[str, ...] = ("train",)
     seed: int = 0
     train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2))
 
     def __post_init__(self) -> None:
+        require(self.method in METHODS, "dagger.method", self.method, f"one of {', '.join(METHODS)}")
         require(self.iterations >= 1, "dagger.iterations", self.iterations, "at least 1")
         require(self.episodes_per_iteration >= 1, "dagger.episodes_per_iteration", self.episodes_per_iteration,
                 "at least 1")
         require(self.backtrack_length >= 1, "dagger.backtrack_length", self.backtrack_length, "at least 1")
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
+        require(self.sirius_steps >= 1, "dagger.sirius_steps", self.sirius_steps, "at least 1")
+        require(0.0 <= self.sirius_weight <= 1.0, "dagger.sirius_weight", self.sirius_weight, "within 0..1")
+        require(0.0 <= self.dagger_beta0 <= 1.0, "dagger.dagger_beta0", self.dagger_beta0, "within 0..1")
+        require(0.0 <= self.dagger_beta_decay <= 1.0, "dagger.dagger_beta_decay", self.dagger_beta_decay,
+                "within 0..1")
+        require(self.method != "bc" or len(self.label_budget) >= self.iterations, "dagger.label_budget",
+                self.label_budget, f"one frame budget per iteration ({self.iterations}) for method bc")
+
+    @property
+    def source(self) -> str:
+        return get_method(self.method).source.value
+
+    def settings(self) -> MethodSettings:
+        return MethodSettings(backtrack_length=self.backtrack_length, weight=WEIGHTS[self.weight],
+                              takeover=self.takeover, correction_s=self.correction_s,
+                              dagger_beta0=self.dagger_beta0, dagger_beta_decay=self.dagger_beta_decay,
+                              sirius_steps=self.sirius_steps, sirius_weight=self.sirius_weight)
 
 
-class _Recorder:
-    """Collects one episode's ticks and relabels delta at each intervention."""
+class EpisodeRecorder:
+    """Collects one episode's ticks as store frames; the method's labeller sets their targets."""
 
-    def __init__(self, length: int, weight):
-        self.queue = LearnerQueue(length)
-        self.length, self.weight = length, weight
+    def __init__(self, labeller: Labeller):
+        self.labeller = labeller
         self.frames: list[Frame] = []
         self.images: list[dict] = []
 
@@ -83,55 +112,68 @@ class _Recorder:
         learner = tick.learner
         frame = Frame(timestamp_s=t, speed_mps=float(tick.obs["speed"][0]),
                       expert_steer_deg=tick.expert_action[0], expert_speed_mps=tick.expert_action[1],
-                      learner_steer_deg=learner.steer_deg, learner_speed_mps=learner.speed_mps,
                       executed_steer_deg=tick.executed[0], executed_speed_mps=tick.executed[1],
                       driver=int(tick.driver), subtask_expert=int(tick.subtask_expert),
-                      subtask_learner=int(learner.subtask), intervention=tick.intervention,
-                      t_left_s=t, t_center_s=t, t_right_s=t)
+                      intervention=tick.intervention, t_left_s=t, t_center_s=t, t_right_s=t)
+        if learner is not None:
+            frame.learner_steer_deg, frame.learner_speed_mps = learner.steer_deg, learner.speed_mps
+            frame.subtask_learner = int(learner.subtask)
         self.frames.append(frame)
         self.images.append({c: tick.obs[c] for c in CAMERAS})
-        if tick.intervention:
-            for index, steer, speed in backtrack(self.queue.items(), (learner.steer_deg, learner.speed_mps),
-                                                 tick.expert_action, self.weight, self.length):
-                self.frames[index].target_steer_deg, self.frames[index].target_speed_mps = steer, speed
-            frame.target_steer_deg, frame.target_speed_mps = tick.expert_action
-            self.queue.clear()
-        elif tick.driver is Driver.LEARNER:
-            self.queue.push(Queued(tick.index, learner.steer_deg, learner.speed_mps))
+        self.labeller(self.frames, tick)
 
 
 def _policy_learner(model: HierarchicalPolicy):
     return lambda frame, subtask: act(model, frame, subtask=subtask)
 
 
+def record_episode(env: CampusEnv, expert: ScriptedExpert, model: HierarchicalPolicy | None, method: Method,
+                   settings: MethodSettings, iteration: int, seed: int, scenario: str) -> tuple[EpisodeRecorder, dict]:
+    """Drive one episode the way ``method`` does; returns its recorder (frames, images) and final info."""
+    rec = EpisodeRecorder(method.labeller(settings))
+    learner = _policy_learner(model) if method.learner_drives else None
+    final = drive_episode(env, seed, expert, learner, method.arbiter(settings, iteration), rec,
+                          options={"scenario": scenario})
+    return rec, final
+
+
 def collect_iteration(store: EpisodeStore, model: HierarchicalPolicy, iteration: int, cfg: DaggerConfig,
                       world: WorldConfig = WorldConfig(), on_episode: Callable[[], None] | None = None) -> list[str]:
-    """Drive ``cfg.episodes_per_iteration`` learner episodes with expert takeovers; returns new ids."""
+    """Drive this iteration's episodes of ``cfg.method`` and store them; returns the new episode ids.
+
+    Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` and scenario ``scenarios[k % n]``.
+    Methods with a frame budget (bc) drive until the budget is met and cut the last episode at it.
+    """
     from crowdpilot.sim.env import resolve_regions
 
-    done = {(m.get("source"), m.get("iteration"), m.get("seed")) for m in map(store.meta, store.episode_ids())}
+    method = get_method(cfg.method)
+    source = method.source.value
+    stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
     rig = CameraRig(width=store.info["width"], height=store.info["height"])
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
     env = CampusEnv(scenario=scenarios[0].value, region=list(resolve_regions(list(cfg.regions))), camera=rig,
                     world=world)
     expert = ScriptedExpert(car=world.car, scenario=world.scenario)
-    drive = DriveConfig(takeover=cfg.takeover)
-    new_ids = []
+    budget = cfg.label_budget[iteration - 1] if method.name == "bc" else None
+    settings = cfg.settings()
+    new_ids, labelled, k = [], 0, 0
     try:
-        for k in range(cfg.episodes_per_iteration):
-            seed = cfg.seed + 1_000_000 * iteration + k
-            if (SOURCE, iteration, seed) in done:
+        while (k < cfg.episodes_per_iteration) if budget is None else (labelled < budget):
+            seed, scenario = cfg.seed + 1_000_000 * iteration + k, scenarios[k % len(scenarios)]
+            k += 1
+            if (source, iteration, seed) in stored:
+                labelled += stored[(source, iteration, seed)]["n_frames"]
                 continue
-            scenario = scenarios[k % len(scenarios)]
-            rec = _Recorder(cfg.backtrack_length, WEIGHTS[cfg.weight])
-            final = drive_episode(env, seed, expert, _policy_learner(model), drive, rec,
-                                  options={"scenario": scenario.value})
-            with store.writer(source=SOURCE, iteration=iteration, scenario=scenario.value, seed=seed) as w:
-                for frame, images in zip(rec.frames, rec.images, strict=True):
+            rec, final = record_episode(env, expert, model, method, settings, iteration, seed, scenario.value)
+            n = len(rec.frames) if budget is None else min(len(rec.frames), budget - labelled)
+            labelled += n
+            with store.writer(source=source, iteration=iteration, scenario=scenario.value, seed=seed) as w:
+                for frame, images in zip(rec.frames[:n], rec.images[:n], strict=True):
                     w.add(frame, images)
                 new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
                                         interventions=final["interventions"],
-                                        ended_by_takeover=final["ended_by_takeover"]))
+                                        ended_by_takeover=final["ended_by_takeover"], method=method.name,
+                                        truncated_at_budget=n < len(rec.frames)))
             if on_episode:
                 on_episode()
     finally:
@@ -139,31 +181,78 @@ def collect_iteration(store: EpisodeStore, model: HierarchicalPolicy, iteration:
     return new_ids
 
 
-def iteration_stats(store: EpisodeStore, iteration: int) -> dict:
-    """What Fig. 8 shows for one iteration, from the stored episodes."""
-    d_h, d_g, interventions, labelled, frames = 0, {t.slug: 0 for t in SubTask}, 0, 0, 0
-    episodes = [e for e in store.episode_ids()
-                if store.meta(e).get("source") == SOURCE and store.meta(e).get("iteration") == iteration]
+def _method_episodes(store: EpisodeStore, source: str, iteration: int | None = None) -> list[str]:
+    """Episodes of ``source`` from its iterations (all >= 1, or exactly ``iteration``)."""
+    out = []
+    for ep in store.episode_ids():
+        m = store.meta(ep)
+        it = m.get("iteration", 0)
+        if m.get("source") == source and it >= 1 and (iteration is None or it == iteration):
+            out.append(ep)
+    return out
+
+
+def training_episodes(store: EpisodeStore, source: str, iteration: int) -> list[str]:
+    """What a method trains on after ``iteration``: the demonstrations and its own iterations so far."""
+    return [ep for ep in store.episode_ids()
+            if (store.meta(ep).get("source") == Source.EXPERT and store.meta(ep).get("iteration", 0) == 0)
+            or (store.meta(ep).get("source") == source and 1 <= store.meta(ep).get("iteration", 0) <= iteration)]
+
+
+def episode_counts(store: EpisodeStore, episode_id: str) -> dict:
+    """What one episode gives: D_h frames, D_g frames per sub-task, interventions, expert-labelled frames.
+
+    Expert-labelled frames are those that carry a label from the expert: the ``mu*`` labels its
+    method teaches, and every frame the expert drove (its own action); for demonstrations and DAgger
+    that is every frame.
+    """
+    source = store.meta(episode_id).get("source", Source.EXPERT)
+    t = store.frames(episode_id)
+    col = {k: t.column(k).to_numpy(zero_copy_only=False) for k in
+           ("subtask_expert", "subtask_learner", "driver", "target_steer_deg", "intervention")}
+    meta = meta_mask(source, col["subtask_expert"], col["subtask_learner"], col["driver"])
+    has_target = np.ones(t.num_rows, bool) if source == Source.EXPERT else ~np.isnan(col["target_steer_deg"])
+    labelled = meta | (col["driver"] == int(Driver.EXPERT))
+    return {"frames": t.num_rows, "d_h": int(meta.sum()),
+            "d_g": {g.slug: int((has_target & (col["subtask_expert"] == int(g))).sum()) for g in SubTask},
+            "interventions": int(col["intervention"].sum()), "expert_labelled_frames": int(labelled.sum())}
+
+
+def _sum_counts(store: EpisodeStore, episodes: list[str]) -> dict:
+    total = {"episodes": len(episodes), "frames": 0, "d_h": 0, "d_g": {g.slug: 0 for g in SubTask},
+             "interventions": 0, "expert_labelled_frames": 0}
     for ep in episodes:
-        t = store.frames(ep)
-        task = t.column("subtask_expert").to_numpy()
-        disagree = task != t.column("subtask_learner").to_numpy()
-        relabelled = ~np.isnan(t.column("target_steer_deg").to_numpy(zero_copy_only=False))
-        inter = t.column("intervention").to_numpy(zero_copy_only=False)
-        frames += t.num_rows
-        d_h += int(disagree.sum())
-        for g in SubTask:
-            d_g[g.slug] += int((relabelled & (task == int(g))).sum())
-        interventions += int(inter.sum())
-        labelled += int((disagree | inter).sum())  # mu* labels and the expert's corrective actions
-    return {"iteration": iteration, "episodes": len(episodes), "frames_driven": frames, "added_d_h": d_h,
-            "added_d_g": d_g, "interventions": interventions, "expert_labelled_frames": labelled}
+        c = episode_counts(store, ep)
+        for k in ("frames", "d_h", "interventions", "expert_labelled_frames"):
+            total[k] += c[k]
+        for g, n in c["d_g"].items():
+            total["d_g"][g] += n
+    return total
+
+
+def iteration_stats(store: EpisodeStore, iteration: int, source: str = Source.LFI) -> dict:
+    """What Fig. 8 shows for one iteration of ``source``, from the stored episodes."""
+    c = _sum_counts(store, _method_episodes(store, source, iteration))
+    return {"iteration": iteration, "episodes": c["episodes"], "frames_driven": c["frames"], "added_d_h": c["d_h"],
+            "added_d_g": c["d_g"], "interventions": c["interventions"],
+            "expert_labelled_frames": c["expert_labelled_frames"]}
+
+
+def demonstration_stats(store: EpisodeStore) -> dict:
+    """Iteration 0 in the same terms: the demonstrations behaviour cloning started from."""
+    demos = [ep for ep in store.episode_ids()
+             if store.meta(ep).get("source") == Source.EXPERT and store.meta(ep).get("iteration", 0) == 0]
+    c = _sum_counts(store, demos)
+    return {"iteration": 0, "episodes": c["episodes"], "frames_driven": c["frames"], "added_d_h": c["d_h"],
+            "added_d_g": c["d_g"], "interventions": 0, "expert_labelled_frames": c["expert_labelled_frames"]}
 
 
 def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path, cfg: DaggerConfig = DaggerConfig(),
                world: WorldConfig = WorldConfig(), augment: AugmentConfig = AugmentConfig(),
-               log: Callable[[str], None] = print) -> list[dict]:
-    """Iterations 1..n from the behaviour-cloning checkpoint; returns the per-iteration stats."""
+               log: Callable[[str], None] = print, cache: dict[str, CachedSamples] | None = None) -> list[dict]:
+    """Iterations 1..n of ``cfg.method`` from the behaviour-cloning checkpoint; returns the per-iteration
+    stats (also written to ``out/iterations.json``). ``cache`` shares cached samples between runs on
+    one store (the stem is frozen, so an episode's samples do not depend on the iteration)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     first = out / "policy-000.pt"
@@ -171,24 +260,34 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         read_checkpoint(init_checkpoint)  # a clear error if it is not a checkpoint
         shutil.copyfile(init_checkpoint, first)
     model, _ = load_checkpoint(first)
-    cache: dict[str, CachedSamples] = {}
+    cache = {} if cache is None else cache
+    log_path = out / "iterations.json"
+    timings = {}
+    if log_path.exists():
+        timings = {s["iteration"]: s for s in json.loads(log_path.read_text()).get("iterations", [])}
     stats = []
     for i in range(1, cfg.iterations + 1):
         ckpt = out / f"policy-{i:03d}.pt"
         if ckpt.exists() and read_checkpoint(ckpt)["training"].get("complete"):
             model, _ = load_checkpoint(ckpt)
-            stats.append(iteration_stats(store, i))
+            earlier = timings.get(i, {})
+            stats.append(iteration_stats(store, i, cfg.source)
+                         | {k: earlier[k] for k in ("collect_s", "train_s") if k in earlier})
             continue
+        t0 = time.perf_counter()
         new = collect_iteration(store, model, i, cfg, world)
-        log(f"iteration {i}: {len(new)} new episodes")
-        episodes = [e for e in store.episode_ids()
-                    if store.meta(e).get("source") != SOURCE or store.meta(e).get("iteration", 0) <= i]
+        t1 = time.perf_counter()
+        log(f"{cfg.method} iteration {i}: {len(new)} new episodes ({t1 - t0:.0f} s)")
+        episodes = training_episodes(store, cfg.source, i)
         for ep in episodes:
             if ep not in cache:
                 cache[ep] = cache_samples(store, [ep], model, augment, seed=cfg.seed + int(ep[3:]))
         samples = CachedSamples.concat([cache[e] for e in episodes])
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))
-        log(f"iteration {i}: trained on {len(samples)} samples, last epoch {rows[-1]}")
-        stats.append(iteration_stats(store, i))
-        (out / "iterations.json").write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
+        t2 = time.perf_counter()
+        log(f"{cfg.method} iteration {i}: trained on {len(samples)} samples ({t2 - t1:.0f} s), last epoch {rows[-1]}")
+        stats.append(iteration_stats(store, i, cfg.source) | {"collect_s": round(t1 - t0, 2),
+                                                              "train_s": round(t2 - t1, 2)})
+        log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
+    log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
     return stats

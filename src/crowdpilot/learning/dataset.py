@@ -21,6 +21,7 @@ import torch
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.labels import Source
 from crowdpilot.learning.augment import AugmentConfig, camera_steer_labels, mirror, side_camera_correction_deg
+from crowdpilot.learning.methods import meta_mask
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.scene import CameraRig
@@ -51,21 +52,22 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     """(images, steer, speed, subtask, weight, meta_weight) per camera (and mirror) of one episode.
 
     Demonstrations (source "expert") teach both levels on every frame, with the expert's action as
-    the target unless a relabelled one was stored. Learn-from-intervention episodes (source "lfi")
-    teach mu only on frames where it disagreed with mu* (D_h) and pi_g only on relabelled frames
-    (D_g); their other frames are left out.
+    the target unless a relabelled one was stored. Episodes of the interactive methods teach pi_g
+    only on frames with a stored target (D_g) and mu only on the frames their method's rule names
+    (:func:`~crowdpilot.learning.methods.meta_mask`: for LfI the disagreements, D_h); frames that
+    teach neither are left out.
     """
     table = store.frames(episode_id)
     cols = {k: table.column(k).to_numpy(zero_copy_only=False) for k in
-            ("subtask_expert", "subtask_learner", "expert_steer_deg", "expert_speed_mps", "target_steer_deg",
-             "target_speed_mps", "weight")}
-    if store.meta(episode_id).get("source") == Source.LFI:
-        steer, speed = cols["target_steer_deg"], cols["target_speed_mps"]
-        meta_weight = (cols["subtask_learner"] != cols["subtask_expert"]).astype(np.float32)
-    else:
+            ("subtask_expert", "subtask_learner", "driver", "expert_steer_deg", "expert_speed_mps",
+             "target_steer_deg", "target_speed_mps", "weight")}
+    source = store.meta(episode_id).get("source", Source.EXPERT)
+    if source == Source.EXPERT:
         steer = np.where(np.isnan(cols["target_steer_deg"]), cols["expert_steer_deg"], cols["target_steer_deg"])
         speed = np.where(np.isnan(cols["target_speed_mps"]), cols["expert_speed_mps"], cols["target_speed_mps"])
-        meta_weight = np.ones(len(steer), np.float32)
+    else:
+        steer, speed = cols["target_steer_deg"], cols["target_speed_mps"]
+    meta_weight = meta_mask(source, cols["subtask_expert"], cols["subtask_learner"], cols["driver"]).astype(np.float32)
     keep = ~np.isnan(steer) | (meta_weight > 0)
     if not keep.any():
         return

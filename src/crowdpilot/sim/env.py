@@ -9,7 +9,8 @@ A collision, leaving the path, an encounter rule broken or success *terminate*; 
 *truncates*. ``info`` carries ``subtask`` (the true sub-task, a :class:`~crowdpilot.labels.SubTask`),
 ``scenario``, ``region``, ``outcome`` (None while running), ``detail``, ``state`` (the privileged
 :class:`~crowdpilot.sim.world.PrivilegedState` for the expert) and, on the last step, ``metrics``.
-The reward is 0: this is an imitation-learning environment.
+The reward is 0: this is an imitation-learning environment. ``reset`` options: ``scenario``,
+``region`` (a name or split) and ``layout_seed`` (fix the road's geometry across seeds).
 
 Example::
 
@@ -82,7 +83,9 @@ class CampusEnv(gym.Env):
         regions = resolve_regions(options["region"]) if "region" in options else self.regions
         region = regions[int(self.np_random.integers(len(regions)))]
         episode_seed = int(self.np_random.integers(2**31 - 1))
-        self.world = World(scenario, get_region(region), episode_seed, self.world_cfg)
+        layout = options.get("layout_seed")
+        self.world = World(scenario, get_region(region), episode_seed, self.world_cfg,
+                           layout_seed=None if layout is None else int(layout))
         if self.render_cameras:
             if self._renderer is None:
                 from crowdpilot.sim.render import CameraRenderer

@@ -106,17 +106,21 @@ class World:
     """One episode of ``scenario`` in ``region`` drawn by ``seed``; deterministic for a seed.
 
     ``standing`` adds people who stand still at route coordinates (s, d) in metres, e.g. to
-    block a path on purpose.
+    block a path on purpose. ``layout_seed``, when given, draws the campus (the road's geometry,
+    trees and objects) from it instead of ``seed``, so attempts on one road differ only in their
+    people: the evaluation's "same road, 20 attempts".
     """
 
     def __init__(self, scenario: Scenario, region: RegionConfig, seed: int, cfg: WorldConfig = WorldConfig(),
-                 standing: tuple[tuple[float, float], ...] = ()):
+                 standing: tuple[tuple[float, float], ...] = (), layout_seed: int | None = None):
         self.scenario = scenario
         self.region = region
         self.seed = seed
         self.cfg = cfg
         plan_rng, layout_rng, crowd_rng, enc_rng = (np.random.default_rng(s)
                                                     for s in np.random.SeedSequence(seed).spawn(4))
+        if layout_seed is not None:
+            layout_rng = np.random.default_rng(np.random.SeedSequence(layout_seed).spawn(4)[1])
         plan = plan_scenario(scenario, region.layout.route_length_m, plan_rng, cfg.scenario)
         self.campus: Campus = generate_campus(region, layout_rng, plan.route_length_m, plan.crossing_s)
         route = self.campus.route

@@ -1,0 +1,189 @@
+"""The interactive imitation methods as settings of one drive loop: who drives, who may take over,
+and which frames the expert's labels reach.
+
+A method is three choices, nothing more:
+
+- the **arbiter** (a :class:`~crowdpilot.drive.loop.DriveConfig`): whether the learner drives,
+  whether the expert's gate may take over and how control comes back, DAgger's mixture ``beta``;
+- the **labeller**: what each recorded frame's action target and weight become;
+- the **teaching rule** for the meta-controller (which frames give it the label ``mu*``).
+
+==========  =========  ==============  =============  ==============================================  =============
+method      source     learner drives  gate           action targets                                  mu* taught on
+==========  =========  ==============  =============  ==============================================  =============
+lfi         lfi        yes             yes (restart)  a* at the intervention, Backtrack over delta    disagreement
+bc          expert     no              no             the expert's action, every frame                every frame
+dagger      dagger     yes (mixture)   no             the expert's action, every visited state        every frame
+hg_dagger   hg_dagger  yes             yes (return)   the expert's action while it drives             expert-driven
+sirius      sirius     yes             yes (as lfi)   a*; the 15 steps before keep the learner's      disagreement
+                                                      action at weight 0.2
+==========  =========  ==============  =============  ==============================================  =============
+
+Behaviour cloning (``bc``) collects more demonstrations; its per-iteration frame budget is matched
+to another method's expert-labelled frames (see :mod:`crowdpilot.learning.dagger`). DAgger's beta
+falls as ``beta0 * decay ** (i - 1)`` over iterations. HG-DAgger (Kelly et al. 2019) hands control
+back after the expert's correction and keeps only those corrective segments. The Sirius-style
+ablation (after Liu et al. 2022) changes only the relabelling of LfI: pre-intervention steps keep
+their learner labels, down-weighted, instead of being relabelled by Backtrack.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from crowdpilot.data.store import Frame
+from crowdpilot.drive.loop import DriveConfig, Tick
+from crowdpilot.errors import UnknownNameError
+from crowdpilot.labels import Driver, Source
+from crowdpilot.learning.backtrack import LearnerQueue, Queued, WeightFn, backtrack
+
+# which frames teach the meta-controller, per episode source
+META_RULES: dict[str, str] = {Source.EXPERT: "all", Source.DAGGER: "all", Source.LFI: "disagreement",
+                              Source.SIRIUS: "disagreement", Source.HG_DAGGER: "expert_driven"}
+
+
+def meta_mask(source: str, subtask_expert: np.ndarray, subtask_learner: np.ndarray,
+              driver: np.ndarray) -> np.ndarray:
+    """Frames of an episode of ``source`` whose ``mu*`` label teaches the meta-controller."""
+    rule = META_RULES.get(source, "all")
+    if rule == "disagreement":
+        return subtask_learner != subtask_expert
+    if rule == "expert_driven":
+        return driver == int(Driver.EXPERT)
+    return np.ones(len(subtask_expert), bool)
+
+
+class Labeller:
+    """Turns a recorded episode's ticks into action targets and weights (one instance per episode).
+
+    ``__call__`` sees the frames so far (the last one is ``tick``'s) and may set ``target_*`` and
+    ``weight`` on it or on earlier frames.
+    """
+
+    def __call__(self, frames: list[Frame], tick: Tick) -> None:
+        raise NotImplementedError
+
+
+def _expert_target(frame: Frame, tick: Tick) -> None:
+    frame.target_steer_deg, frame.target_speed_mps = tick.expert_action
+
+
+class Backtracking(Labeller):
+    """LfI: at an intervention, a* for its frame and Backtrack(delta, a*) for the queued steps;
+    with ``takeover="return"`` the expert's corrective steps after it are labelled with its actions."""
+
+    def __init__(self, length: int, weight: WeightFn):
+        self.queue = LearnerQueue(length)
+        self.length, self.weight = length, weight
+
+    def __call__(self, frames: list[Frame], tick: Tick) -> None:
+        frame = frames[-1]
+        if tick.intervention:
+            learner = (tick.learner.steer_deg, tick.learner.speed_mps)
+            for index, steer, speed in backtrack(self.queue.items(), learner, tick.expert_action, self.weight,
+                                                 self.length):
+                frames[index].target_steer_deg, frames[index].target_speed_mps = steer, speed
+            _expert_target(frame, tick)
+            self.queue.clear()
+        elif tick.driver is Driver.EXPERT:
+            _expert_target(frame, tick)
+        else:
+            self.queue.push(Queued(tick.index, tick.learner.steer_deg, tick.learner.speed_mps))
+
+
+class DownWeighting(Labeller):
+    """Sirius-style: the ``steps`` learner steps before an intervention keep the learner's own
+    action as their target, with sample weight ``weight``; the expert's frames get its action."""
+
+    def __init__(self, steps: int, weight: float):
+        self.queue = LearnerQueue(steps)
+        self.weight = weight
+
+    def __call__(self, frames: list[Frame], tick: Tick) -> None:
+        frame = frames[-1]
+        if tick.intervention:
+            for q in self.queue.items():
+                f = frames[q.frame]
+                f.target_steer_deg, f.target_speed_mps, f.weight = q.steer_deg, q.speed_mps, self.weight
+            _expert_target(frame, tick)
+            self.queue.clear()
+        elif tick.driver is Driver.EXPERT:
+            _expert_target(frame, tick)
+        else:
+            self.queue.push(Queued(tick.index, tick.learner.steer_deg, tick.learner.speed_mps))
+
+
+class ExpertSegments(Labeller):
+    """HG-DAgger: only frames the expert drove get a target (its action)."""
+
+    def __call__(self, frames: list[Frame], tick: Tick) -> None:
+        if tick.driver is Driver.EXPERT:
+            _expert_target(frames[-1], tick)
+
+
+class EveryState(Labeller):
+    """DAgger and behaviour cloning: the expert labels every visited state."""
+
+    def __call__(self, frames: list[Frame], tick: Tick) -> None:
+        _expert_target(frames[-1], tick)
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method: its store source, its arbiter and its labeller (built from the run's settings)."""
+
+    name: str
+    label: str
+    source: Source
+    learner_drives: bool
+    arbiter: Callable[[MethodSettings, int], DriveConfig]  # (settings, iteration) -> DriveConfig
+    labeller: Callable[[MethodSettings], Labeller]
+
+
+@dataclass(frozen=True)
+class MethodSettings:
+    """The knobs the methods read (steps at 10 Hz, seconds, sample weights)."""
+
+    backtrack_length: int = 10
+    weight: WeightFn | None = None
+    takeover: str = "restart"
+    correction_s: float = 1.0
+    dagger_beta0: float = 0.5
+    dagger_beta_decay: float = 0.5
+    sirius_steps: int = 15
+    sirius_weight: float = 0.2
+
+
+def _gated(takeover: str | None = None):
+    def arbiter(s: MethodSettings, iteration: int) -> DriveConfig:
+        return DriveConfig(takeover=takeover or s.takeover, correction_s=s.correction_s)
+    return arbiter
+
+
+def _mixture(s: MethodSettings, iteration: int) -> DriveConfig:
+    return DriveConfig(gate=False, beta=s.dagger_beta0 * s.dagger_beta_decay ** (iteration - 1))
+
+
+def _expert_only(s: MethodSettings, iteration: int) -> DriveConfig:
+    return DriveConfig(gate=False)
+
+
+METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("lfi", "LfI DAgger (ours)", Source.LFI, True, _gated(),
+           lambda s: Backtracking(s.backtrack_length, s.weight)),
+    Method("bc", "Behaviour cloning", Source.EXPERT, False, _expert_only, lambda s: EveryState()),
+    Method("dagger", "DAgger (beta schedule)", Source.DAGGER, True, _mixture, lambda s: EveryState()),
+    Method("hg_dagger", "HG-DAgger", Source.HG_DAGGER, True, _gated("return"), lambda s: ExpertSegments()),
+    Method("sirius", "Sirius-style down-weighting", Source.SIRIUS, True, _gated(),
+           lambda s: DownWeighting(s.sirius_steps, s.sirius_weight)),
+)}
+
+
+def get_method(name: str) -> Method:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise UnknownNameError(f"unknown method {name!r} (known: {', '.join(METHODS)})") from None

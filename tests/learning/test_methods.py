@@ -1,0 +1,158 @@
+import shutil
+
+import numpy as np
+import pytest
+from helpers import StraightLearner, person_ahead
+
+from crowdpilot.data.store import EpisodeStore
+from crowdpilot.drive.loop import DriveConfig, drive_episode
+from crowdpilot.expert import ScriptedExpert
+from crowdpilot.labels import Driver, Source, SubTask
+from crowdpilot.learning.dagger import DaggerConfig, EpisodeRecorder, episode_counts
+from crowdpilot.learning.methods import METHODS, DownWeighting, MethodSettings, get_method, meta_mask
+from crowdpilot.sim.env import CampusEnv
+from crowdpilot.sim.scenarios import ScenarioConfig
+from crowdpilot.sim.scene import CameraRig
+from crowdpilot.sim.world import WorldConfig
+
+RIG = CameraRig(width=32, height=24)
+
+
+def _env(region, time_limit_s=None):
+    return CampusEnv(scenario="path_following", region=region, camera=RIG,
+                     world=WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=time_limit_s))
+
+
+def test_meta_rules_per_source():
+    expert = np.array([0, 1, 1, 2])
+    learner = np.array([0, 0, 1, 3])
+    driver = np.array([1, 0, 0, 1])
+    assert meta_mask(Source.LFI, expert, learner, driver).tolist() == [False, True, False, True]
+    assert meta_mask(Source.SIRIUS, expert, learner, driver).tolist() == [False, True, False, True]
+    assert meta_mask(Source.HG_DAGGER, expert, learner, driver).tolist() == [False, True, True, False]
+    assert meta_mask(Source.DAGGER, expert, learner, driver).all()
+    assert meta_mask(Source.EXPERT, expert, learner, driver).all()
+
+
+def test_sirius_keeps_the_learners_labels_down_weighted_before_the_intervention(straight_region, monkeypatch):
+    person_ahead(monkeypatch)
+    env = _env(straight_region)
+    rec = EpisodeRecorder(DownWeighting(15, 0.2))
+    final = drive_episode(env, 0, ScriptedExpert(), StraightLearner(), DriveConfig(takeover="restart"), rec)
+    env.close()
+    assert final["interventions"] == 1
+    frames = rec.frames
+    t = len(frames) - 1
+    assert frames[t].intervention and t > 15
+    assert (frames[t].target_steer_deg, frames[t].target_speed_mps) == pytest.approx(
+        (frames[t].expert_steer_deg, frames[t].expert_speed_mps))
+    assert frames[t].weight == 1.0
+    for f in frames[t - 15:t]:  # the learner's own action, not relabelled, at weight 0.2
+        assert (f.target_steer_deg, f.target_speed_mps, f.weight) == pytest.approx(
+            (f.learner_steer_deg, f.learner_speed_mps, 0.2))
+    assert all(np.isnan(f.target_steer_deg) and f.weight == 1.0 for f in frames[:t - 15])
+
+
+def test_hg_dagger_hands_back_and_keeps_only_the_corrective_segments(straight_region, monkeypatch):
+    person_ahead(monkeypatch)
+    env = _env(straight_region, time_limit_s=14.0)
+    method = get_method("hg_dagger")
+    settings = MethodSettings(correction_s=1.0)
+    rec = EpisodeRecorder(method.labeller(settings))
+    final = drive_episode(env, 0, ScriptedExpert(), StraightLearner(), method.arbiter(settings, 1), rec)
+    env.close()
+    driver = np.array([f.driver for f in rec.frames])
+    labelled = np.array([not np.isnan(f.target_steer_deg) for f in rec.frames])
+    assert final["interventions"] >= 1 and not final["ended_by_takeover"]
+    assert (labelled == (driver == int(Driver.EXPERT))).all()
+    first = int(np.argmax(driver == int(Driver.EXPERT)))
+    segment = int(np.argmax(driver[first:] == int(Driver.LEARNER)))
+    assert segment == 10  # 1 s of correction at 10 Hz, then the learner drives again
+    for f in rec.frames:
+        if f.driver == int(Driver.EXPERT):
+            assert (f.target_steer_deg, f.target_speed_mps) == pytest.approx((f.expert_steer_deg, f.expert_speed_mps))
+
+
+def test_dagger_mixture_executes_the_expert_with_probability_beta_and_labels_every_state(straight_region):
+    env = _env(straight_region, time_limit_s=12.0)
+    method = get_method("dagger")
+    settings = MethodSettings(dagger_beta0=0.5, dagger_beta_decay=0.5)
+    assert method.arbiter(settings, 1).beta == 0.5 and method.arbiter(settings, 3).beta == 0.125
+    runs = []
+    for _ in range(2):
+        rec = EpisodeRecorder(method.labeller(settings))
+        final = drive_episode(env, 4, ScriptedExpert(), StraightLearner(), method.arbiter(settings, 1), rec)
+        runs.append([f.driver for f in rec.frames])
+    env.close()
+    assert runs[0] == runs[1]  # the mixture is drawn from the episode seed
+    driver = np.array(runs[0])
+    assert len(driver) >= 100 and final["interventions"] == 0
+    assert 0.35 < (driver == int(Driver.EXPERT)).mean() < 0.65
+    for f in rec.frames:
+        assert (f.target_steer_deg, f.target_speed_mps) == pytest.approx((f.expert_steer_deg, f.expert_speed_mps))
+        expected = (f.expert_steer_deg, f.expert_speed_mps) if f.driver == int(Driver.EXPERT) else (
+            f.learner_steer_deg, f.learner_speed_mps)
+        assert (f.executed_steer_deg, f.executed_speed_mps) == pytest.approx(expected)
+
+
+def test_unknown_method_and_bc_without_a_budget_are_refused():
+    from crowdpilot.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="dagger.method"):
+        DaggerConfig(method="gail")
+    with pytest.raises(ConfigError, match="label_budget"):
+        DaggerConfig(method="bc", iterations=2, label_budget=(10,))
+
+
+@pytest.fixture(scope="module")
+def warm_start(tmp_path_factory):
+    """Two expert demonstrations at 64x48 and a behaviour-cloning checkpoint trained on them."""
+    from crowdpilot.data.collect import collect_expert
+    from crowdpilot.learning.augment import AugmentConfig
+    from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+    from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.policy.model import PolicyConfig
+    from crowdpilot.sim.scenarios import Scenario
+
+    root = tmp_path_factory.mktemp("warm")
+    world = WorldConfig(scenario=ScenarioConfig(n_background=0))
+    store = EpisodeStore.create(root / "s", 64, 48)
+    collect_expert(store, [Scenario.PATH_FOLLOWING, Scenario.CROSSING], ["train-1"], 2, world=world)
+    model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32))
+    augment = AugmentConfig(side_cameras=False, flip=False)
+    train_bc(model, cache_samples(store, store.episode_ids(), model, augment), root / "bc.pt", TrainConfig(epochs=1))
+    return root, world, augment
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_every_method_runs_one_short_iteration_end_to_end(name, warm_start, tmp_path):
+    from crowdpilot.learning.bc import TrainConfig
+    from crowdpilot.learning.dagger import run_dagger, training_episodes
+
+    root, world, augment = warm_start
+    shutil.copytree(root / "s", tmp_path / "s")
+    store = EpisodeStore.open(tmp_path / "s")
+    demos = set(store.episode_ids())
+    cfg = DaggerConfig(method=name, iterations=1, episodes_per_iteration=1, scenarios=("crossing",),
+                       regions=("train-1",), label_budget=(37,), train=TrainConfig(epochs=1))
+    stats = run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None)
+    assert (tmp_path / "run" / "policy-001.pt").exists()
+    new = [e for e in store.episode_ids() if e not in demos]
+    assert new and all(store.meta(e)["source"] == METHODS[name].source for e in new)
+    assert set(training_episodes(store, cfg.source, 1)) == demos | set(new)
+    (s,) = stats
+    assert s["collect_s"] > 0 and s["train_s"] > 0
+    counts = [episode_counts(store, e) for e in new]
+    assert s["expert_labelled_frames"] == sum(c["expert_labelled_frames"] for c in counts) > 0
+    frames = store.frames(new[0])
+    driver = frames.column("driver").to_numpy()
+    if name == "bc":
+        assert s["expert_labelled_frames"] == s["frames_driven"] == 37  # cut exactly at the budget
+        assert (driver == int(Driver.EXPERT)).all()
+    elif name == "dagger":
+        assert s["expert_labelled_frames"] == s["frames_driven"] and s["interventions"] == 0
+    else:
+        assert (driver == int(Driver.LEARNER)).any()
+    assert sum(s["added_d_g"][g.slug] for g in SubTask) == sum(
+        int((~np.isnan(store.frames(e).column("target_steer_deg").to_numpy(zero_copy_only=False))).sum())
+        if name != "bc" else store.frames(e).num_rows for e in new)
