@@ -1,0 +1,198 @@
+import base64
+import html
+import json
+import re
+
+import numpy as np
+import pytest
+
+from crowdpilot.data.video import Mp4Writer
+from crowdpilot.errors import RunError
+from crowdpilot.evaluation.report import ReportPaths, build_report
+
+POLICIES = ["policy-000", "policy-001"]
+ROADS = ["test-1", "test-2"]
+ROUTE_M = {"test-1": 18.2, "test-2": 26.0}  # walking times 14.0 s and 20.0 s at 1.3 m/s
+SCENARIOS = ["confronting", "crossing", "path_following", "pedestrian_following"]
+CONFIG = {"seed": 7, "dagger": {"iterations": 1, "beta": 0.5}, "note": "<b>not markup</b>"}
+VERSIONS = {"crowdpilot": "0.1.0", "python": "3.11.7", "torch": "2.4.0", "mujoco": "3.1.6"}
+CLIP = "clips/policy-001-test-1-crossing-0.mp4"
+
+
+def attempt(p: int, road: str, scenario: str, k: int) -> dict:
+    """policy-000 succeeds on attempt 1 only, policy-001 always; TWI = 10 + 4k + 2p + road + 5 (pedestrian following)
+    with attempt 1 censored; min surface distance 0.5 or 0.7 m; policy-000 collides in confronting attempt 0."""
+    r = ROADS.index(road)
+    collision = p == 0 and k == 0 and scenario == "confronting"
+    success = p == 1 or k == 1
+    return {"policy": POLICIES[p], "iteration": p, "road": road, "scenario": scenario, "attempt": k, "seed": 100 + k,
+            "outcome": "success" if success else "collision" if collision else "intervention", "success": success,
+            "interventions": 0 if k else 1, "twi_s": 10.0 + 4 * k + 2 * p + r + (5 if scenario == "pedestrian_following"
+                                                                                  else 0),
+            "censored": k == 1, "duration_s": 15.0, "route_length_m": ROUTE_M[road],
+            "walk_time_s": ROUTE_M[road] / 1.3,
+            "metrics": {"time_s": 15.0, "path_length_m": ROUTE_M[road], "mean_speed_mps": 1.2,
+                        "min_surface_distance_m": 0.5 if k == 0 else 0.7, "intimate_fraction": 0.1,
+                        "personal_fraction": 0.25, "mean_lateral_deviation_m": 0.125, "mean_abs_jerk_mps3": 0.5,
+                        "max_abs_jerk_mps3": 2.0, "collision": collision}}
+
+
+def baseline(label: str, base: int) -> dict:
+    return {"label": label, "iterations": [
+        {"iteration": i, "expert_labelled_frames": 40, "cumulative_expert_labelled_frames": 5200 + 40 * i,
+         "interventions": 6 - i, "collect_s": 20.1, "train_s": 60.3, "wall_s": 80.4,
+         "success": {s: {"attempts": 8, "successes": min(8, base + i)} for s in SCENARIOS}} for i in (1, 2)]}
+
+
+def write_json(path, data) -> None:
+    path.write_text(json.dumps(data, indent=1))
+
+
+def make_run(root, baselines: bool = True, growth: bool = True):
+    run = root / "run"
+    (run / "clips").mkdir(parents=True)
+    write_json(run / "run.json", {"format_version": 1, "kind": "crowdpilot-run", "config": CONFIG, "versions": VERSIONS,
+                                  "stages": {"collect": {"done": True, "seconds": 41.2},
+                                             "bc": {"done": True, "seconds": 90.0}}})
+    attempts = [attempt(p, road, s, k) for p in range(2) for road in ROADS for s in SCENARIOS for k in range(2)]
+    write_json(run / "evaluation.json", {"format_version": 1, "policies": POLICIES, "roads": ROADS,
+                                         "walking_speed_mps": 1.3, "attempts": attempts})
+    if growth:
+        d_g0 = {"path_following": 3000, "confronting": 900, "pedestrian_following": 700, "crossing": 600}
+        d_g1 = {"path_following": 3010, "confronting": 915, "pedestrian_following": 705, "crossing": 610}
+        write_json(run / "growth.json", {"iterations": [
+            {"iteration": 0, "d_h": 5200, "d_g": d_g0, "added_d_h": 5200, "added_d_g": d_g0, "interventions": 0,
+             "expert_labelled_frames": 5200},
+            {"iteration": 1, "d_h": 5240, "d_g": d_g1, "added_d_h": 40,
+             "added_d_g": {k: d_g1[k] - d_g0[k] for k in d_g0}, "interventions": 6, "expert_labelled_frames": 40}]})
+    if baselines:
+        write_json(run / "baselines.json", {"format_version": 1, "methods": {
+            "lfi": baseline("LfI DAgger (ours)", 3), "hg_dagger": baseline("HG-DAgger", 1)}})
+    with Mp4Writer(run / CLIP, fps=4, pix_fmt="yuv420p") as w:
+        for k in range(4):
+            w.write(np.full((48, 64, 3), 40 * k, np.uint8))
+    write_json(run / "clips.json", {"clips": [
+        {"file": CLIP, "policy": "policy-001", "road": "test-1", "scenario": "crossing", "attempt": 0,
+         "outcome": "success", "caption": "yields to the crosser"},
+        {"file": "clips/gone.mp4", "policy": "policy-000", "road": "test-2", "scenario": "confronting", "attempt": 1,
+         "outcome": "collision"}]})
+    return run
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    run = make_run(tmp_path_factory.mktemp("full"))
+    paths = build_report(run)
+    return run, paths, paths.html.read_text(encoding="utf-8"), paths.markdown.read_text(encoding="utf-8")
+
+
+def test_html_is_self_contained_with_every_figure_and_the_clip(built):
+    run, paths, page, _ = built
+    assert isinstance(paths, ReportPaths)
+    assert paths.html == run / "report" / "report.html" and paths.markdown == run / "report" / "report.md"
+    images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
+    assert len(images) == len(paths.figures) == 4
+    for data, path in zip(images, paths.figures, strict=True):
+        assert base64.b64decode(data).startswith(b"\x89PNG") and base64.b64decode(data) == path.read_bytes()
+    videos = re.findall(r'<video controls[^>]*><source src="data:video/mp4;base64,([A-Za-z0-9+/=]+)" '
+                        r'type="video/mp4">', page)
+    assert len(videos) == 1 and base64.b64decode(videos[0]) == (run / CLIP).read_bytes()
+    assert "clips/gone.mp4" in page and "missing; skipped" in page
+    assert "yields to the crosser" in page
+    assert "http" not in page and "href=" not in page and "<link" not in page and "<script" not in page
+
+
+def test_tables_carry_the_fixture_numbers(built):
+    _, _, page, _ = built
+
+    def row(*cells, labels=1):
+        return "<tr>" + "".join(f'<td class="l">{c}</td>' if k < labels else f"<td>{c}</td>"
+                                for k, c in enumerate(cells)) + "</tr>"
+
+    # successes per scenario in the order path_following, confronting, pedestrian_following, crossing
+    assert row("policy-000 (BC)", "test-1", "1/2", "1/2", "1/2", "1/2", labels=2) in page
+    assert row("policy-001 (DAgger 1)", "all roads", "4/4", "4/4", "4/4", "4/4", labels=2) in page
+    # TWI of policy-001 on test-2, pedestrian following: 10+2+1+5 = 18 and 22 (censored) -> median 20
+    assert row("policy-001 (DAgger 1)", "test-2", "pedestrian_following", "2", "20.0", "20.0", "18.0", "22.0", "1",
+               labels=3) in page
+    assert row("test-2", "path_following", "4", "20.0", labels=2) in page  # 26.0 m / 1.3 m/s
+    # social: 2 collisions of policy-000; min surface distance mean of 0.5 and 0.7
+    assert row("policy-000 (BC)", "16", "2", "0.60", "0.250", "0.100", "0.125", "0.50") in page
+    assert row("1", "5240", "3010", "915", "705", "610", "40", "10", "15", "5", "10", "6", "40") in page
+    # baselines: lfi iteration 2, 5/8 everywhere -> rate 0.625
+    assert row("2", "40", "5280", "4", "20.1", "60.3", "80.4", "5/8", "5/8", "5/8", "5/8", "0.625") in page
+    assert "LfI DAgger (ours)" in page and "HG-DAgger" in page
+    assert "policy-001 (DAgger 1) with 8/8 (100%)" in page  # summary: best policy
+    assert "rose from 15.0 s (policy-000 (BC)) to 17.0 s (policy-001 (DAgger 1))" in page
+
+
+def test_config_versions_and_stages_appear_escaped(built):
+    _, _, page, md = built
+    assert html.escape(json.dumps(CONFIG, indent=2)) in page and "<b>not markup</b>" not in page
+    assert json.dumps(CONFIG, indent=2) in md
+    for doc in (page, md):
+        for name, version in VERSIONS.items():
+            assert name in doc and version in doc
+        assert "41.2" in doc and "collect" in doc
+
+
+def test_markdown_references_figures_and_clips_and_has_the_same_sections(built):
+    _, paths, page, md = built
+    for path in paths.figures:
+        assert path.is_file() and path.parent == paths.markdown.parent / "figures"
+        assert f"](figures/{path.name})" in md
+    assert f"](../{CLIP})" in md and "clips/gone.mp4" in md
+    assert "| policy-000 (BC) | test-1 | 1/2 | 1/2 | 1/2 | 1/2 |" in md
+    assert re.findall(r"^## (.+)$", md, re.M) == re.findall(r"<h2>(.+?)</h2>", page)
+
+
+def test_same_inputs_give_the_same_bytes(built, tmp_path):
+    run, paths, page, _ = built
+    again = build_report(run, tmp_path / "again")
+    assert again.html.read_text(encoding="utf-8") == page
+    assert [p.read_bytes() for p in again.figures] == [p.read_bytes() for p in paths.figures]
+
+
+def test_without_baselines_or_growth_the_report_says_so(tmp_path):
+    run = make_run(tmp_path, baselines=False, growth=False)
+    paths = build_report(run, tmp_path / "out")
+    page, md = paths.html.read_text(encoding="utf-8"), paths.markdown.read_text(encoding="utf-8")
+    assert len(paths.figures) == 3 and page.count("data:image/png;base64,") == 3
+    for doc in (page, md):
+        assert "baselines were not run" in doc and f"crowdpilot baselines {run}" in doc
+        assert "No DAgger run" in doc
+
+
+def test_no_run_json(tmp_path):
+    with pytest.raises(RunError, match="no run.json"):
+        build_report(tmp_path)
+
+
+def test_run_json_of_another_format_version(tmp_path):
+    run = make_run(tmp_path)
+    write_json(run / "run.json", {"format_version": 2, "kind": "crowdpilot-run"})
+    with pytest.raises(RunError, match=r"run\.json: format_version is 2"):
+        build_report(run)
+
+
+def test_run_json_not_json(tmp_path):
+    run = make_run(tmp_path)
+    (run / "run.json").write_text("{oops")
+    with pytest.raises(RunError, match=r"run\.json: not readable JSON"):
+        build_report(run)
+
+
+def test_missing_evaluation(tmp_path):
+    run = make_run(tmp_path)
+    (run / "evaluation.json").unlink()
+    with pytest.raises(RunError, match=r"evaluation\.json: the run has no evaluation yet.*crowdpilot evaluate"):
+        build_report(run)
+
+
+def test_attempt_without_a_field_is_named(tmp_path):
+    run = make_run(tmp_path)
+    data = json.loads((run / "evaluation.json").read_text())
+    del data["attempts"][3]["twi_s"]
+    write_json(run / "evaluation.json", data)
+    with pytest.raises(RunError, match=r"evaluation\.json: attempts\[3\]\.twi_s is missing"):
+        build_report(run)
