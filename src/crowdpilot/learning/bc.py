@@ -144,10 +144,11 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
                 on_batch(epoch, b)
         rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
         _write_log(log_path, rows)
+        complete = epoch + 1 == cfg.epochs
         save_checkpoint(out, model, dataset_fingerprint,
-                        training={"epoch": epoch + 1, "complete": epoch + 1 == cfg.epochs, "log": rows,
+                        training={"epoch": epoch + 1, "complete": complete, "log": rows,
                                   "config": asdict(cfg), "samples": n},
-                        optimizer=opt.state_dict())
+                        optimizer=None if complete else opt.state_dict())  # a finished run needs no resume state
     return rows
 
 

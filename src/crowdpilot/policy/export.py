@@ -52,3 +52,31 @@ def onnx_session(path: str | Path, threads: int = 2):
 def onnx_probabilities(session, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     meta, steer, speed = session.run(None, {"frames": frame[None]})
     return meta, steer, speed
+
+
+def onnx_for(checkpoint: str | Path) -> Path:
+    """The ONNX export of a checkpoint file, ``<checkpoint>.onnx``, (re)written when missing or older."""
+    from crowdpilot.policy.checkpoint import load_checkpoint
+
+    checkpoint = Path(checkpoint)
+    path = checkpoint.with_suffix(checkpoint.suffix + ".onnx")
+    if not path.exists() or path.stat().st_mtime_ns < checkpoint.stat().st_mtime_ns:
+        tmp = path.with_suffix(".onnx.tmp")
+        export_onnx(load_checkpoint(checkpoint)[0], tmp)
+        tmp.replace(path)
+    return path
+
+
+class OnnxPolicy:
+    """The exported policy under ONNX Runtime, called like the drive loop's learner:
+    ``policy(frame, subtask) -> PolicyOutput`` (the deployment path; ~2-3x faster than eager PyTorch)."""
+
+    def __init__(self, path: str | Path, bins, threads: int = 1, decode: str = "peak"):
+        self.session = onnx_session(path, threads)
+        self.bins, self.decode = bins, decode
+
+    def __call__(self, frame: np.ndarray, subtask=None):
+        from crowdpilot.policy.model import decide
+
+        meta, steer, speed = onnx_probabilities(self.session, np.ascontiguousarray(frame))
+        return decide(meta[0], steer[0], speed[0], self.bins, self.decode, subtask)

@@ -17,6 +17,7 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -155,21 +156,27 @@ class PolicyOutput:
     speed_probs: tuple[float, ...]
 
 
+def decide(meta_probs: np.ndarray, steer_probs: np.ndarray, speed_probs: np.ndarray, bins, decode: str = "peak",
+           subtask: SubTask | None = None) -> PolicyOutput:
+    """One decision from the three distributions of one frame: meta (4,), steer (4, n_steer) and
+    speed (4, n_speed); shared by the PyTorch and the ONNX Runtime policies."""
+    from crowdpilot.policy.actions import DECODERS
+
+    chosen = int(np.argmax(meta_probs))
+    g = chosen if subtask is None else int(subtask)
+    ps, pv = steer_probs[g], speed_probs[g]
+    decoder = DECODERS[decode]
+    return PolicyOutput(SubTask(chosen), float(decoder(ps[None], bins.steer_centres_deg)[0]),
+                        float(decoder(pv[None], bins.speed_centres_mps)[0]), tuple(meta_probs.tolist()),
+                        tuple(ps.tolist()), tuple(pv.tolist()))
+
+
 @torch.no_grad()
 def act(model: HierarchicalPolicy, frame, decode: str = "peak", subtask: SubTask | None = None) -> PolicyOutput:
     """Run the policy on one centre-camera frame (H, W, 3) uint8: mu picks g, pi_g gives the action
     (decoded by ``decode``: "peak", "argmax" or "expected", see :mod:`crowdpilot.policy.actions`).
     With ``subtask``, that sub-task's head acts whatever mu says (``subtask`` in the output stays mu's)."""
-    from crowdpilot.policy.actions import DECODERS
-
     model.eval()
-    x = torch.as_tensor(frame).unsqueeze(0)
-    meta, steer, speed = model(x)
-    chosen = int(meta[0].argmax())
-    g = chosen if subtask is None else int(subtask)
-    ps, pv = steer[0, g].softmax(-1).numpy(), speed[0, g].softmax(-1).numpy()
-    decoder = DECODERS[decode]
-    bins = model.cfg.bins
-    return PolicyOutput(SubTask(chosen), float(decoder(ps[None], bins.steer_centres_deg)[0]),
-                        float(decoder(pv[None], bins.speed_centres_mps)[0]), tuple(meta[0].softmax(-1).tolist()),
-                        tuple(ps.tolist()), tuple(pv.tolist()))
+    meta, steer, speed = model(torch.as_tensor(frame).unsqueeze(0))
+    return decide(meta[0].softmax(-1).numpy(), steer[0].softmax(-1).numpy(), speed[0].softmax(-1).numpy(),
+                  model.cfg.bins, decode, subtask)

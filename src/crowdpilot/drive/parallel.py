@@ -1,0 +1,297 @@
+"""Run independent rollout jobs in this process, in a pool of spawned worker processes, or on a Ray cluster.
+
+Every backend calls the same module-level function on the same picklable job, with torch limited to the same
+number of threads, so the results are identical whichever backend ran them; they come back in job order.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+import signal
+import socket
+import sys
+from collections.abc import Callable, Hashable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any, NoReturn, TypeVar
+
+from crowdpilot.errors import ConfigError, CrowdpilotError
+
+J = TypeVar("J")
+R = TypeVar("R")
+T = TypeVar("T")
+
+KINDS = ("serial", "local", "ray")
+_RAY_INSTALL = "pip install 'crowdpilot[ray]'"
+_CONNECT_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where rollouts run: 'serial' (this process), 'local' (a pool of worker processes), or 'ray'.
+
+    ``ray_address`` is 'local' (start a Ray instance on this machine for the run), 'auto' (the cluster this
+    machine belongs to), 'host:port' (a cluster's GCS) or 'ray://host:port' (Ray Client, needs ``ray[client]``);
+    None means ``$RAY_ADDRESS``, else 'local'.
+    """
+
+    kind: str = "local"
+    workers: int = 0  # 0: one per CPU (os.cpu_count(); on a Ray cluster, its CPUs / threads_per_worker)
+    ray_address: str | None = None
+    threads_per_worker: int = 1  # torch.set_num_threads in each worker, and in serial mode while a job runs
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ConfigError(f"kind={self.kind!r}: expected one of {', '.join(KINDS)}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 0:
+            raise ConfigError(f"workers={self.workers!r}: expected 0 (one per CPU) or a positive integer")
+        if (isinstance(self.threads_per_worker, bool) or not isinstance(self.threads_per_worker, int)
+                or self.threads_per_worker < 1):
+            raise ConfigError(f"threads_per_worker={self.threads_per_worker!r}: expected a positive integer")
+        if self.ray_address is not None:
+            if self.kind != "ray":
+                raise ConfigError(f"ray_address={self.ray_address!r}: only used with kind='ray', not {self.kind!r}")
+            if self.ray_address not in ("auto", "local"):
+                _host_port(self.ray_address)
+
+
+def _host_port(address: str) -> tuple[str, int]:
+    """The host and port of a 'host:port' or 'ray://host:port' address; ConfigError if it is neither."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--ray {address}: expected auto, local, host:port or ray://host:port")
+    return host.strip("[]"), int(port)
+
+
+_CACHE: dict[Hashable, Any] = {}
+
+
+def worker_cache(key: Hashable, factory: Callable[[], T]) -> T:
+    """The object cached under ``key`` in this process, built by ``factory()`` on first use.
+
+    A worker builds its expensive objects (an env with its renderer, a loaded policy) once and reuses them
+    across the jobs it runs; in serial mode the cache lives in the caller's process and outlasts the run.
+    """
+    try:
+        return _CACHE[key]
+    except KeyError:
+        value = _CACHE[key] = factory()
+        return value
+
+
+def run_jobs(fn: Callable[[J], R], jobs: Sequence[J], backend: Backend = Backend(),
+             on_result: Callable[[int, R], None] | None = None) -> list[R]:
+    """Run ``fn(job)`` for every job; returns the results in job order.
+
+    ``fn`` must be a module-level function and the jobs and results picklable. ``on_result(index, result)`` is
+    called in the caller's process as each job finishes (in completion order), e.g. to advance a progress bar or
+    write the result to disk. A job's CrowdpilotError is re-raised as is (a note names the job); any other
+    exception becomes ``RuntimeError("rollout job I (JOB) failed: ...")``. On an error or KeyboardInterrupt the
+    remaining jobs are cancelled and the workers stopped; no worker outlives the call.
+
+    The local backend starts its workers with the spawn method (forking after torch, OpenMP or EGL have started
+    threads is unsafe), which re-imports the caller's main script in each worker: a script calling run_jobs must
+    guard its entry point with ``if __name__ == "__main__":`` (console scripts such as crowdpilot's do). With one
+    worker or at most one job the local backend runs serially, computing the same results. On Ray,
+    one actor per worker holds its own ``worker_cache``. A Ray instance that run_jobs starts ('local', or an
+    address) is shut down on return; one already initialised in this process is used as is. Workers on a remote
+    cluster must have crowdpilot (and the module of ``fn``) installed, in the versions used here, and be able to
+    read the files the jobs name (checkpoints); setting that up, e.g. with a runtime_env, is the user's business.
+    """
+    jobs = list(jobs)
+    results: list[Any] = [None] * len(jobs)
+
+    def finished(index: int, result: Any) -> None:
+        results[index] = result
+        if on_result is not None:
+            on_result(index, result)
+
+    if not jobs:
+        return results
+    if backend.kind == "ray":
+        _run_ray(fn, jobs, backend, finished)
+    elif backend.kind == "local" and min(backend.workers or os.cpu_count() or 1, len(jobs)) > 1:
+        _run_local(fn, jobs, min(backend.workers or os.cpu_count() or 1, len(jobs)), backend.threads_per_worker,
+                   finished)
+    else:
+        _run_serial(fn, jobs, backend.threads_per_worker, finished)
+    return results
+
+
+def _reraise(index: int, job: Any, exc: BaseException, cause: BaseException | None = None) -> NoReturn:
+    """Raise job ``index``'s exception: a CrowdpilotError as is, anything else wrapped with the job named."""
+    if isinstance(exc, CrowdpilotError):
+        exc.add_note(f"in rollout job {index} ({job!r})")
+        raise exc
+    raise RuntimeError(f"rollout job {index} ({job!r}) failed: {exc}") from (cause or exc)
+
+
+def _torch() -> ModuleType | None:
+    try:
+        import torch
+    except ImportError:
+        return None
+    return torch
+
+
+def _set_threads(threads: int) -> None:
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch = _torch()
+    if torch is not None:
+        torch.set_num_threads(threads)
+
+
+@contextmanager
+def _torch_threads(threads: int) -> Iterator[None]:
+    """Limit torch to ``threads`` threads, as in a worker, and restore the caller's setting afterwards."""
+    torch = _torch()
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_serial(fn: Callable, jobs: list, threads: int, finished: Callable[[int, Any], None]) -> None:
+    for index, job in enumerate(jobs):
+        try:
+            with _torch_threads(threads):
+                result = fn(job)
+        except Exception as exc:
+            _reraise(index, job, exc)
+        finished(index, result)
+
+
+def _init_worker(threads: int) -> None:
+    """Local pool worker start-up: the caller handles Ctrl-C (and stops the pool); fix the thread count."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _set_threads(threads)
+
+
+def _stop_pool(pool: ProcessPoolExecutor, futures: dict[Future, int]) -> None:
+    """Cancel the queued jobs and kill the workers still running one."""
+    for future in futures:
+        future.cancel()
+    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+    if terminate is not None:
+        terminate()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
+
+
+def _run_local(fn: Callable, jobs: list, workers: int, threads: int, finished: Callable[[int, Any], None]) -> None:
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                               initargs=(threads,))
+    futures: dict[Future, int] = {}
+    try:
+        for index, job in enumerate(jobs):
+            futures[pool.submit(fn, job)] = index
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in sorted(done, key=futures.__getitem__):
+                index = futures[future]
+                try:
+                    result = future.result()
+                except Exception as exc:
+                    _reraise(index, jobs[index], exc)
+                finished(index, result)
+    except BaseException:
+        _stop_pool(pool, futures)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _RayWorker:
+    """A Ray actor: one worker process with its own torch thread setting and worker_cache."""
+
+    def __init__(self, threads: int, sys_path: list[str]) -> None:
+        # like a spawned worker, find what the caller can import (e.g. the module of fn) when run on this machine
+        sys.path.extend(p for p in sys_path if p not in sys.path)
+        _set_threads(threads)
+
+    def run(self, fn: Callable, job: Any) -> bytes:
+        # pickled here and unpickled by the caller, as from a pool worker: no results pinned in the object store
+        return pickle.dumps(fn(job), protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _import_ray(address: str) -> ModuleType:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(f"--ray {address}: Ray is not installed; {_RAY_INSTALL}") from None
+    return ray
+
+
+def _connect_ray(ray: ModuleType, address: str, cpus: int) -> None:
+    if address == "local":
+        ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+        return
+    if address != "auto":
+        host, port = _host_port(address)
+        try:  # ray.init waits minutes for an address where nothing listens
+            socket.create_connection((host, port), timeout=_CONNECT_TIMEOUT_S).close()
+        except OSError as exc:
+            raise ConfigError(f"--ray {address}: no Ray cluster reachable there ({exc.strerror or exc})") from None
+    try:
+        ray.init(address=address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"--ray {address}: cannot connect ({reason})") from None
+
+
+def _run_ray(fn: Callable, jobs: list, backend: Backend, finished: Callable[[int, Any], None]) -> None:
+    address = backend.ray_address or os.environ.get("RAY_ADDRESS") or "local"
+    ray = _import_ray(address)
+    threads = backend.threads_per_worker
+    started = not ray.is_initialized()
+    if started:
+        _connect_ray(ray, address, (backend.workers or os.cpu_count() or 1) * threads)
+    actors: list = []
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        workers = backend.workers or max(1, cpus // threads)
+        if workers * threads > cpus:
+            raise ConfigError(f"workers={workers}: the Ray cluster at {address} has {cpus} CPUs, fewer than "
+                              f"{workers} workers x {threads} threads")
+        actor_class = ray.remote(_RayWorker).options(num_cpus=threads)
+        actors = [actor_class.remote(threads, list(sys.path)) for _ in range(min(workers, len(jobs)))]
+        fn_ref = ray.put(fn)
+        queue = iter(enumerate(jobs))
+        in_flight: dict[Any, tuple[int, Any]] = {}
+
+        def submit(actor: Any) -> None:
+            for index, job in queue:
+                in_flight[actor.run.remote(fn_ref, job)] = index, actor
+                return
+
+        for _ in range(2):  # two jobs queued per actor, so it starts the next as soon as one ends
+            for actor in actors:
+                submit(actor)
+        while in_flight:
+            [ref], _ = ray.wait(list(in_flight), num_returns=1)
+            index, actor = in_flight.pop(ref)
+            try:
+                result = pickle.loads(ray.get(ref))
+            except ray.exceptions.RayTaskError as exc:
+                _reraise(index, jobs[index], exc.cause if isinstance(exc.cause, BaseException) else exc, exc)
+            except ray.exceptions.RayError as exc:  # the actor died (e.g. a crash in native code)
+                _reraise(index, jobs[index], exc)
+            finished(index, result)
+            submit(actor)
+    finally:
+        for actor in actors:
+            ray.kill(actor)
+        if started:
+            ray.shutdown()

@@ -1,0 +1,156 @@
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
+from crowdpilot.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Job:
+    seed: int
+    fail: str = ""  # "", "runtime" or "config"
+    sleep_s: float = 0.0
+
+
+_factory_calls = 0
+
+
+def _build() -> str:
+    global _factory_calls
+    _factory_calls += 1
+    return "built"
+
+
+def compute(job: Job) -> tuple[tuple[float, int], tuple[int, int]]:
+    """((a seeded matrix product's sum, torch threads), (pid, cache builds in this process))."""
+    assert worker_cache("test_parallel", _build) == "built"
+    time.sleep(job.sleep_s)
+    if job.fail == "runtime":
+        raise ValueError(f"bad seed {job.seed}")
+    if job.fail == "config":
+        raise ConfigError(f"seed={job.seed}: rejected")
+    g = torch.Generator().manual_seed(job.seed)
+    a, b = torch.randn(256, 256, generator=g), torch.randn(256, 256, generator=g)
+    return (float((a @ b).sum()), torch.get_num_threads()), (os.getpid(), _factory_calls)
+
+
+JOBS = [Job(seed, sleep_s=0.1) for seed in range(10)]
+SERIAL = Backend(kind="serial")
+LOCAL = Backend(kind="local", workers=2)
+RAY = Backend(kind="ray", ray_address="local", workers=2)
+
+
+@pytest.fixture(scope="module")
+def serial_values():
+    threads = torch.get_num_threads()
+    results = run_jobs(compute, JOBS, SERIAL)
+    assert torch.get_num_threads() == threads  # restored after the run
+    return [value for value, _ in results]
+
+
+def _check(results, calls, serial_values, processes):
+    assert [value for value, _ in results] == serial_values  # exactly, and in job order
+    assert all(threads == 1 for _, threads in serial_values)
+    assert sorted(calls) == list(enumerate(results))  # once per job, with its index
+    builds = dict(who for _, who in results)
+    assert len(builds) == processes and set(builds.values()) == {1}  # each process built its cache once
+
+
+def test_serial_runs_in_this_process(serial_values):
+    calls = []
+    results = run_jobs(compute, JOBS[:3], SERIAL, on_result=lambda i, r: calls.append((i, r)))
+    assert [pid for _, (pid, _) in results] == [os.getpid()] * 3
+    _check(results, calls, serial_values[:3], 1)
+
+
+def test_local_matches_serial_over_two_processes(serial_values):
+    calls = []
+    results = run_jobs(compute, JOBS, LOCAL, on_result=lambda i, r: calls.append((i, r)))
+    assert os.getpid() not in {pid for _, (pid, _) in results}
+    _check(results, calls, serial_values, 2)
+    assert multiprocessing.active_children() == []
+
+
+@pytest.mark.parametrize("backend", [SERIAL, LOCAL], ids=["serial", "local"])
+def test_failing_job_is_named_and_stops_the_rest(backend):
+    jobs = [Job(0), Job(1, fail="runtime", sleep_s=0.5), Job(2, sleep_s=30.0)]
+    start = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"^rollout job 1 \(Job\(seed=1, .*\)\) failed: bad seed 1$"):
+        run_jobs(compute, jobs if backend is LOCAL else jobs[:2], backend)
+    assert time.monotonic() - start < 15  # the 30 s job was stopped, not waited for
+    assert multiprocessing.active_children() == []
+
+
+@pytest.mark.parametrize("backend", [SERIAL, LOCAL], ids=["serial", "local"])
+def test_crowdpilot_error_keeps_its_type_and_message(backend):
+    with pytest.raises(ConfigError) as info:
+        run_jobs(compute, [Job(0), Job(1, fail="config")], backend)
+    assert type(info.value) is ConfigError and str(info.value) == "seed=1: rejected"
+    assert "in rollout job 1 (Job(seed=1" in info.value.__notes__[0]
+
+
+def test_interrupt_stops_the_pool():
+    def interrupt(index, result):
+        raise KeyboardInterrupt
+
+    start = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        run_jobs(compute, [Job(0), Job(1, sleep_s=30.0)], LOCAL, on_result=interrupt)
+    assert time.monotonic() - start < 15
+    assert multiprocessing.active_children() == []
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    ({"kind": "cluster"}, "kind='cluster'"),
+    ({"workers": -1}, "workers=-1"),
+    ({"threads_per_worker": 0}, "threads_per_worker=0"),
+    ({"kind": "local", "ray_address": "auto"}, "ray_address='auto'"),
+    ({"kind": "ray", "ray_address": "ray://nohost"}, "--ray ray://nohost"),
+])
+def test_backend_validation_names_the_field(kwargs, field):
+    with pytest.raises(ConfigError, match=f"^{field}: "):
+        Backend(**kwargs)
+
+
+def test_no_jobs_starts_nothing():
+    assert run_jobs(compute, [], Backend(kind="ray", ray_address="127.0.0.1:1")) == []
+
+
+def test_missing_ray_is_one_line(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(ConfigError, match=r"^--ray local: Ray is not installed; pip install 'crowdpilot\[ray\]'$"):
+        run_jobs(compute, JOBS, RAY)
+
+
+def test_ray_matches_serial_and_shuts_down_what_it_started(serial_values):
+    ray = pytest.importorskip("ray")
+    assert not ray.is_initialized()
+    calls = []
+    results = run_jobs(compute, JOBS, RAY, on_result=lambda i, r: calls.append((i, r)))
+    assert not ray.is_initialized()
+    assert os.getpid() not in {pid for _, (pid, _) in results}
+    _check(results, calls, serial_values, 2)
+
+
+def test_ray_errors_and_an_unreachable_address():
+    ray = pytest.importorskip("ray")
+    with pytest.raises(ConfigError, match=r"^--ray 127\.0\.0\.1:1: no Ray cluster reachable there"):
+        run_jobs(compute, JOBS, Backend(kind="ray", ray_address="127.0.0.1:1"))
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:  # an instance already running is used and left running
+        with pytest.raises(RuntimeError, match=r"^rollout job 1 \(Job\(seed=1, .*\)\) failed: .*bad seed 1"):
+            run_jobs(compute, [Job(0), Job(1, fail="runtime")], RAY)
+        with pytest.raises(ConfigError) as info:
+            run_jobs(compute, [Job(0), Job(1, fail="config")], RAY)
+        assert type(info.value) is ConfigError and str(info.value) == "seed=1: rejected"
+        with pytest.raises(ConfigError, match=r"^workers=3: the Ray cluster at local has 2 CPUs"):
+            run_jobs(compute, JOBS, Backend(kind="ray", ray_address="local", workers=3))
+        assert ray.is_initialized()
+    finally:
+        ray.shutdown()
