@@ -140,13 +140,18 @@ class _ClipRecorder:
 
 
 def run_attempt(job: Attempt) -> dict:
-    """Drive one attempt; returns its record (see the module docstring for the fields)."""
-    from crowdpilot.expert.scripted import ScriptedExpert
-
+    """Drive one attempt in this worker (its env and policy cached); returns its record."""
     learner, cfg = worker_cache(("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.inference),
                                 lambda: _learner(job.checkpoint, job.inference))
     env = worker_cache(("env", job.world, cfg.image_width, cfg.image_height),
                        lambda: _env(job.world, cfg.image_width, cfg.image_height))
+    return drive_attempt(env, learner, job)
+
+
+def drive_attempt(env, learner, job: Attempt) -> dict:
+    """One attempt of ``learner`` in ``env`` with the scripted expert watching (see the module docstring)."""
+    from crowdpilot.expert.scripted import ScriptedExpert
+
     expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
     takeover_s: list[float] = []
     clip = _ClipRecorder(job.clip, env) if job.clip else None
@@ -163,7 +168,11 @@ def run_attempt(job: Attempt) -> dict:
     finally:
         if clip:
             clip.close()
-    world = env.world
+    return attempt_record(job, final, env.world, takeover_s[0] if takeover_s else None)
+
+
+def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None) -> dict:
+    """The attempt's record from the drive loop's final info and the world it ended in."""
     metrics = world.summary()
     outcome = "intervention" if final["ended_by_takeover"] else final["outcome"]
     metrics["collision"] = outcome == "collision"
@@ -171,8 +180,8 @@ def run_attempt(job: Attempt) -> dict:
     return {"policy": job.policy, "iteration": job.iteration, "road": job.road, "scenario": job.scenario,
             "attempt": job.attempt, "seed": job.seed, "outcome": outcome, "success": outcome == "success",
             "interventions": int(final["interventions"]),
-            "twi_s": takeover_s[0] if takeover_s else float(metrics["time_s"]), "censored": not takeover_s,
-            "duration_s": float(metrics["time_s"]), "route_length_m": length,
+            "twi_s": float(metrics["time_s"]) if takeover_s is None else float(takeover_s),
+            "censored": takeover_s is None, "duration_s": float(metrics["time_s"]), "route_length_m": length,
             "walk_time_s": length / job.walking_speed_mps, "metrics": metrics}
 
 

@@ -1,4 +1,4 @@
-"""Shared pieces of the learning tests: a scripted learner and a road with a known obstacle."""
+"""Shared pieces of the tests: a scripted learner and a road with a known obstacle."""
 
 import pytest
 

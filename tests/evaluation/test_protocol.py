@@ -1,0 +1,120 @@
+import json
+
+import pytest
+from helpers import StraightLearner, person_ahead
+
+from crowdpilot.evaluation.protocol import Attempt, ProtocolConfig, drive_attempt, plan_attempts
+from crowdpilot.sim.env import CampusEnv
+from crowdpilot.sim.scenarios import ScenarioConfig
+from crowdpilot.sim.scene import CameraRig
+from crowdpilot.sim.world import WorldConfig
+
+WORLD = WorldConfig(scenario=ScenarioConfig(n_background=0))
+
+
+def _attempt(road, scenario="path_following", **kw):
+    return Attempt("unused.pt", "policy-000", 0, road, scenario, 0, 3, 7, 1.3, WORLD, **kw)
+
+
+def _env(road):
+    return CampusEnv(scenario="path_following", region=road, camera=CameraRig(width=32, height=24), world=WORLD)
+
+
+def test_a_takeover_ends_the_attempt_and_its_time_is_the_twi(straight_region, monkeypatch):
+    person_ahead(monkeypatch)
+    env = _env(straight_region)
+    ticks = []
+    learner = StraightLearner()
+    rec = drive_attempt(env, lambda frame, g: ticks.append(env.world.t_s) or learner(frame, g),
+                        _attempt(straight_region))
+    env.close()
+    assert rec["outcome"] == "intervention" and not rec["success"] and rec["interventions"] == 1
+    assert not rec["censored"]
+    # the takeover came at the last step the learner proposed an action for
+    assert rec["twi_s"] == pytest.approx(ticks[-1]) and 4.5 < rec["twi_s"] < 7.5
+    assert rec["duration_s"] == pytest.approx(rec["twi_s"] + 0.1)
+    assert rec["walk_time_s"] == pytest.approx(rec["route_length_m"] / 1.3)
+
+
+def test_an_attempt_nobody_takes_over_is_censored_at_its_length(straight_region):
+    env = _env(straight_region)
+    rec = drive_attempt(env, StraightLearner(), _attempt(straight_region))
+    env.close()
+    assert rec["outcome"] == "success" and rec["success"] and rec["interventions"] == 0
+    assert rec["censored"] and rec["twi_s"] == rec["duration_s"] == rec["metrics"]["time_s"]
+    # 1 m/s (after the speed lag) over the whole route
+    assert rec["route_length_m"] - 1.0 < rec["duration_s"] < rec["route_length_m"] + 2.0
+    assert rec["metrics"]["collision"] is False
+
+
+def test_attempts_are_planned_with_the_same_people_for_every_policy():
+    cfg = ProtocolConfig(roads=("test-1", "test-2"), attempts=3, scenarios=("crossing", "path_following"))
+    jobs = plan_attempts([("policy-000", 0, "a.pt"), ("policy-001", 1, "b.pt")], cfg)
+    assert len(jobs) == 2 * 2 * 2 * 3 and len({j.key for j in jobs}) == len(jobs)
+    seeds = {}
+    for j in jobs:
+        seeds.setdefault(j.policy, []).append((j.road, j.scenario, j.attempt, j.seed))
+    assert seeds["policy-000"] == seeds["policy-001"]
+    assert len({s for _, _, _, s in seeds["policy-000"]}) == 2 * 3  # per road and attempt
+    assert {j.layout_seed for j in jobs} == {7}
+
+
+def test_a_road_keeps_its_layout_across_attempts():
+    from crowdpilot.sim.regions import get_region
+    from crowdpilot.sim.scenarios import Scenario
+    from crowdpilot.sim.world import World
+
+    region = get_region("test-2")
+    a, b = (World(Scenario.PATH_FOLLOWING, region, seed, WORLD, layout_seed=7) for seed in (1, 2))
+    c = World(Scenario.PATH_FOLLOWING, region, 1, WORLD)
+    assert (a.route.xy == b.route.xy).all()
+    assert a.route.xy.shape != c.route.xy.shape or not (a.route.xy == c.route.xy).all()
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    from crowdpilot.learning.bc import new_policy
+    from crowdpilot.policy.checkpoint import save_checkpoint
+    from crowdpilot.policy.model import PolicyConfig
+
+    path = tmp_path_factory.mktemp("ck") / "policy-000.pt"
+    save_checkpoint(path, new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=16), seed=1),
+                    None, training={"complete": True})
+    return path
+
+
+def test_backends_give_identical_results_and_an_interrupted_evaluation_resumes(tiny_checkpoint, tmp_path):
+    from crowdpilot.drive.parallel import Backend
+    from crowdpilot.evaluation.protocol import evaluate_policies
+
+    cfg = ProtocolConfig(roads=("test-1", "test-3"), attempts=1, scenarios=("crossing", "path_following"))
+    policies = [("policy-000", 0, str(tiny_checkpoint))]
+    runs = {}
+    for kind in ("serial", "local"):
+        runs[kind] = evaluate_policies(policies, tmp_path / kind, cfg, WORLD, Backend(kind=kind, workers=2))
+    assert runs["serial"]["attempts"] == runs["local"]["attempts"]
+    assert len(runs["serial"]["attempts"]) == 4
+    clips = json.loads((tmp_path / "serial" / "clips.json").read_text())["clips"]
+    assert len(clips) == 1 and (tmp_path / "serial" / clips[0]["file"]).stat().st_size > 1000
+    # cut the log inside its last line, as a kill would: that attempt runs again, the others not
+    log = tmp_path / "serial" / "attempts.jsonl"
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join(lines[:2]) + "\n" + lines[2][:40])
+    progress = []
+    again = evaluate_policies(policies, tmp_path / "serial", cfg, WORLD, Backend(kind="serial"),
+                              on_attempt=lambda done, total: progress.append((done, total)))
+    assert progress[0] == (2, 4) and progress[-1] == (4, 4)
+    assert again["attempts"] == runs["serial"]["attempts"]
+
+
+def test_ray_backend_gives_the_same_attempts(tiny_checkpoint, tmp_path):
+    pytest.importorskip("ray")
+    from crowdpilot.drive.parallel import Backend
+    from crowdpilot.evaluation.protocol import evaluate_policies
+
+    cfg = ProtocolConfig(roads=("test-2",), attempts=2, scenarios=("confronting",), clips_per_policy=0)
+    policies = [("policy-000", 0, str(tiny_checkpoint))]
+    serial = evaluate_policies(policies, tmp_path / "serial", cfg, WORLD, Backend(kind="serial"), clips=False)
+    ray = evaluate_policies(policies, tmp_path / "ray", cfg, WORLD, Backend(kind="ray", ray_address="local", workers=2),
+                            clips=False)
+    assert serial["attempts"] == ray["attempts"]
