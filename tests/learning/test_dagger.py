@@ -4,6 +4,7 @@ from helpers import StraightLearner, person_ahead
 
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.drive.loop import DriveConfig, drive_episode
+from crowdpilot.drive.parallel import Backend
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.labels import Driver, SubTask
 from crowdpilot.learning.backtrack import WEIGHTS
@@ -80,7 +81,8 @@ def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
              TrainConfig(epochs=1))
     cfg = DaggerConfig(iterations=2, episodes_per_iteration=2, scenarios=("path_following", "crossing"),
                        regions=("train-1",), train=TrainConfig(epochs=1))
-    stats = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None)
+    stats = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
+                       backend=Backend(kind="serial"))
     assert [s["iteration"] for s in stats] == [1, 2]
     assert all((tmp_path / "run" / f"policy-00{i}.pt").exists() for i in range(3))
     recorded = json.loads((tmp_path / "run" / "iterations.json").read_text())["iterations"]
@@ -88,7 +90,8 @@ def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
     n_episodes = len(store.episode_ids())
     assert n_episodes == 2 + 4
     # a second run finds every step done: no new episode, the same statistics
-    again = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None)
+    again = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
+                       backend=Backend(kind="serial"))
     assert again == stats and len(store.episode_ids()) == n_episodes
 
 
@@ -104,6 +107,7 @@ def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_
         import sys
         from crowdpilot.data.collect import collect_expert
         from crowdpilot.data.store import EpisodeStore
+        from crowdpilot.drive.parallel import Backend
         from crowdpilot.learning.augment import AugmentConfig
         from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
         from crowdpilot.learning.dagger import DaggerConfig, run_dagger
@@ -124,7 +128,8 @@ def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_
         else:
             cfg = DaggerConfig(iterations=2, episodes_per_iteration=2, scenarios=("path_following", "crossing"),
                                regions=("train-1",), train=TrainConfig(epochs=1))
-            run_dagger(store, root + "/bc.pt", root + "/run", cfg, world, augment, log=lambda _: None)
+            run_dagger(store, root + "/bc.pt", root + "/run", cfg, world, augment, log=lambda _: None,
+                       backend=Backend(kind="serial"))
         """)
     run = [sys.executable, "-c", script]
     assert subprocess.run([*run, "prepare"], capture_output=True, timeout=300).returncode == 0

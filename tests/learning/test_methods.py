@@ -6,6 +6,7 @@ from helpers import StraightLearner, person_ahead
 
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.drive.loop import DriveConfig, drive_episode
+from crowdpilot.drive.parallel import Backend
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.dagger import DaggerConfig, EpisodeRecorder, episode_counts
@@ -135,7 +136,8 @@ def test_every_method_runs_one_short_iteration_end_to_end(name, warm_start, tmp_
     demos = set(store.episode_ids())
     cfg = DaggerConfig(method=name, iterations=1, episodes_per_iteration=1, scenarios=("crossing",),
                        regions=("train-1",), label_budget=(37,), train=TrainConfig(epochs=1))
-    stats = run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None)
+    stats = run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
+                       backend=Backend(kind="serial"))
     assert (tmp_path / "run" / "policy-001.pt").exists()
     new = [e for e in store.episode_ids() if e not in demos]
     assert new and all(store.meta(e)["source"] == METHODS[name].source for e in new)
@@ -156,3 +158,25 @@ def test_every_method_runs_one_short_iteration_end_to_end(name, warm_start, tmp_
     assert sum(s["added_d_g"][g.slug] for g in SubTask) == sum(
         int((~np.isnan(store.frames(e).column("target_steer_deg").to_numpy(zero_copy_only=False))).sum())
         if name != "bc" else store.frames(e).num_rows for e in new)
+
+
+def test_collection_over_worker_processes_stores_what_a_serial_run_stores(warm_start, tmp_path):
+    from crowdpilot.learning.dagger import collect_iteration
+
+    root, world, _ = warm_start
+    cfg = DaggerConfig(iterations=1, episodes_per_iteration=3, scenarios=("crossing", "path_following"),
+                       regions=("train-1", "train-2"))
+    stores = {}
+    for kind in ("serial", "local"):
+        shutil.copytree(root / "s", tmp_path / kind)
+        store = EpisodeStore.open(tmp_path / kind)
+        new = collect_iteration(store, root / "bc.pt", 1, cfg, world, Backend(kind=kind, workers=2))
+        stores[kind] = (store, new)
+    (a, new_a), (b, new_b) = stores["serial"], stores["local"]
+    assert new_a == new_b and len(new_a) == 3  # the same episode ids, in seed order
+    for ep in new_a:
+        assert a.meta(ep)["seed"] == b.meta(ep)["seed"]
+        for c in a.frames(ep).column_names:  # (Table.equals calls NaN unequal to itself)
+            x, y = (s.frames(ep).column(c).to_numpy(zero_copy_only=False) for s in (a, b))
+            assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), c
+        assert (a.images(ep, "center") == b.images(ep, "center")).all()

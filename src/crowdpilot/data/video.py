@@ -12,7 +12,8 @@ class Mp4Writer:
     """H.264 MP4 of RGB uint8 frames at ``fps``; the first frame fixes the size. A context manager.
 
     ``pix_fmt="yuv444p"`` keeps full colour resolution (the store's choice, for small images);
-    ``"yuv420p"`` plays everywhere (videos for people). ``crf`` 0 is near-lossless, 23 is x264's default.
+    ``"yuv420p"`` plays everywhere (videos for people). ``crf`` 0 is lossless (the decoded YUV equals
+    the encoded), 23 is x264's default.
     """
 
     def __init__(self, path: str | Path, fps: int = 10, crf: int = 20, pix_fmt: str = "yuv420p"):
@@ -29,7 +30,9 @@ class Mp4Writer:
             self._stream.width, self._stream.height = frame.shape[1], frame.shape[0]
             self._stream.pix_fmt = self._pix_fmt
             self._stream.options = {"crf": str(self._crf)}
-        for packet in self._stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")):
+        video = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        video.pts = self.frames
+        for packet in self._stream.encode(video):
             self._container.mux(packet)
         self.frames += 1
 

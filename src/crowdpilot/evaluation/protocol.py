@@ -34,6 +34,7 @@ from crowdpilot.config import require
 from crowdpilot.drive.loop import DriveConfig, Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
+from crowdpilot.policy.export import load_driver, onnx_for
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.world import WorldConfig
 
@@ -93,20 +94,6 @@ class Attempt:
         return (self.policy, self.road, self.scenario, self.attempt)
 
 
-def _learner(checkpoint: str, inference: str):
-    """(learner callable, policy config) of a checkpoint, for the drive loop."""
-    from crowdpilot.policy.checkpoint import load_checkpoint, policy_config, read_checkpoint
-    from crowdpilot.policy.model import act
-
-    if inference == "onnx":
-        from crowdpilot.policy.export import OnnxPolicy, onnx_for
-
-        cfg = policy_config(read_checkpoint(checkpoint), checkpoint)
-        return OnnxPolicy(onnx_for(checkpoint), cfg.bins), cfg
-    model = load_checkpoint(checkpoint)[0]
-    return (lambda frame, g: act(model, frame, subtask=g)), model.cfg
-
-
 def _env(world: WorldConfig, width: int, height: int):
     from crowdpilot.sim.env import CampusEnv
     from crowdpilot.sim.scene import CameraRig
@@ -142,7 +129,7 @@ class _ClipRecorder:
 def run_attempt(job: Attempt) -> dict:
     """Drive one attempt in this worker (its env and policy cached); returns its record."""
     learner, cfg = worker_cache(("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.inference),
-                                lambda: _learner(job.checkpoint, job.inference))
+                                lambda: load_driver(job.checkpoint, job.inference))
     env = worker_cache(("env", job.world, cfg.image_width, cfg.image_height),
                        lambda: _env(job.world, cfg.image_width, cfg.image_height))
     return drive_attempt(env, learner, job)
@@ -212,8 +199,6 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = plan_attempts(policies, cfg, world, out_dir / "clips" if clips else None)
     if cfg.inference == "onnx":
-        from crowdpilot.policy.export import onnx_for
-
         for _, _, ckpt in policies:
             onnx_for(ckpt)  # once here, not in every worker
     log = out_dir / "attempts.jsonl"

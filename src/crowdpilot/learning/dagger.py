@@ -26,6 +26,7 @@ wall time of collection and training.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -37,15 +38,16 @@ import numpy as np
 from crowdpilot.config import require
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.loop import Tick, drive_episode
+from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.backtrack import WEIGHTS
 from crowdpilot.learning.bc import TrainConfig, train_bc
 from crowdpilot.learning.dataset import CachedSamples, cache_samples
-from crowdpilot.learning.methods import METHODS, Labeller, Method, MethodSettings, get_method, meta_mask
+from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_method, meta_mask
 from crowdpilot.policy.checkpoint import load_checkpoint, read_checkpoint
-from crowdpilot.policy.model import HierarchicalPolicy, act
+from crowdpilot.policy.export import load_driver, onnx_for
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
@@ -68,6 +70,7 @@ class DaggerConfig:
     sirius_steps: int = 15
     sirius_weight: float = 0.2
     label_budget: tuple[int, ...] = ()  # bc: expert-labelled frames to add in iteration 1, 2, ...
+    inference: str = "onnx"  # how the learner runs while collecting: "onnx" (ONNX Runtime) or "torch"
     scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     regions: tuple[str, ...] = ("train",)
     seed: int = 0
@@ -80,6 +83,7 @@ class DaggerConfig:
                 "at least 1")
         require(self.backtrack_length >= 1, "dagger.backtrack_length", self.backtrack_length, "at least 1")
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
+        require(self.inference in ("onnx", "torch"), "dagger.inference", self.inference, "onnx or torch")
         require(self.sirius_steps >= 1, "dagger.sirius_steps", self.sirius_steps, "at least 1")
         require(0.0 <= self.sirius_weight <= 1.0, "dagger.sirius_weight", self.sirius_weight, "within 0..1")
         require(0.0 <= self.dagger_beta0 <= 1.0, "dagger.dagger_beta0", self.dagger_beta0, "within 0..1")
@@ -123,61 +127,100 @@ class EpisodeRecorder:
         self.labeller(self.frames, tick)
 
 
-def _policy_learner(model: HierarchicalPolicy):
-    return lambda frame, subtask: act(model, frame, subtask=subtask)
+@dataclass(frozen=True)
+class CollectJob:
+    """One episode of an iteration, as a job for a rollout worker."""
+
+    checkpoint: str  # the policy that drives (the previous iteration's)
+    cfg: DaggerConfig
+    iteration: int
+    seed: int
+    scenario: str
+    world: WorldConfig
+    width: int
+    height: int
 
 
-def record_episode(env: CampusEnv, expert: ScriptedExpert, model: HierarchicalPolicy | None, method: Method,
-                   settings: MethodSettings, iteration: int, seed: int, scenario: str) -> tuple[EpisodeRecorder, dict]:
-    """Drive one episode the way ``method`` does; returns its recorder (frames, images) and final info."""
-    rec = EpisodeRecorder(method.labeller(settings))
-    learner = _policy_learner(model) if method.learner_drives else None
-    final = drive_episode(env, seed, expert, learner, method.arbiter(settings, iteration), rec,
-                          options={"scenario": scenario})
-    return rec, final
-
-
-def collect_iteration(store: EpisodeStore, model: HierarchicalPolicy, iteration: int, cfg: DaggerConfig,
-                      world: WorldConfig = WorldConfig(), on_episode: Callable[[], None] | None = None) -> list[str]:
-    """Drive this iteration's episodes of ``cfg.method`` and store them; returns the new episode ids.
-
-    Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` and scenario ``scenarios[k % n]``.
-    Methods with a frame budget (bc) drive until the budget is met and cut the last episode at it.
-    """
+def _collect_env(world: WorldConfig, width: int, height: int, regions: tuple[str, ...]) -> CampusEnv:
     from crowdpilot.sim.env import resolve_regions
 
+    return CampusEnv(scenario="path_following", region=list(resolve_regions(list(regions))),
+                     camera=CameraRig(width=width, height=height), world=world)
+
+
+def run_collect_job(job: CollectJob) -> tuple[list[Frame], dict[str, np.ndarray], dict]:
+    """Drive one episode the way ``job.cfg.method`` does; returns (frames, images per camera, final info)."""
+    method = get_method(job.cfg.method)
+    env = worker_cache(("collect-env", job.world, job.width, job.height, job.cfg.regions),
+                       lambda: _collect_env(job.world, job.width, job.height, job.cfg.regions))
+    learner = None
+    if method.learner_drives:
+        key = ("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.cfg.inference)
+        learner = worker_cache(key, lambda: load_driver(job.checkpoint, job.cfg.inference))[0]
+    expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    rec = EpisodeRecorder(method.labeller(job.cfg.settings()))
+    final = drive_episode(env, job.seed, expert, learner, method.arbiter(job.cfg.settings(), job.iteration), rec,
+                          options={"scenario": job.scenario})
+    images = {c: np.stack([im[c] for im in rec.images]) for c in CAMERAS}
+    keep = ("region", "outcome", "interventions", "ended_by_takeover")
+    return rec.frames, images, {k: final[k] for k in keep}
+
+
+def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: int, cfg: DaggerConfig,
+                      world: WorldConfig = WorldConfig(), backend: Backend = Backend(),
+                      on_episode: Callable[[], None] | None = None) -> list[str]:
+    """Drive this iteration's episodes of ``cfg.method`` with the policy in ``checkpoint`` and store
+    them in episode order (whatever order the workers finish in); returns the new episode ids.
+
+    Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` and scenario ``scenarios[k % n]``.
+    Methods with a frame budget (bc) drive batches of episodes until the budget is met and cut the
+    last episode at it.
+    """
     method = get_method(cfg.method)
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
-    rig = CameraRig(width=store.info["width"], height=store.info["height"])
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
-    env = CampusEnv(scenario=scenarios[0].value, region=list(resolve_regions(list(cfg.regions))), camera=rig,
-                    world=world)
-    expert = ScriptedExpert(car=world.car, scenario=world.scenario)
     budget = cfg.label_budget[iteration - 1] if method.name == "bc" else None
-    settings = cfg.settings()
-    new_ids, labelled, k = [], 0, 0
-    try:
-        while (k < cfg.episodes_per_iteration) if budget is None else (labelled < budget):
-            seed, scenario = cfg.seed + 1_000_000 * iteration + k, scenarios[k % len(scenarios)]
+    if method.learner_drives and cfg.inference == "onnx":
+        onnx_for(checkpoint)  # once here, not in every worker
+    batch = cfg.episodes_per_iteration if budget is None else max(1, backend.workers or os.cpu_count() or 1)
+    new_ids: list[str] = []
+    labelled, k = 0, 0
+    while (k < cfg.episodes_per_iteration) if budget is None else (labelled < budget):
+        jobs = []
+        for _ in range(batch if budget is not None else cfg.episodes_per_iteration - k):
+            seed, scenario = cfg.seed + 1_000_000 * iteration + k, scenarios[k % len(scenarios)].value
             k += 1
             if (source, iteration, seed) in stored:
                 labelled += stored[(source, iteration, seed)]["n_frames"]
-                continue
-            rec, final = record_episode(env, expert, model, method, settings, iteration, seed, scenario.value)
-            n = len(rec.frames) if budget is None else min(len(rec.frames), budget - labelled)
-            labelled += n
-            with store.writer(source=source, iteration=iteration, scenario=scenario.value, seed=seed) as w:
-                for frame, images in zip(rec.frames[:n], rec.images[:n], strict=True):
-                    w.add(frame, images)
-                new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
-                                        interventions=final["interventions"],
-                                        ended_by_takeover=final["ended_by_takeover"], method=method.name,
-                                        truncated_at_budget=n < len(rec.frames)))
-            if on_episode:
-                on_episode()
-    finally:
-        env.close()
+            else:
+                jobs.append(CollectJob(str(checkpoint), cfg, iteration, seed, scenario, world, store.info["width"],
+                                       store.info["height"]))
+        pending: dict[int, tuple] = {}
+        written = 0
+
+        def write_in_order(index: int, result: tuple, jobs=jobs, pending=pending) -> None:
+            nonlocal written, labelled
+            pending[index] = result
+            while written in pending:
+                frames, images, final = pending.pop(written)
+                job = jobs[written]
+                written += 1
+                n = len(frames) if budget is None else min(len(frames), budget - labelled)
+                if n <= 0:
+                    continue
+                labelled += n
+                with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed) as w:
+                    for i in range(n):
+                        w.add(frames[i], {c: images[c][i] for c in CAMERAS})
+                    new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
+                                            interventions=final["interventions"],
+                                            ended_by_takeover=final["ended_by_takeover"], method=method.name,
+                                            truncated_at_budget=n < len(frames)))
+                if on_episode:
+                    on_episode()
+
+        run_jobs(run_collect_job, jobs, backend, on_result=write_in_order)
     return new_ids
 
 
@@ -249,7 +292,8 @@ def demonstration_stats(store: EpisodeStore) -> dict:
 
 def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path, cfg: DaggerConfig = DaggerConfig(),
                world: WorldConfig = WorldConfig(), augment: AugmentConfig = AugmentConfig(),
-               log: Callable[[str], None] = print, cache: dict[str, CachedSamples] | None = None) -> list[dict]:
+               log: Callable[[str], None] = print, cache: dict[str, CachedSamples] | None = None,
+               backend: Backend = Backend()) -> list[dict]:
     """Iterations 1..n of ``cfg.method`` from the behaviour-cloning checkpoint; returns the per-iteration
     stats (also written to ``out/iterations.json``). ``cache`` shares cached samples between runs on
     one store (the stem is frozen, so an episode's samples do not depend on the iteration)."""
@@ -275,7 +319,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
                          | {k: earlier[k] for k in ("collect_s", "train_s") if k in earlier})
             continue
         t0 = time.perf_counter()
-        new = collect_iteration(store, model, i, cfg, world)
+        new = collect_iteration(store, out / f"policy-{i - 1:03d}.pt", i, cfg, world, backend)
         t1 = time.perf_counter()
         log(f"{cfg.method} iteration {i}: {len(new)} new episodes ({t1 - t0:.0f} s)")
         episodes = training_episodes(store, cfg.source, i)

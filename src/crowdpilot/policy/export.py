@@ -7,6 +7,7 @@ g, then the action) stays in Python, as in :func:`crowdpilot.policy.model.act`.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +62,7 @@ def onnx_for(checkpoint: str | Path) -> Path:
     checkpoint = Path(checkpoint)
     path = checkpoint.with_suffix(checkpoint.suffix + ".onnx")
     if not path.exists() or path.stat().st_mtime_ns < checkpoint.stat().st_mtime_ns:
-        tmp = path.with_suffix(".onnx.tmp")
+        tmp = path.with_suffix(f".{os.getpid()}.onnx.tmp")  # parallel exporters never share a file
         export_onnx(load_checkpoint(checkpoint)[0], tmp)
         tmp.replace(path)
     return path
@@ -80,3 +81,16 @@ class OnnxPolicy:
 
         meta, steer, speed = onnx_probabilities(self.session, np.ascontiguousarray(frame))
         return decide(meta[0], steer[0], speed[0], self.bins, self.decode, subtask)
+
+
+def load_driver(checkpoint: str | Path, inference: str = "onnx"):
+    """(learner, policy config) of a checkpoint for the drive loop: ``learner(frame, subtask)`` runs
+    ONNX Runtime on one thread (``"onnx"``, exporting the checkpoint when needed) or eager PyTorch."""
+    from crowdpilot.policy.checkpoint import load_checkpoint, policy_config, read_checkpoint
+    from crowdpilot.policy.model import act
+
+    if inference == "onnx":
+        cfg = policy_config(read_checkpoint(checkpoint), checkpoint)
+        return OnnxPolicy(onnx_for(checkpoint), cfg.bins), cfg
+    model = load_checkpoint(checkpoint)[0]
+    return (lambda frame, subtask: act(model, frame, subtask=subtask)), model.cfg
