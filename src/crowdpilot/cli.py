@@ -104,7 +104,7 @@ def regions() -> None:
 
 
 @app.command()
-def demo(out: Path = typer.Option(Path("crowdpilot-demo"), help="folder for the videos"),
+def tour(out: Path = typer.Option(Path("crowdpilot-tour"), help="folder for the videos"),
          region: str = typer.Option("test-1", help="region to drive in"),
          seed: int = typer.Option(0, help="episode seed")) -> None:
     """The expert drives one episode of each encounter type and of a mixed route, with videos."""
@@ -259,19 +259,27 @@ def dagger(
     takeover: str = typer.Option("restart", help="restart: episode ends after the correction; return: hand back"),
     epochs: int = typer.Option(2, help="fine-tuning epochs per iteration"),
     pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
+    method: str = typer.Option("lfi", help="lfi (Algorithm 2), or a baseline: dagger, hg_dagger, sirius"),
+    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
+    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
 ) -> None:
-    """Hierarchical learn-from-intervention DAgger (Algorithm 2), resumable."""
+    """Hierarchical learn-from-intervention DAgger (Algorithm 2), or a baseline on the same loop; resumable."""
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.learning.bc import TrainConfig
     from crowdpilot.learning.dagger import DaggerConfig, run_dagger
     from crowdpilot.sim.scenarios import ScenarioConfig
     from crowdpilot.sim.world import WorldConfig
 
-    cfg = DaggerConfig(iterations=iterations, episodes_per_iteration=episodes, backtrack_length=backtrack_length,
-                       weight=weight, takeover=takeover, train=TrainConfig(epochs=epochs))
+    if method == "bc":
+        raise CrowdpilotError("--method bc: behaviour cloning at equal labels needs LfI's budget; "
+                              "run it with `crowdpilot baselines RUN`")
+    cfg = DaggerConfig(method=method, iterations=iterations, episodes_per_iteration=episodes,
+                       backtrack_length=backtrack_length, weight=weight, takeover=takeover,
+                       train=TrainConfig(epochs=epochs))
     store = EpisodeStore.open(data)
     stats = run_dagger(store, init, out, cfg, WorldConfig(scenario=ScenarioConfig(n_background=pedestrians)),
-                       log=lambda line: err.print(line, markup=False, highlight=False))
+                       log=lambda line: err.print(line, markup=False, highlight=False),
+                       backend=_backend(workers, ray))
     table = Table("iteration", "episodes", "interventions", "added to D_h", "added to D_g (per sub-task)",
                   "expert-labelled frames")
     for row in stats:
@@ -332,6 +340,96 @@ def export_cmd(checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
     got = onnx_probabilities(onnx_session(out), frame)
     diff = max(float(np.abs(a - b).max()) for a, b in zip(ref, got, strict=True))
     console.print(f"ONNX model written to {out}; largest difference from PyTorch {diff:.2e}")
+
+
+def _backend(workers: int, ray: str | None):
+    from crowdpilot.drive.parallel import Backend
+
+    if ray:
+        return Backend(kind="ray", workers=workers, ray_address=ray)
+    return Backend(kind="local", workers=workers)
+
+
+class _StageProgress:
+    """One progress bar per kind of work, fed by the experiment's (what, done, total) callback."""
+
+    def __init__(self, progress: Progress):
+        self.progress, self.tasks = progress, {}
+
+    def __call__(self, what: str, done: int, total: int) -> None:
+        if what not in self.tasks:
+            self.tasks[what] = self.progress.add_task(what, total=total or None)
+        self.progress.update(self.tasks[what], completed=done, total=total or None)
+
+
+def _experiment(run_dir: Path, config, stages, workers: int, ray: str | None):
+    from crowdpilot.experiment import run_experiment
+
+    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
+               TimeElapsedColumn())
+    with Progress(*columns, console=err) as progress:
+        log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
+        return run_experiment(run_dir, config, _backend(workers, ray), log, _StageProgress(progress), stages)
+
+
+@app.command()
+def demo(
+    run_dir: Path = typer.Argument(Path("crowdpilot-run"), help="run folder (created, or resumed)"),
+    config: str = typer.Option(None, help="a TOML file of overrides, or 'full' for the paper's size"),
+    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
+    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+) -> None:
+    """The paper's experiment: demonstrations, behaviour cloning, learn-from-intervention DAgger,
+    evaluation on the test roads, and the report."""
+    from crowdpilot.experiment import STAGES, load_config, success_summary
+
+    run = _experiment(run_dir, load_config(config), STAGES, workers, ray)
+    for policy, rate in success_summary(run).items():
+        console.print(f"{policy}: {rate:.0%} successful attempts (confronting, crossing)")
+    console.print(f"stages took {run.seconds:.0f} s in all; report: {run.root / 'report' / 'report.html'}")
+
+
+@app.command("evaluate")
+def evaluate_run(
+    run_dir: Path = typer.Argument(..., help="a run folder made by `crowdpilot demo`"),
+    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
+    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+) -> None:
+    """(Re)run the evaluation protocol of a run (finished attempts are reused) and rebuild its report."""
+    from crowdpilot.experiment import open_run
+
+    run = open_run(run_dir)
+    run.reopen("evaluate")
+    _experiment(run_dir, run.cfg, ("evaluate", "report"), workers, ray)
+    console.print(f"evaluation.json and report in {run_dir}/")
+
+
+@app.command()
+def baselines(
+    run_dir: Path = typer.Argument(..., help="a finished run folder made by `crowdpilot demo`"),
+    methods: str = typer.Option("bc,dagger,hg_dagger,sirius", help="comma-separated methods to compare with LfI"),
+    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
+    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+) -> None:
+    """Run the baselines from the run's warm start at the same budget, evaluate them, rebuild the report."""
+    from crowdpilot.experiment import open_run
+
+    run = open_run(run_dir)
+    for stage in ("dagger", "evaluate"):
+        if not run.done(stage):
+            raise CrowdpilotError(f"{run_dir}: stage {stage!r} not finished; run `crowdpilot demo {run_dir}` first")
+    run.set_baselines(tuple(m.strip() for m in methods.split(",") if m.strip()))
+    _experiment(run_dir, run.cfg, ("baselines", "report"), workers, ray)
+    console.print(f"baselines.json and report in {run_dir}/")
+
+
+@app.command()
+def report(run_dir: Path = typer.Argument(..., help="a run folder")) -> None:
+    """Write the run's HTML and Markdown report (figures, tables, clips)."""
+    from crowdpilot.evaluation.report import build_report
+
+    paths = build_report(run_dir)
+    console.print(f"report written to {paths.html} and {paths.markdown}")
 
 
 def main() -> None:

@@ -180,3 +180,19 @@ def test_collection_over_worker_processes_stores_what_a_serial_run_stores(warm_s
             x, y = (s.frames(ep).column(c).to_numpy(zero_copy_only=False) for s in (a, b))
             assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), c
         assert (a.images(ep, "center") == b.images(ep, "center")).all()
+
+
+def test_own_samples_are_raised_to_their_share_and_never_lowered():
+    import torch
+
+    from crowdpilot.learning.dagger import _balanced
+    from crowdpilot.learning.dataset import CachedSamples
+
+    n = 10
+    samples = CachedSamples(torch.zeros(n, 1, 1, 1), torch.zeros(n, dtype=torch.int64), torch.zeros(n),
+                            torch.zeros(n), torch.ones(n), torch.ones(n))
+    own = [False] * 8 + [True] * 2
+    out = _balanced(samples, own, 0.5)
+    assert out.weight[8:].sum() == pytest.approx(out.weight[:8].sum()) and (out.weight[:8] == 1).all()
+    assert (_balanced(samples, own, 0.1).weight == 1).all()  # 2 of 10 is above 0.1 already
+    assert (_balanced(samples, own, 0.0).weight == 1).all()

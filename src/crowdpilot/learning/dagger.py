@@ -20,11 +20,13 @@ the budget, so its expert-labelled frames equal the budget exactly). Every step 
 by source, iteration and seed, checkpoints by name), so a killed run resumes where it stopped
 without losing or duplicating data. ``iterations.json`` records, per iteration, what the paper's
 Fig. 8 shows (frames added to D_h and to each D_g, interventions, expert-labelled frames) and the
-wall time of collection and training.
+wall time of collection and training. Training gives the method's own samples at least
+``interactive_share`` of the loss weight (see :func:`_balanced`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -34,6 +36,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from crowdpilot.config import require
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
@@ -71,6 +74,7 @@ class DaggerConfig:
     sirius_weight: float = 0.2
     label_budget: tuple[int, ...] = ()  # bc: expert-labelled frames to add in iteration 1, 2, ...
     inference: str = "onnx"  # how the learner runs while collecting: "onnx" (ONNX Runtime) or "torch"
+    interactive_share: float = 0.25  # least share of the training weight for the method's own data (0: plain merge)
     scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     regions: tuple[str, ...] = ("train",)
     seed: int = 0
@@ -83,6 +87,8 @@ class DaggerConfig:
                 "at least 1")
         require(self.backtrack_length >= 1, "dagger.backtrack_length", self.backtrack_length, "at least 1")
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
+        require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
+                "within 0..1 (1 excluded)")
         require(self.inference in ("onnx", "torch"), "dagger.inference", self.inference, "onnx or torch")
         require(self.sirius_steps >= 1, "dagger.sirius_steps", self.sirius_steps, "at least 1")
         require(0.0 <= self.sirius_weight <= 1.0, "dagger.sirius_weight", self.sirius_weight, "within 0..1")
@@ -290,6 +296,22 @@ def demonstration_stats(store: EpisodeStore) -> dict:
             "added_d_g": c["d_g"], "interventions": 0, "expert_labelled_frames": c["expert_labelled_frames"]}
 
 
+def _balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSamples:
+    """Raise the weight of the method's own samples to at least ``share`` of the total (never lower it).
+
+    A few hundred relabelled frames beside tens of thousands of demonstrations barely move training
+    (the imbalance Intervention Weighted Regression, Mandlekar et al. 2020, corrects); the same rule
+    applies to every method, so comparisons stay fair.
+    """
+    mask = torch.tensor(own, dtype=torch.bool)
+    w_own, w_rest = float(samples.weight[mask].sum()), float(samples.weight[~mask].sum())
+    if share <= 0 or w_own <= 0 or w_own / (w_own + w_rest) >= share:
+        return samples
+    weight = samples.weight.clone()
+    weight[mask] *= share / (1 - share) * w_rest / w_own
+    return dataclasses.replace(samples, weight=weight)
+
+
 def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path, cfg: DaggerConfig = DaggerConfig(),
                world: WorldConfig = WorldConfig(), augment: AugmentConfig = AugmentConfig(),
                log: Callable[[str], None] = print, cache: dict[str, CachedSamples] | None = None,
@@ -326,10 +348,14 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         for ep in episodes:
             if ep not in cache:
                 cache[ep] = cache_samples(store, [ep], model, augment, seed=cfg.seed + int(ep[3:]))
-        samples = CachedSamples.concat([cache[e] for e in episodes])
+        samples = _balanced(CachedSamples.concat([cache[e] for e in episodes]),
+                            [store.meta(e).get("iteration", 0) >= 1 for e in episodes for _ in range(len(cache[e]))],
+                            cfg.interactive_share)
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))
         t2 = time.perf_counter()
-        log(f"{cfg.method} iteration {i}: trained on {len(samples)} samples ({t2 - t1:.0f} s), last epoch {rows[-1]}")
+        last = rows[-1]
+        log(f"{cfg.method} iteration {i}: trained on {len(samples)} samples ({t2 - t1:.0f} s): meta accuracy "
+            f"{last['meta_acc']:.2f}, steering {last['steer_acc']:.2f}, speed {last['speed_acc']:.2f}")
         stats.append(iteration_stats(store, i, cfg.source) | {"collect_s": round(t1 - t0, 2),
                                                               "train_s": round(t2 - t1, 2)})
         log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))

@@ -1,0 +1,381 @@
+"""The paper's experiment end to end, as resumable stages of one run directory.
+
+Stages, in order (each is skipped when ``run.json`` says it is done, so a rerun reuses finished
+stages and an interrupted one resumes from its own keyed steps):
+
+1. ``collect``: the expert drives ``demo_episodes`` episodes in the training regions (``data/``);
+2. ``bc``: Algorithm 1 trains the warm start (``bc.pt``);
+3. ``dagger``: Algorithm 2 iterates from it (``dagger/policy-00i.pt``, ``dagger/iterations.json``),
+   and ``growth.json`` gets the dataset size per iteration per sub-task;
+4. ``evaluate``: the protocol of :mod:`crowdpilot.evaluation.protocol` on the test roads for
+   every policy (``evaluation.json``, ``attempts.jsonl``, ``clips/``);
+5. ``baselines`` (when ``baselines`` names methods): each runs the same iterations from the same
+   warm start, behaviour cloning at LfI's expert-labelled frames, and is evaluated the same way
+   (``baselines/<method>/``, ``baselines.json``);
+6. ``report``: ``report/report.html`` and ``report/report.md``.
+
+Layout of a run directory::
+
+    RUN/run.json          format_version, the config, library versions, stage timings
+    RUN/data/             the episode store (demonstrations and every method's episodes)
+    RUN/bc.pt  RUN/dagger/  RUN/baselines/  RUN/evaluation.json  RUN/growth.json  RUN/report/
+
+The defaults are the demo's size (about 10 minutes on 2 cores); ``full.toml`` in this package is
+the paper's size (5 iterations, 20 attempts on all four test roads).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from importlib import metadata, resources
+from pathlib import Path
+from typing import Any
+
+from crowdpilot.config import from_mapping, require
+from crowdpilot.drive.parallel import Backend
+from crowdpilot.errors import ConfigError, RunError
+from crowdpilot.evaluation.protocol import SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
+from crowdpilot.learning.augment import AugmentConfig
+from crowdpilot.learning.bc import TrainConfig
+from crowdpilot.learning.dagger import DaggerConfig
+from crowdpilot.learning.methods import METHODS
+from crowdpilot.policy.model import PolicyConfig
+from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+from crowdpilot.sim.world import WorldConfig
+
+FORMAT_VERSION = 1
+STAGES = ("collect", "bc", "dagger", "evaluate", "baselines", "report")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything a run depends on; saved in ``run.json`` and checked when a run is resumed."""
+
+    demo_episodes: int = 20
+    demo_regions: tuple[str, ...] = ("train",)
+    demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
+    pedestrians: int = 12  # background walkers per episode, 0..20
+    seed: int = 0
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2))
+    dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
+        iterations=3, episodes_per_iteration=8, train=TrainConfig(epochs=1)))
+    evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=2))
+    baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
+
+    def __post_init__(self) -> None:
+        require(self.demo_episodes >= 1, "demo_episodes", self.demo_episodes, "at least 1")
+        require(0 <= self.pedestrians <= 20, "pedestrians", self.pedestrians, "within 0..20")
+        require(self.dagger.method == "lfi", "dagger.method", self.dagger.method,
+                "the main run is LfI; name other methods in baselines")
+        from crowdpilot.sim.env import resolve_regions
+        from crowdpilot.sim.regions import get_region
+
+        for name, regions, split in (("demo_regions", self.demo_regions, "train"),
+                                     ("dagger.regions", self.dagger.regions, "train"),
+                                     ("evaluation.roads", self.evaluation.roads, "test")):
+            try:
+                resolved = resolve_regions(list(regions))
+            except ConfigError as exc:
+                raise ConfigError(f"{name}: {exc}") from None
+            for region in resolved:
+                require(get_region(region).split == split, name, region,
+                        f"a {split} region (the test roads are never used for data)")
+        for s in self.demo_scenarios:
+            Scenario.parse(s)
+        others = [k for k in METHODS if k != "lfi"]
+        for m in self.baselines:
+            require(m in others, "baselines", m, f"one of {', '.join(others)}")
+
+    @property
+    def world(self) -> WorldConfig:
+        return WorldConfig(scenario=ScenarioConfig(n_background=self.pedestrians))
+
+
+def load_config(path: str | Path | None) -> ExperimentConfig:
+    """The demo's defaults (``None``), the packaged ``full`` config, or a TOML file's overrides."""
+    if path is None:
+        return ExperimentConfig()
+    if str(path) == "full":
+        text, source = resources.files("crowdpilot").joinpath("full.toml").read_text(), "full.toml"
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"--config {path}: no such file (or use --config full)")
+        text, source = p.read_text(), str(p)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML ({exc})") from None
+    return from_mapping(ExperimentConfig, data, source=source)
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for dist in ("crowdpilot", "torch", "torchvision", "mujoco", "onnxruntime", "pyrvo", "numpy"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def _jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
+class Run:
+    """A run directory: its config and which stages are done (``run.json``)."""
+
+    def __init__(self, root: str | Path, cfg: ExperimentConfig):
+        self.root = Path(root)
+        self.cfg = cfg
+        self.path = self.root / "run.json"
+        config = _jsonable(asdict(cfg))
+        if self.path.exists():
+            try:
+                info = json.loads(self.path.read_text())
+            except json.JSONDecodeError as exc:
+                raise RunError(f"{self.path}: not valid JSON ({exc}); the run is damaged") from None
+            if info.get("format_version") != FORMAT_VERSION:
+                raise RunError(f"{self.path}: format_version={info.get('format_version')!r}, "
+                               f"this crowdpilot reads {FORMAT_VERSION}")
+            if info.get("config") != config:
+                key = _first_difference(info.get("config"), config)
+                raise RunError(f"{self.path}: made with another configuration ({key}); "
+                               f"pass the same --config or choose another run directory")
+            self.info = info
+        else:
+            if self.root.exists() and any(self.root.iterdir()):
+                raise RunError(f"{self.root}: exists and is not a crowdpilot run (no run.json)")
+            self.root.mkdir(parents=True, exist_ok=True)
+            self.info = {"format_version": FORMAT_VERSION, "kind": "crowdpilot-run", "config": config,
+                         "versions": _versions(), "stages": {}}
+            self._save()
+
+    def done(self, stage: str) -> bool:
+        return bool(self.info["stages"].get(stage, {}).get("done"))
+
+    def finish(self, stage: str, seconds: float, **extra: Any) -> None:
+        self.info["stages"][stage] = {"done": True, "seconds": round(seconds, 1), **extra}
+        self._save()
+
+    def reopen(self, stage: str) -> None:
+        """Mark ``stage`` as not done, so the next run of it goes again (reusing its keyed results)."""
+        self.info["stages"].pop(stage, None)
+        self._save()
+
+    def set_baselines(self, methods: tuple[str, ...]) -> None:
+        """Name the methods the run compares (the only config a finished run may change)."""
+        self.cfg = dataclasses.replace(self.cfg, baselines=methods)  # validated here
+        self.info["config"] = _jsonable(asdict(self.cfg))
+        self.reopen("baselines")
+
+    def _save(self) -> None:
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.info, indent=1))
+        tmp.replace(self.path)
+
+    @property
+    def seconds(self) -> float:
+        return sum(s.get("seconds", 0.0) for s in self.info["stages"].values())
+
+
+def open_run(root: str | Path) -> Run:
+    """An existing run with the config it was made with (for ``evaluate``, ``report``, ``baselines``)."""
+    path = Path(root) / "run.json"
+    if not path.exists():
+        raise RunError(f"{root}: not a crowdpilot run (no run.json)")
+    try:
+        config = json.loads(path.read_text())["config"]
+    except (json.JSONDecodeError, KeyError) as exc:
+        raise RunError(f"{path}: damaged ({exc})") from None
+    return Run(root, from_mapping(ExperimentConfig, config, source=str(path)))
+
+
+def _first_difference(a: Any, b: Any, where: str = "config") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                return _first_difference(a.get(k), b.get(k), f"{where}.{k}")
+    return f"{where}: {a!r} there, {b!r} now"
+
+
+Log = Callable[[str], None]
+Progress = Callable[[str, int, int], None]  # (what, done, total)
+
+
+def _store(run: Run):
+    from crowdpilot.data.store import EpisodeStore
+
+    p = run.cfg.policy
+    return EpisodeStore.create(run.root / "data", p.image_width, p.image_height)
+
+
+def stage_collect(run: Run, log: Log, progress: Progress) -> None:
+    from crowdpilot.data.collect import collect_expert
+    from crowdpilot.sim.env import resolve_regions
+
+    cfg = run.cfg
+    store = _store(run)
+    count = [0]
+
+    def frame() -> None:
+        count[0] += 1
+        if count[0] % 50 == 0:
+            progress("expert frames", count[0], 0)
+
+    collect_expert(store, [Scenario.parse(s) for s in cfg.demo_scenarios], resolve_regions(list(cfg.demo_regions)),
+                   cfg.demo_episodes, cfg.seed, cfg.world, on_frame=frame)
+    log(f"collect: {len(store.episode_ids())} demonstrations in {store.root}")
+
+
+def stage_bc(run: Run, log: Log, progress: Progress) -> None:
+    from crowdpilot.learning.bc import new_policy, train_bc
+    from crowdpilot.learning.dataset import cache_samples
+
+    cfg = run.cfg
+    store = _store(run)
+    demos = store.episode_ids()
+    model = new_policy(cfg.policy, cfg.bc.seed)
+    done = [0]
+
+    def episode() -> None:
+        done[0] += 1
+        progress("caching demonstrations", done[0], len(demos))
+
+    samples = cache_samples(store, demos, model, cfg.augment, seed=cfg.seed, on_episode=episode)
+    steps = (len(samples) + cfg.bc.batch_size - 1) // cfg.bc.batch_size
+    rows = train_bc(model, samples, run.root / "bc.pt", cfg.bc, store.fingerprint(demos),
+                    on_batch=lambda e, b: progress(f"behaviour cloning, epoch {e + 1}/{cfg.bc.epochs}", b + 1, steps))
+    last = rows[-1]
+    log(f"bc: {len(samples)} samples, {cfg.bc.epochs} epochs: meta accuracy {last['meta_acc']:.2f}, "
+        f"steering {last['steer_acc']:.2f}, speed {last['speed_acc']:.2f}")
+
+
+def _dagger_growth(store, stats: list[dict]) -> dict:
+    from crowdpilot.labels import SubTask
+    from crowdpilot.learning.dagger import demonstration_stats
+
+    rows, d_h, d_g = [], 0, {g.slug: 0 for g in SubTask}
+    for s in [demonstration_stats(store), *stats]:
+        d_h += s["added_d_h"]
+        for g, n in s["added_d_g"].items():
+            d_g[g] += n
+        rows.append({"iteration": s["iteration"], "d_h": d_h, "d_g": dict(d_g), "added_d_h": s["added_d_h"],
+                     "added_d_g": s["added_d_g"], "interventions": s["interventions"],
+                     "expert_labelled_frames": s["expert_labelled_frames"]})
+    return {"iterations": rows}
+
+
+def _run_method(run: Run, method: str, out: Path, backend: Backend, log: Log, cache: dict,
+                label_budget: tuple[int, ...] = ()) -> list[dict]:
+    from crowdpilot.learning.dagger import run_dagger
+
+    cfg = dataclasses.replace(run.cfg.dagger, method=method, label_budget=label_budget)
+    return run_dagger(_store(run), run.root / "bc.pt", out, cfg, run.cfg.world, run.cfg.augment, log=log,
+                      cache=cache, backend=backend)
+
+
+def stage_dagger(run: Run, log: Log, progress: Progress, backend: Backend) -> None:
+    stats = _run_method(run, "lfi", run.root / "dagger", backend, log, {})
+    (run.root / "growth.json").write_text(json.dumps(_dagger_growth(_store(run), stats), indent=1))
+
+
+def _policies(folder: Path, iterations: int) -> list[tuple[str, int, str]]:
+    return [(f"policy-{i:03d}", i, str(folder / f"policy-{i:03d}.pt")) for i in range(iterations + 1)]
+
+
+def stage_evaluate(run: Run, log: Log, progress: Progress, backend: Backend) -> None:
+    cfg = run.cfg
+    ev = evaluate_policies(_policies(run.root / "dagger", cfg.dagger.iterations), run.root, cfg.evaluation,
+                           cfg.world, backend, on_attempt=lambda d, n: progress("evaluation attempts", d, n))
+    for policy, row in success_table(ev).items():
+        log(f"evaluate: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
+
+
+def _method_success(evaluation: dict, policy: str) -> dict:
+    return success_table(evaluation).get(policy, {})
+
+
+def stage_baselines(run: Run, log: Log, progress: Progress, backend: Backend) -> None:
+    """Every named method from the same warm start; the LfI row is the main run's."""
+    cfg = run.cfg
+    main = json.loads((run.root / "dagger" / "iterations.json").read_text())["iterations"]
+    evaluation = json.loads((run.root / "evaluation.json").read_text())
+    demo_labels = _dagger_growth(_store(run), [])["iterations"][0]["expert_labelled_frames"]
+
+    def rows(stats: list[dict], ev: dict) -> list[dict]:
+        out, total = [], demo_labels
+        for s in stats:
+            total += s["expert_labelled_frames"]
+            collect_s, train_s = s.get("collect_s", 0.0), s.get("train_s", 0.0)
+            out.append({"iteration": s["iteration"], "expert_labelled_frames": s["expert_labelled_frames"],
+                        "cumulative_expert_labelled_frames": total, "interventions": s["interventions"],
+                        "collect_s": collect_s, "train_s": train_s, "wall_s": round(collect_s + train_s, 2),
+                        "success": _method_success(ev, f"policy-{s['iteration']:03d}")})
+        return out
+
+    methods = {"lfi": {"label": METHODS["lfi"].label, "iterations": rows(main, evaluation)}}
+    budget = tuple(s["expert_labelled_frames"] for s in main)
+    cache: dict = {}
+    for name in cfg.baselines:
+        out = run.root / "baselines" / name
+        stats = _run_method(run, name, out, backend, log, cache, budget if name == "bc" else ())
+        protocol = dataclasses.replace(cfg.evaluation, clips_per_policy=0)
+        ev = evaluate_policies(_policies(out, cfg.dagger.iterations)[1:], out, protocol, cfg.world, backend,
+                               clips=False, on_attempt=lambda d, n, name=name: progress(f"{name} attempts", d, n))
+        methods[name] = {"label": METHODS[name].label, "iterations": rows(stats, ev)}
+        last = methods[name]["iterations"][-1]
+        log(f"baselines: {name}: {last['cumulative_expert_labelled_frames']} expert-labelled frames, "
+            + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in last["success"].items()))
+    (run.root / "baselines.json").write_text(json.dumps({"format_version": 1, "methods": methods}, indent=1))
+
+
+def stage_report(run: Run, log: Log, progress: Progress) -> None:
+    from crowdpilot.evaluation.report import build_report
+
+    paths = build_report(run.root)
+    log(f"report: {paths.html}")
+
+
+LOCAL_STAGES = {"collect": stage_collect, "bc": stage_bc, "report": stage_report}
+PARALLEL_STAGES = {"dagger": stage_dagger, "evaluate": stage_evaluate, "baselines": stage_baselines}
+
+
+def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = Backend(),
+                   log: Log = print, progress: Progress = lambda what, done, total: None,
+                   stages: tuple[str, ...] = STAGES) -> Run:
+    """Run (or finish) the named stages of the experiment in ``root``; returns the run."""
+    run = Run(root, cfg)
+    for stage in STAGES:
+        if stage not in stages or (stage == "baselines" and not cfg.baselines):
+            continue
+        if run.done(stage) and stage != "report":
+            log(f"{stage}: done before, reused")
+            continue
+        t0 = time.perf_counter()
+        if stage in ("dagger", "evaluate", "baselines"):
+            PARALLEL_STAGES[stage](run, log, progress, backend)
+        else:
+            LOCAL_STAGES[stage](run, log, progress)
+        run.finish(stage, time.perf_counter() - t0)
+    return run
+
+
+def success_summary(run: Run) -> dict[str, float]:
+    """policy -> successes per attempt over the success scenarios (for the CLI's last lines)."""
+    ev = json.loads((run.root / "evaluation.json").read_text())
+    out = {}
+    for policy, row in success_table(ev).items():
+        cells = [row[s] for s in SUCCESS_SCENARIOS if s in row]
+        n = sum(c["attempts"] for c in cells)
+        out[policy] = sum(c["successes"] for c in cells) / n if n else float("nan")
+    return out
