@@ -66,7 +66,7 @@ class ExperimentConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2))
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=8, train=TrainConfig(epochs=1)))
+        iterations=3, episodes_per_iteration=8, train=TrainConfig(epochs=1, samples_per_epoch=16_384)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=2))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
@@ -100,7 +100,8 @@ class ExperimentConfig:
 
 
 def load_config(path: str | Path | None) -> ExperimentConfig:
-    """The demo's defaults (``None``), the packaged ``full`` config, or a TOML file's overrides."""
+    """The demo's defaults (``None``), the packaged ``full`` config, or a TOML file of overrides of
+    the defaults (tables merge: ``[dagger.train] epochs = 2`` changes only that field)."""
     if path is None:
         return ExperimentConfig()
     if str(path) == "full":
@@ -114,7 +115,15 @@ def load_config(path: str | Path | None) -> ExperimentConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML ({exc})") from None
-    return from_mapping(ExperimentConfig, data, source=source)
+    return from_mapping(ExperimentConfig, _merged(_jsonable(asdict(ExperimentConfig())), data), source=source)
+
+
+def _merged(base: dict, overrides: dict) -> dict:
+    """``overrides`` laid over the defaults table by table, so a file names only what it changes."""
+    out = dict(base)
+    for key, value in overrides.items():
+        out[key] = _merged(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
 
 
 def _versions() -> dict[str, str]:
@@ -212,6 +221,18 @@ Log = Callable[[str], None]
 Progress = Callable[[str, int, int], None]  # (what, done, total)
 
 
+@dataclass
+class Context:
+    """What every stage gets: the run, where to report, where rollouts run, and the sample cache
+    (cached stem features per episode, shared by the stages of one process)."""
+
+    run: Run
+    log: Log
+    progress: Progress
+    backend: Backend
+    cache: dict = field(default_factory=dict)
+
+
 def _store(run: Run):
     from crowdpilot.data.store import EpisodeStore
 
@@ -219,10 +240,11 @@ def _store(run: Run):
     return EpisodeStore.create(run.root / "data", p.image_width, p.image_height)
 
 
-def stage_collect(run: Run, log: Log, progress: Progress) -> None:
+def stage_collect(ctx: Context) -> None:
     from crowdpilot.data.collect import collect_expert
     from crowdpilot.sim.env import resolve_regions
 
+    run, log, progress = ctx.run, ctx.log, ctx.progress
     cfg = run.cfg
     store = _store(run)
     count = [0]
@@ -237,10 +259,11 @@ def stage_collect(run: Run, log: Log, progress: Progress) -> None:
     log(f"collect: {len(store.episode_ids())} demonstrations in {store.root}")
 
 
-def stage_bc(run: Run, log: Log, progress: Progress) -> None:
+def stage_bc(ctx: Context) -> None:
     from crowdpilot.learning.bc import new_policy, train_bc
-    from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.learning.dagger import cache_episodes
 
+    run, log, progress = ctx.run, ctx.log, ctx.progress
     cfg = run.cfg
     store = _store(run)
     demos = store.episode_ids()
@@ -251,7 +274,7 @@ def stage_bc(run: Run, log: Log, progress: Progress) -> None:
         done[0] += 1
         progress("caching demonstrations", done[0], len(demos))
 
-    samples = cache_samples(store, demos, model, cfg.augment, seed=cfg.seed, on_episode=episode)
+    samples = cache_episodes(store, demos, model, cfg.augment, cfg.dagger.seed, ctx.cache, on_episode=episode)
     steps = (len(samples) + cfg.bc.batch_size - 1) // cfg.bc.batch_size
     rows = train_bc(model, samples, run.root / "bc.pt", cfg.bc, store.fingerprint(demos),
                     on_batch=lambda e, b: progress(f"behaviour cloning, epoch {e + 1}/{cfg.bc.epochs}", b + 1, steps))
@@ -275,17 +298,18 @@ def _dagger_growth(store, stats: list[dict]) -> dict:
     return {"iterations": rows}
 
 
-def _run_method(run: Run, method: str, out: Path, backend: Backend, log: Log, cache: dict,
-                label_budget: tuple[int, ...] = ()) -> list[dict]:
+def _run_method(ctx: Context, method: str, out: Path, label_budget: tuple[int, ...] = ()) -> list[dict]:
     from crowdpilot.learning.dagger import run_dagger
 
+    run = ctx.run
     cfg = dataclasses.replace(run.cfg.dagger, method=method, label_budget=label_budget)
-    return run_dagger(_store(run), run.root / "bc.pt", out, cfg, run.cfg.world, run.cfg.augment, log=log,
-                      cache=cache, backend=backend)
+    return run_dagger(_store(run), run.root / "bc.pt", out, cfg, run.cfg.world, run.cfg.augment, log=ctx.log,
+                      cache=ctx.cache, backend=ctx.backend)
 
 
-def stage_dagger(run: Run, log: Log, progress: Progress, backend: Backend) -> None:
-    stats = _run_method(run, "lfi", run.root / "dagger", backend, log, {})
+def stage_dagger(ctx: Context) -> None:
+    run = ctx.run
+    stats = _run_method(ctx, "lfi", run.root / "dagger")
     (run.root / "growth.json").write_text(json.dumps(_dagger_growth(_store(run), stats), indent=1))
 
 
@@ -293,20 +317,22 @@ def _policies(folder: Path, iterations: int) -> list[tuple[str, int, str]]:
     return [(f"policy-{i:03d}", i, str(folder / f"policy-{i:03d}.pt")) for i in range(iterations + 1)]
 
 
-def stage_evaluate(run: Run, log: Log, progress: Progress, backend: Backend) -> None:
+def stage_evaluate(ctx: Context) -> None:
+    run = ctx.run
     cfg = run.cfg
     ev = evaluate_policies(_policies(run.root / "dagger", cfg.dagger.iterations), run.root, cfg.evaluation,
-                           cfg.world, backend, on_attempt=lambda d, n: progress("evaluation attempts", d, n))
+                           cfg.world, ctx.backend, on_attempt=lambda d, n: ctx.progress("evaluation attempts", d, n))
     for policy, row in success_table(ev).items():
-        log(f"evaluate: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
+        ctx.log(f"evaluate: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
 
 
 def _method_success(evaluation: dict, policy: str) -> dict:
     return success_table(evaluation).get(policy, {})
 
 
-def stage_baselines(run: Run, log: Log, progress: Progress, backend: Backend) -> None:
+def stage_baselines(ctx: Context) -> None:
     """Every named method from the same warm start; the LfI row is the main run's."""
+    run, log, progress, backend = ctx.run, ctx.log, ctx.progress, ctx.backend
     cfg = run.cfg
     main = json.loads((run.root / "dagger" / "iterations.json").read_text())["iterations"]
     evaluation = json.loads((run.root / "evaluation.json").read_text())
@@ -325,10 +351,9 @@ def stage_baselines(run: Run, log: Log, progress: Progress, backend: Backend) ->
 
     methods = {"lfi": {"label": METHODS["lfi"].label, "iterations": rows(main, evaluation)}}
     budget = tuple(s["expert_labelled_frames"] for s in main)
-    cache: dict = {}
     for name in cfg.baselines:
         out = run.root / "baselines" / name
-        stats = _run_method(run, name, out, backend, log, cache, budget if name == "bc" else ())
+        stats = _run_method(ctx, name, out, budget if name == "bc" else ())
         protocol = dataclasses.replace(cfg.evaluation, clips_per_policy=0)
         ev = evaluate_policies(_policies(out, cfg.dagger.iterations)[1:], out, protocol, cfg.world, backend,
                                clips=False, on_attempt=lambda d, n, name=name: progress(f"{name} attempts", d, n))
@@ -339,15 +364,15 @@ def stage_baselines(run: Run, log: Log, progress: Progress, backend: Backend) ->
     (run.root / "baselines.json").write_text(json.dumps({"format_version": 1, "methods": methods}, indent=1))
 
 
-def stage_report(run: Run, log: Log, progress: Progress) -> None:
+def stage_report(ctx: Context) -> None:
     from crowdpilot.evaluation.report import build_report
 
-    paths = build_report(run.root)
-    log(f"report: {paths.html}")
+    paths = build_report(ctx.run.root)
+    ctx.log(f"report: {paths.html}")
 
 
-LOCAL_STAGES = {"collect": stage_collect, "bc": stage_bc, "report": stage_report}
-PARALLEL_STAGES = {"dagger": stage_dagger, "evaluate": stage_evaluate, "baselines": stage_baselines}
+STAGE_FUNCTIONS = {"collect": stage_collect, "bc": stage_bc, "dagger": stage_dagger, "evaluate": stage_evaluate,
+                   "baselines": stage_baselines, "report": stage_report}
 
 
 def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = Backend(),
@@ -355,6 +380,7 @@ def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = B
                    stages: tuple[str, ...] = STAGES) -> Run:
     """Run (or finish) the named stages of the experiment in ``root``; returns the run."""
     run = Run(root, cfg)
+    ctx = Context(run, log, progress, backend)
     for stage in STAGES:
         if stage not in stages or (stage == "baselines" and not cfg.baselines):
             continue
@@ -362,10 +388,7 @@ def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = B
             log(f"{stage}: done before, reused")
             continue
         t0 = time.perf_counter()
-        if stage in ("dagger", "evaluate", "baselines"):
-            PARALLEL_STAGES[stage](run, log, progress, backend)
-        else:
-            LOCAL_STAGES[stage](run, log, progress)
+        STAGE_FUNCTIONS[stage](ctx)
         run.finish(stage, time.perf_counter() - t0)
     return run
 

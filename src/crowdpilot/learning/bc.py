@@ -43,10 +43,12 @@ class TrainConfig:
     seed: int = 0
     bf16: bool = True
     one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
+    samples_per_epoch: int = 0  # 0: every sample; else a fresh random subset of this many per epoch
 
     def __post_init__(self) -> None:
         require_positive(self, "train", ("epochs", "batch_size", "lr"))
         require(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must not be negative")
+        require(self.samples_per_epoch >= 0, "train.samples_per_epoch", self.samples_per_epoch, "at least 0")
 
 
 def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
@@ -126,10 +128,12 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
         order = torch.from_numpy(np.random.default_rng(cfg.seed * 1000 + epoch).permutation(n))
+        if cfg.samples_per_epoch:
+            order = order[:cfg.samples_per_epoch]
         model.train()
         totals: dict[str, float] = {}
         t0 = time.perf_counter()
-        steps = (n + cfg.batch_size - 1) // cfg.batch_size
+        steps = (len(order) + cfg.batch_size - 1) // cfg.batch_size
         for b in range(steps):
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):

@@ -51,6 +51,7 @@ from crowdpilot.learning.dataset import CachedSamples, cache_samples
 from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_method, meta_mask
 from crowdpilot.policy.checkpoint import load_checkpoint, read_checkpoint
 from crowdpilot.policy.export import load_driver, onnx_for
+from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
@@ -296,6 +297,19 @@ def demonstration_stats(store: EpisodeStore) -> dict:
             "added_d_g": c["d_g"], "interventions": 0, "expert_labelled_frames": c["expert_labelled_frames"]}
 
 
+def cache_episodes(store: EpisodeStore, episodes: list[str], model: HierarchicalPolicy, augment: AugmentConfig,
+                   seed: int, cache: dict[str, CachedSamples], on_episode: Callable[[], None] | None = None,
+                   ) -> CachedSamples:
+    """The samples of ``episodes``, cached per episode in ``cache`` (episode k's flip noise is drawn
+    from ``seed + k``, so every caller caches the same samples)."""
+    for ep in episodes:
+        if ep not in cache:
+            cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]))
+        if on_episode:
+            on_episode()
+    return CachedSamples.concat([cache[e] for e in episodes])
+
+
 def _balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSamples:
     """Raise the weight of the method's own samples to at least ``share`` of the total (never lower it).
 
@@ -345,10 +359,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         t1 = time.perf_counter()
         log(f"{cfg.method} iteration {i}: {len(new)} new episodes ({t1 - t0:.0f} s)")
         episodes = training_episodes(store, cfg.source, i)
-        for ep in episodes:
-            if ep not in cache:
-                cache[ep] = cache_samples(store, [ep], model, augment, seed=cfg.seed + int(ep[3:]))
-        samples = _balanced(CachedSamples.concat([cache[e] for e in episodes]),
+        samples = _balanced(cache_episodes(store, episodes, model, augment, cfg.seed, cache),
                             [store.meta(e).get("iteration", 0) >= 1 for e in episodes for _ in range(len(cache[e]))],
                             cfg.interactive_share)
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))

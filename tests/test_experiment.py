@@ -1,0 +1,141 @@
+"""`crowdpilot demo` end to end at a tiny size, its resumption, and the one-line errors of bad input."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+TINY = """
+demo_episodes = 4
+demo_scenarios = ["path_following", "crossing"]
+pedestrians = 2
+
+[policy]
+image_width = 64
+image_height = 48
+crop_top = 8
+hidden = 16
+
+[augment]
+side_cameras = false
+flip = false
+
+[bc]
+epochs = 1
+
+[dagger]
+iterations = 2
+episodes_per_iteration = 2
+scenarios = ["path_following", "crossing"]
+
+[dagger.train]
+epochs = 1
+
+[evaluation]
+attempts = 1
+roads = ["test-1", "test-2"]
+scenarios = ["crossing", "path_following"]
+"""
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "crowdpilot.cli", *args], capture_output=True, text=True,
+                          timeout=900)
+
+
+def _one_line_error(res, *fragments):
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.stderr, res.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo")
+    (root / "tiny.toml").write_text(TINY)
+    res = _cli("demo", str(root / "run"), "--config", str(root / "tiny.toml"), "--workers", "2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    return root, res
+
+
+def test_the_demo_runs_every_stage_and_writes_the_report(tiny_run):
+    root, res = tiny_run
+    run = root / "run"
+    info = json.loads((run / "run.json").read_text())
+    assert info["format_version"] == 1 and info["config"]["dagger"]["iterations"] == 2
+    assert [s for s, v in info["stages"].items() if v["done"]] == ["collect", "bc", "dagger", "evaluate", "report"]
+    assert {"torch", "mujoco", "python", "crowdpilot"} <= set(info["versions"])
+    assert all((run / "dagger" / f"policy-00{i}.pt").exists() for i in range(3))
+    evaluation = json.loads((run / "evaluation.json").read_text())
+    assert evaluation["policies"] == ["policy-000", "policy-001", "policy-002"]
+    assert len(evaluation["attempts"]) == 3 * 2 * 2 * 1  # policies x roads x scenarios x attempts
+    assert {a["road"] for a in evaluation["attempts"]} == {"test-1", "test-2"}
+    growth = json.loads((run / "growth.json").read_text())["iterations"]
+    assert [g["iteration"] for g in growth] == [0, 1, 2]
+    assert growth[0]["d_h"] == growth[0]["expert_labelled_frames"] > 0  # the demonstrations
+    assert all(g["d_h"] >= p["d_h"] for p, g in zip(growth, growth[1:], strict=False))
+    html = (run / "report" / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 3 and "<video" in html
+    assert (run / "report" / "report.md").exists()
+    assert "report.html" in res.stdout and "policy-002" in res.stdout
+
+
+def test_a_rerun_reuses_every_finished_stage(tiny_run):
+    root, _ = tiny_run
+    before = (root / "run" / "evaluation.json").read_text()
+    res = _cli("demo", str(root / "run"), "--config", str(root / "tiny.toml"))
+    assert res.returncode == 0, res.stderr[-2000:]
+    for stage in ("collect", "bc", "dagger", "evaluate"):
+        assert f"{stage}: done before, reused" in res.stderr
+    assert (root / "run" / "evaluation.json").read_text() == before
+
+
+def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, tmp_path):
+    root, _ = tiny_run
+    other = tmp_path / "other.toml"
+    other.write_text(TINY.replace("[bc]\nepochs = 1", "[bc]\nepochs = 2"))
+    _one_line_error(_cli("demo", str(root / "run"), "--config", str(other)), "run.json", "config.bc.epochs")
+    # a copy of the run whose warm start is to be redone, with a checkpoint of another network in its place
+    copy = tmp_path / "copy"
+    shutil.copytree(root / "run", copy)
+    info = json.loads((copy / "run.json").read_text())
+    for stage in ("bc", "dagger", "evaluate", "report"):
+        info["stages"].pop(stage)
+    (copy / "run.json").write_text(json.dumps(info))
+    shutil.copyfile(root / "run" / "bc.pt", copy / "keep.pt")
+    code = ("from crowdpilot.learning.bc import new_policy; from crowdpilot.policy.checkpoint import save_checkpoint;"
+            "from crowdpilot.policy.model import PolicyConfig;"
+            f"save_checkpoint({str(copy / 'bc.pt')!r}, new_policy(PolicyConfig(image_height=48, image_width=64, "
+            "crop_top=8, hidden=8)), None, training={'complete': False, 'epoch': 0})")
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+    _one_line_error(_cli("demo", str(copy), "--config", str(root / "tiny.toml")), "bc.pt")
+
+
+@pytest.mark.parametrize("toml, fragments", [
+    ("[bc]\nepoch = 3\n", ("x.toml", "bc", "unknown field 'epoch'")),
+    ("[dagger]\niterations = 0\n", ("x.toml", "dagger.iterations=0")),
+    ("[evaluation]\nroads = [\"test-9\"]\n", ("evaluation.roads", "unknown region 'test-9'")),
+    ("[evaluation]\nroads = [\"train-1\"]\n", ("evaluation.roads='train-1'", "never used for data")),
+    ("baselines = [\"gail\"]\n", ("baselines='gail'",)),
+    ("demo_episodes = [\n", ("x.toml", "not valid TOML")),
+])
+def test_a_bad_config_is_a_one_line_error_naming_it(tmp_path, toml, fragments):
+    (tmp_path / "x.toml").write_text(toml)
+    _one_line_error(_cli("demo", str(tmp_path / "run"), "--config", str(tmp_path / "x.toml")), *fragments)
+    assert not (tmp_path / "run").exists()  # nothing was started
+
+
+def test_missing_or_damaged_run_directories_are_named(tmp_path):
+    _one_line_error(_cli("report", str(tmp_path / "nothing")), "nothing", "run.json")
+    _one_line_error(_cli("evaluate", str(tmp_path / "nothing")), "nothing", "run.json")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.txt").write_text("mine")
+    _one_line_error(_cli("demo", str(tmp_path / "junk")), "junk", "not a crowdpilot run")
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "run.json").write_text('{"format_version": 1, "conf')
+    _one_line_error(_cli("demo", str(tmp_path / "half")), "run.json", "not valid JSON")
+    _one_line_error(_cli("demo", str(tmp_path / "x"), "--config", str(tmp_path / "none.toml")), "none.toml")
