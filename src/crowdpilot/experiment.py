@@ -64,7 +64,7 @@ class ExperimentConfig:
     seed: int = 0
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2))
+    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=32_768))
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=8, train=TrainConfig(epochs=1, samples_per_epoch=16_384)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=2))
