@@ -46,11 +46,12 @@ def _cli(*args):
 
 
 def _one_line_error(res, *fragments):
+    """Exit 2 and one error line (after whatever progress was logged), naming every fragment."""
     assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.stderr, res.stderr
+    errors = [line for line in res.stderr.strip().splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and res.stderr.strip().endswith(errors[0]) and "Traceback" not in res.stderr, res.stderr
     for f in fragments:
-        assert f in lines[0], lines[0]
+        assert f in errors[0], errors[0]
 
 
 @pytest.fixture(scope="module")
@@ -139,3 +140,21 @@ def test_missing_or_damaged_run_directories_are_named(tmp_path):
     (tmp_path / "half" / "run.json").write_text('{"format_version": 1, "conf')
     _one_line_error(_cli("demo", str(tmp_path / "half")), "run.json", "not valid JSON")
     _one_line_error(_cli("demo", str(tmp_path / "x"), "--config", str(tmp_path / "none.toml")), "none.toml")
+
+
+def test_baselines_run_from_the_warm_start_and_join_the_report(tiny_run, tmp_path):
+    root, _ = tiny_run
+    copy = tmp_path / "run"
+    shutil.copytree(root / "run", copy)
+    res = _cli("baselines", str(copy), "--methods", "bc", "--workers", "2")  # the others: test_methods.py
+    assert res.returncode == 0, res.stderr[-3000:]
+    methods = json.loads((copy / "baselines.json").read_text())["methods"]
+    assert list(methods) == ["lfi", "bc"]
+    lfi, bc = methods["lfi"]["iterations"], methods["bc"]["iterations"]
+    assert [r["iteration"] for r in bc] == [0, 1, 2]
+    # behaviour cloning is given exactly the expert-labelled frames LfI used, iteration by iteration
+    assert [r["cumulative_expert_labelled_frames"] for r in bc] == [r["cumulative_expert_labelled_frames"] for r in lfi]
+    assert all(r["wall_s"] > 0 for r in bc[1:]) and set(bc[0]["success"]) == {"crossing", "path_following"}
+    assert json.loads((copy / "run.json").read_text())["config"]["baselines"] == ["bc"]
+    assert "Behaviour cloning" in (copy / "report" / "report.html").read_text()
+    _one_line_error(_cli("baselines", str(copy), "--methods", "gail"), "baselines='gail'")

@@ -181,6 +181,10 @@ def data_info(path: Path = typer.Argument(..., help="episode store folder"),
     for it, c in info["per_iteration"].items():
         table.add_row(str(it), str(c["episodes"]), str(c["frames"]))
     console.print(table)
+    table = Table("episode source (method)", "iteration", "episodes", "frames")
+    for row in info["per_source_iteration"]:
+        table.add_row(row["source"], str(row["iteration"]), str(row["episodes"]), str(row["frames"]))
+    console.print(table)
     for line in info["corrupt"]:
         console.print(f"skipped: {line}", markup=False, highlight=False)
     if info["unfinished"]:

@@ -339,7 +339,12 @@ def stage_baselines(ctx: Context) -> None:
     demo_labels = _dagger_growth(_store(run), [])["iterations"][0]["expert_labelled_frames"]
 
     def rows(stats: list[dict], ev: dict) -> list[dict]:
-        out, total = [], demo_labels
+        # iteration 0, the shared warm start, anchors every method's curve
+        start = {"iteration": 0, "expert_labelled_frames": demo_labels,
+                 "cumulative_expert_labelled_frames": demo_labels, "interventions": 0,
+                 "collect_s": 0.0, "train_s": 0.0, "wall_s": 0.0,
+                 "success": _method_success(evaluation, "policy-000")}
+        out, total = [start], demo_labels
         for s in stats:
             total += s["expert_labelled_frames"]
             collect_s, train_s = s.get("collect_s", 0.0), s.get("train_s", 0.0)

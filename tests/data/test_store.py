@@ -50,10 +50,21 @@ def test_round_trip_of_frames_images_and_meta(tmp_path):
         imgs = store.images(ep, cam)
         assert imgs.shape == (12, H, W, 3)
         want = np.stack([synthetic_images(k)[cam] for k in range(12)])
-        assert np.abs(imgs.astype(int) - want).mean() < 2.0  # H.264 4:4:4 at crf 17: near-lossless
+        assert np.abs(imgs.astype(int) - want).mean() < 1.0  # lossless YUV 4:4:4; RGB<->YUV rounding only
     info = summarize(store)
     assert info["frames"] == 12 and info["per_subtask"]["crossing"]["frames"] == 6
     assert info["per_source"] == {"expert": 12, "learner": 0, "intervention": 1}
+    assert info["per_source_iteration"] == [{"source": "expert", "iteration": 0, "episodes": 1, "frames": 12}]
+
+
+def test_the_same_images_read_back_the_same_however_many_episodes_came_before(tmp_path):
+    # x264 at a lossy crf gave different pixels for the same input depending on the process's history;
+    # the store's lossless default must not
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    ids = [write_episode(store, 20, seed=k) for k in range(5)]
+    first = store.images(ids[0], "center")
+    for ep in ids[1:]:
+        assert np.array_equal(store.images(ep, "center"), first)
 
 
 def test_episode_indices_follow_and_fingerprint_changes(tmp_path):

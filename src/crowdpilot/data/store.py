@@ -315,7 +315,8 @@ class EpisodeStore:
 
 
 def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]:
-    """Counts for ``crowdpilot data info``: episodes and frames per sub-task, source and iteration.
+    """Counts for ``crowdpilot data info``: episodes and frames per sub-task, who drove, iteration, and
+    episode source (the method that recorded it) and iteration.
 
     A corrupt episode raises StoreError naming it, unless ``skip_corrupt``, which lists and skips it.
     """
@@ -324,6 +325,7 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
     per_task = {t.slug: {"episodes": 0, "frames": 0} for t in SubTask}
     per_source = {"expert": 0, "learner": 0, "intervention": 0}
     per_iteration: dict[int, dict[str, int]] = {}
+    per_method: dict[tuple[str, int], dict[str, int]] = {}  # (episode source, iteration)
     corrupt: list[str] = []
     episodes = frames = 0
     for ep in store.episode_ids():
@@ -341,6 +343,10 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
         it = per_iteration.setdefault(int(meta.get("iteration", 0)), {"episodes": 0, "frames": 0})
         it["episodes"] += 1
         it["frames"] += n
+        m = per_method.setdefault((str(meta.get("source", "?")), int(meta.get("iteration", 0))),
+                                  {"episodes": 0, "frames": 0})
+        m["episodes"] += 1
+        m["frames"] += n
         task = np.asarray(table.column("subtask_expert"))
         for t in SubTask:
             k = int(np.sum(task == int(t)))
@@ -352,6 +358,8 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
         per_source["learner"] += int(np.sum(driver == int(Driver.LEARNER)))
         per_source["intervention"] += int(np.sum(np.asarray(table.column("intervention"))))
     return {"episodes": episodes, "frames": frames, "per_subtask": per_task, "per_source": per_source,
-            "per_iteration": dict(sorted(per_iteration.items())), "corrupt": corrupt,
+            "per_iteration": dict(sorted(per_iteration.items())),
+            "per_source_iteration": [{"source": k[0], "iteration": k[1], **v} for k, v in sorted(per_method.items())],
+            "corrupt": corrupt,
             "unfinished": [p.name for p in store.unfinished()], "format_version": store.info["format_version"],
             "fingerprint": store.fingerprint() if not corrupt else None, "duration_s": frames / store.info["fps"]}

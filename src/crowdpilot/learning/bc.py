@@ -117,7 +117,7 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         payload = read_checkpoint(out)
         training = payload.get("training", {})
         if policy_config(payload, out) != model.cfg or payload.get("dataset_fingerprint") != dataset_fingerprint:
-            raise CheckpointError(f"{out}: exists for other data or another config; choose another --out")
+            raise CheckpointError(f"{out}: exists for other data or another config; delete it or write elsewhere")
         model.load_state_dict(payload["state_dict"])
         if training.get("complete"):
             return training.get("log", [])
