@@ -22,6 +22,12 @@ class SubTask(enum.IntEnum):
         return self.name.lower()
 
 
+# the paper's two measures (section V): successful attempts for these sub-tasks...
+SUCCESS_TASKS = (SubTask.CONFRONTING.slug, SubTask.CROSSING.slug)
+# ...and time without intervention for these
+TWI_TASKS = (SubTask.PATH_FOLLOWING.slug, SubTask.PEDESTRIAN_FOLLOWING.slug)
+
+
 class Outcome(enum.StrEnum):
     """How an episode ended: exactly one of these.
 

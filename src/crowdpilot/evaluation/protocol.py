@@ -34,12 +34,11 @@ from crowdpilot.config import require
 from crowdpilot.drive.loop import DriveConfig, Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
+from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS
 from crowdpilot.policy.export import load_driver, onnx_for
-from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.world import WorldConfig
 
-SUCCESS_SCENARIOS = (Scenario.CONFRONTING.value, Scenario.CROSSING.value)
-TWI_SCENARIOS = (Scenario.PATH_FOLLOWING.value, Scenario.PEDESTRIAN_FOLLOWING.value)
+SUCCESS_SCENARIOS, TWI_SCENARIOS = SUCCESS_TASKS, TWI_TASKS  # scenario names equal the sub-task slugs
 FORMAT_VERSION = 1
 
 

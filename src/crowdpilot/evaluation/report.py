@@ -25,11 +25,10 @@ from typing import Any
 
 from crowdpilot.errors import RunError
 from crowdpilot.evaluation import figures
-from crowdpilot.labels import SubTask
+from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS, SubTask
 
 SUBTASKS = tuple(s.slug for s in SubTask)
-SUCCESS_SCENARIOS = (SubTask.CONFRONTING.slug, SubTask.CROSSING.slug)
-TWI_SCENARIOS = (SubTask.PATH_FOLLOWING.slug, SubTask.PEDESTRIAN_FOLLOWING.slug)
+SUCCESS_SCENARIOS, TWI_SCENARIOS = SUCCESS_TASKS, TWI_TASKS
 FORMAT_VERSION = 1
 NONE = "–"
 

@@ -359,8 +359,9 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         t1 = time.perf_counter()
         log(f"{cfg.method} iteration {i}: {len(new)} new episodes ({t1 - t0:.0f} s)")
         episodes = training_episodes(store, cfg.source, i)
-        samples = _balanced(cache_episodes(store, episodes, model, augment, cfg.seed, cache),
-                            [store.meta(e).get("iteration", 0) >= 1 for e in episodes for _ in range(len(cache[e]))],
+        samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache)
+        own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
+        samples = _balanced(samples, [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))],
                             cfg.interactive_share)
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))
         t2 = time.perf_counter()
