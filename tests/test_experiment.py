@@ -45,6 +45,21 @@ def _cli(*args):
                           timeout=900)
 
 
+class _Result:
+    def __init__(self, returncode, stderr):
+        self.returncode, self.stderr = returncode, stderr
+
+
+def _main(capsys, monkeypatch, *args):
+    """The CLI's ``main`` in this process (for quick failures), as a subprocess-like result."""
+    from crowdpilot.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["crowdpilot", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    return _Result(exit_info.value.code, capsys.readouterr().err)
+
+
 def _one_line_error(res, *fragments):
     """Exit 2 and one error line (after whatever progress was logged), naming every fragment."""
     assert res.returncode == 2, res.stderr
@@ -124,22 +139,27 @@ def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, 
     ("baselines = [\"gail\"]\n", ("baselines='gail'",)),
     ("demo_episodes = [\n", ("x.toml", "not valid TOML")),
 ])
-def test_a_bad_config_is_a_one_line_error_naming_it(tmp_path, toml, fragments):
+def test_a_bad_config_is_a_one_line_error_naming_it(tmp_path, capsys, monkeypatch, toml, fragments):
     (tmp_path / "x.toml").write_text(toml)
-    _one_line_error(_cli("demo", str(tmp_path / "run"), "--config", str(tmp_path / "x.toml")), *fragments)
+    res = _main(capsys, monkeypatch, "demo", str(tmp_path / "run"), "--config", str(tmp_path / "x.toml"))
+    _one_line_error(res, *fragments)
     assert not (tmp_path / "run").exists()  # nothing was started
 
 
-def test_missing_or_damaged_run_directories_are_named(tmp_path):
-    _one_line_error(_cli("report", str(tmp_path / "nothing")), "nothing", "run.json")
-    _one_line_error(_cli("evaluate", str(tmp_path / "nothing")), "nothing", "run.json")
+def test_missing_or_damaged_run_directories_are_named(tmp_path, capsys, monkeypatch):
+    def cli(*args):
+        return _main(capsys, monkeypatch, *args)
+
+    _one_line_error(cli("report", str(tmp_path / "nothing")), "nothing", "run.json")
+    _one_line_error(cli("evaluate", str(tmp_path / "nothing")), "nothing", "run.json")
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("mine")
-    _one_line_error(_cli("demo", str(tmp_path / "junk")), "junk", "not a crowdpilot run")
+    _one_line_error(cli("demo", str(tmp_path / "junk")), "junk", "not a crowdpilot run")
     (tmp_path / "half").mkdir()
     (tmp_path / "half" / "run.json").write_text('{"format_version": 1, "conf')
-    _one_line_error(_cli("demo", str(tmp_path / "half")), "run.json", "not valid JSON")
-    _one_line_error(_cli("demo", str(tmp_path / "x"), "--config", str(tmp_path / "none.toml")), "none.toml")
+    _one_line_error(cli("demo", str(tmp_path / "half")), "run.json", "not valid JSON")
+    _one_line_error(cli("demo", str(tmp_path / "x"), "--config", str(tmp_path / "none.toml")), "none.toml")
+    assert (tmp_path / "junk" / "notes.txt").read_text() == "mine" and not (tmp_path / "x").exists()
 
 
 def test_baselines_run_from_the_warm_start_and_join_the_report(tiny_run, tmp_path):
