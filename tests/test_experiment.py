@@ -162,6 +162,7 @@ def test_missing_or_damaged_run_directories_are_named(tmp_path, capsys, monkeypa
     assert (tmp_path / "junk" / "notes.txt").read_text() == "mine" and not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow  # stage_baselines also runs in benchmarks/compare_methods.py; the methods in test_methods.py
 def test_baselines_run_from_the_warm_start_and_join_the_report(tiny_run, tmp_path):
     root, _ = tiny_run
     copy = tmp_path / "run"
