@@ -71,6 +71,21 @@ def _expert_target(frame: Frame, tick: Tick) -> None:
     frame.target_steer_deg, frame.target_speed_mps = tick.expert_action
 
 
+def _label_around_interventions(queue: LearnerQueue, frames: list[Frame], tick: Tick,
+                                relabel: Callable[[list[Frame], Tick], None]) -> None:
+    """What LfI and its Sirius-style ablation share: learner steps queue up; at an intervention
+    ``relabel`` treats the queued steps, the intervention frame gets a*, and the queue empties;
+    frames the expert drove get its action."""
+    if tick.intervention:
+        relabel(frames, tick)
+        _expert_target(frames[-1], tick)
+        queue.clear()
+    elif tick.driver is Driver.EXPERT:
+        _expert_target(frames[-1], tick)
+    else:
+        queue.push(Queued(tick.index, tick.learner.steer_deg, tick.learner.speed_mps))
+
+
 class Backtracking(Labeller):
     """LfI: at an intervention, a* for its frame and Backtrack(delta, a*) for the queued steps;
     with ``takeover="return"`` the expert's corrective steps after it are labelled with its actions."""
@@ -80,18 +95,13 @@ class Backtracking(Labeller):
         self.length, self.weight = length, weight
 
     def __call__(self, frames: list[Frame], tick: Tick) -> None:
-        frame = frames[-1]
-        if tick.intervention:
-            learner = (tick.learner.steer_deg, tick.learner.speed_mps)
-            for index, steer, speed in backtrack(self.queue.items(), learner, tick.expert_action, self.weight,
-                                                 self.length):
-                frames[index].target_steer_deg, frames[index].target_speed_mps = steer, speed
-            _expert_target(frame, tick)
-            self.queue.clear()
-        elif tick.driver is Driver.EXPERT:
-            _expert_target(frame, tick)
-        else:
-            self.queue.push(Queued(tick.index, tick.learner.steer_deg, tick.learner.speed_mps))
+        _label_around_interventions(self.queue, frames, tick, self._relabel)
+
+    def _relabel(self, frames: list[Frame], tick: Tick) -> None:
+        learner = (tick.learner.steer_deg, tick.learner.speed_mps)
+        for index, steer, speed in backtrack(self.queue.items(), learner, tick.expert_action, self.weight,
+                                             self.length):
+            frames[index].target_steer_deg, frames[index].target_speed_mps = steer, speed
 
 
 class DownWeighting(Labeller):
@@ -103,17 +113,12 @@ class DownWeighting(Labeller):
         self.weight = weight
 
     def __call__(self, frames: list[Frame], tick: Tick) -> None:
-        frame = frames[-1]
-        if tick.intervention:
-            for q in self.queue.items():
-                f = frames[q.frame]
-                f.target_steer_deg, f.target_speed_mps, f.weight = q.steer_deg, q.speed_mps, self.weight
-            _expert_target(frame, tick)
-            self.queue.clear()
-        elif tick.driver is Driver.EXPERT:
-            _expert_target(frame, tick)
-        else:
-            self.queue.push(Queued(tick.index, tick.learner.steer_deg, tick.learner.speed_mps))
+        _label_around_interventions(self.queue, frames, tick, self._relabel)
+
+    def _relabel(self, frames: list[Frame], tick: Tick) -> None:
+        for q in self.queue.items():
+            f = frames[q.frame]
+            f.target_steer_deg, f.target_speed_mps, f.weight = q.steer_deg, q.speed_mps, self.weight
 
 
 class ExpertSegments(Labeller):
