@@ -6,8 +6,9 @@ Prints, in one run:
   frozen stem (run once per sample, when features are cached), counted by torch's FlopCounterMode;
 - measured samples/s for caching and for training, and their ratio to the limit the matmul rate
   sets (the goal is at least half);
-- batch-1 inference latency on one centre frame, PyTorch eager and ONNX Runtime (2 threads),
-  p50 and p99;
+- batch-1 inference latency on one centre frame (p50, p99, and the first call, which compiles for
+  torch-compile) for each runtime of :mod:`crowdpilot.policy.runtime`: eager float32, eager
+  bfloat16 (folded batch norm, channels-last), TorchInductor, ONNX Runtime;
 - peak resident memory of the process.
 
     python benchmarks/train_speed.py [--samples 4096] [--threads 2]
@@ -37,6 +38,18 @@ def matmul_gflops(dtype: torch.dtype, n: int = 1024, reps: int = 20) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
+def timed(fn, n: int) -> list[float]:
+    """Seconds per call of ``fn`` over ``n`` calls, after 10 warm-up calls."""
+    for _ in range(10):
+        fn()
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return times
+
+
 def flops(fn, *args) -> int:
     with FlopCounterMode(display=False) as counter:
         fn(*args)
@@ -55,6 +68,7 @@ def main() -> None:
     from crowdpilot.learning.dataset import CachedSamples
     from crowdpilot.policy.export import export_onnx, onnx_session
     from crowdpilot.policy.model import PolicyConfig
+    from crowdpilot.policy.runtime import TorchPolicy
 
     cfg = PolicyConfig()
     model = new_policy(cfg)
@@ -92,24 +106,17 @@ def main() -> None:
 
     model.eval()
     frame = frames[0].numpy()
-    times = []
-    with torch.no_grad():
+    latency = {}
+    for runtime in ("torch", "torch-bf16", "torch-compile"):
+        policy = TorchPolicy(model, runtime)
         x = torch.from_numpy(frame)[None]
-        for _ in range(10):
-            model(x)
-        for _ in range(200):
-            t = time.perf_counter()
-            model(x)
-            times.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        policy.probabilities(x)  # torch-compile compiles here
+        first = time.perf_counter() - t
+        latency[runtime] = (first, timed(lambda p=policy, x=x: p.probabilities(x), 300))
     with tempfile.TemporaryDirectory() as tmp:
         session = onnx_session(export_onnx(model, f"{tmp}/p.onnx"), threads=args.threads)
-        ort_times = []
-        for _ in range(10):
-            session.run(None, {"frames": frame[None]})
-        for _ in range(500):
-            t = time.perf_counter()
-            session.run(None, {"frames": frame[None]})
-            ort_times.append(time.perf_counter() - t)
+        latency["onnx"] = (0.0, timed(lambda: session.run(None, {"frames": frame[None]}), 500))
 
     def pct(ts, q):
         return 1e3 * float(np.percentile(ts, q))
@@ -117,9 +124,11 @@ def main() -> None:
     print(f"matmul: fp32 {fp32:.0f} GFLOP/s, bf16 {bf16:.0f} GFLOP/s ({args.threads} threads)")
     print(f"FLOPs per sample: stem {stem_flops / 1e6:.0f} M (once, cached), trunk+heads {head_flops / 1e6:.0f} M fwd; "
           f"cache {feats[0].numel() * 2 / 1024:.0f} KiB per sample (float16)")
-    print(f"inference batch 1, {cfg.image_width}x{cfg.image_height}: PyTorch p50 {pct(times, 50):.2f} ms "
-          f"p99 {pct(times, 99):.2f} ms; ONNX Runtime p50 {pct(ort_times, 50):.2f} ms p99 {pct(ort_times, 99):.2f} ms "
-          f"(median ratio {statistics.median(times) / statistics.median(ort_times):.1f}x)")
+    reference = statistics.median(latency["torch"][1])
+    for runtime, (first, ts) in latency.items():
+        print(f"inference batch 1, {cfg.image_width}x{cfg.image_height}, {runtime:13s}: p50 {pct(ts, 50):5.2f} ms, "
+              f"p99 {pct(ts, 99):5.2f} ms, first call {first:5.1f} s "
+              f"({reference / statistics.median(ts):.1f}x eager float32)")
     print(f"peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB "
           f"({n} cached samples)")
 

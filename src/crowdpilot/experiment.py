@@ -66,8 +66,8 @@ class ExperimentConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=32_768))
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=8, train=TrainConfig(epochs=1, samples_per_epoch=16_384)))
-    evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=2))
+        iterations=3, episodes_per_iteration=24, train=TrainConfig(epochs=1, samples_per_epoch=16_384)))
+    evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=4))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
     def __post_init__(self) -> None:

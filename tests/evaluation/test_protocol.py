@@ -47,6 +47,17 @@ def test_an_attempt_nobody_takes_over_is_censored_at_its_length(straight_region)
     assert rec["metrics"]["collision"] is False
 
 
+def test_in_an_attempt_the_meta_controller_picks_the_head_that_acts(straight_region, monkeypatch):
+    """No mu* from the expert reaches the policy on a test road (it does while collecting)."""
+    person_ahead(monkeypatch)
+    env = _env(straight_region)
+    given = []
+    learner = StraightLearner()
+    drive_attempt(env, lambda frame, g: given.append(g) or learner(frame, g), _attempt(straight_region))
+    env.close()
+    assert len(given) > 40 and set(given) == {None}
+
+
 def test_attempts_are_planned_with_the_same_people_for_every_policy():
     cfg = ProtocolConfig(roads=("test-1", "test-2"), attempts=3, scenarios=("crossing", "path_following"))
     jobs = plan_attempts([("policy-000", 0, "a.pt"), ("policy-001", 1, "b.pt")], cfg)

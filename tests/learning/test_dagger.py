@@ -61,6 +61,23 @@ def test_d_h_grows_only_on_meta_disagreement(straight_region, tmp_path):
     assert stats["expert_labelled_frames"] == 15
 
 
+def test_collection_hands_the_learner_mu_star_and_unassisted_driving_does_not(straight_region):
+    env = CampusEnv(scenario="path_following", region=straight_region, camera=CameraRig(width=32, height=24),
+                    world=WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=2.0))
+    given = {}
+    for assist in (True, False):
+        learner = StraightLearner(wrong=SubTask.CROSSING)
+        calls = given.setdefault(assist, [])
+        ticks = []
+        drive_episode(env, 0, ScriptedExpert(), lambda frame, g, c=calls, lr=learner: c.append(g) or lr(frame, g),
+                      DriveConfig(assist_subtask=assist), ticks.append)
+        # D_h marking is the same either way: mu's own choice against mu*
+        assert sum(t.meta_disagrees for t in ticks) == len(ticks) // 2
+    env.close()
+    assert set(given[True]) == {SubTask.PATH_FOLLOWING} and set(given[False]) == {None}
+    assert len(given[True]) == len(given[False]) == 20
+
+
 def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
     import json
 

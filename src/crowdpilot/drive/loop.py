@@ -7,8 +7,10 @@ handed to ``on_tick`` (a recorder) as a :class:`Tick`.
 
 Choices, as Algorithm 2 leaves them open:
 
-- when the meta-controller disagrees with ``mu*``, the step's action comes from the head of
-  ``mu*`` (the expert's sub-task is used), and the tick is marked for D_h;
+- when the meta-controller disagrees with ``mu*``, the tick is marked for D_h and, while
+  collecting (``assist_subtask``), the step's action comes from the head of ``mu*`` (the
+  expert's sub-task is used); in evaluation (``assist_subtask=False``) the policy acts with the
+  sub-task its own meta-controller chose, as on the road, and the gate judges the result;
 - ``takeover="restart"`` (the paper's "go to line 3"): after the expert's corrective action the
   episode ends; ``"return"``: the expert keeps control for ``correction_s`` and hands back.
 
@@ -38,6 +40,7 @@ class DriveConfig:
     correction_s: float = 1.0
     gate: bool = True  # the expert may take over
     beta: float = 0.0  # per-step probability that the expert's action is executed (DAgger's mixture)
+    assist_subtask: bool = True  # act with mu*'s head where mu disagrees (collection); False: mu's own
 
     def __post_init__(self) -> None:
         require(self.takeover in ("restart", "return"), "drive.takeover", self.takeover, "restart or return")
@@ -82,7 +85,8 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
         out, disagrees, intervention = None, False, False
         if learner is not None:
             # one forward pass: mu's choice, and the action of mu*'s head (mu's own when they agree)
-            out = learner(obs["center"], mu_star)
+            # or, unassisted, of the head mu chose
+            out = learner(obs["center"], mu_star if cfg.assist_subtask else None)
             disagrees = out.subtask != mu_star
         if driver is Driver.LEARNER and cfg.gate:
             verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)

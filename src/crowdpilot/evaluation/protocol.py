@@ -4,7 +4,9 @@ expert watching.
 A *road* is a test region with its layout fixed (``layout_seed``): the same route, trees and
 objects on every attempt, new people each time. On every attempt the policy drives from the centre
 camera through the drive loop while the scripted expert's gate watches, as the human did in the
-paper; the first takeover ends the attempt (``takeover="restart"``).
+paper; the first takeover ends the attempt (``takeover="restart"``). The policy is the whole
+hierarchy: its meta-controller picks the head that acts (no ``mu*`` from the expert), so a wrong
+sub-task shows as the mistake it leads to.
 
 - **Successful attempt** (confronting, crossing): the episode ends in ``success`` — the walker was
   passed, or the crosser yielded to, and the route end reached — with no collision and no takeover.
@@ -35,7 +37,8 @@ from crowdpilot.drive.loop import DriveConfig, Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
 from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS
-from crowdpilot.policy.export import load_driver, onnx_for
+from crowdpilot.policy.export import onnx_for
+from crowdpilot.policy.runtime import INFERENCE, load_driver
 from crowdpilot.sim.world import WorldConfig
 
 SUCCESS_SCENARIOS, TWI_SCENARIOS = SUCCESS_TASKS, TWI_TASKS  # scenario names equal the sub-task slugs
@@ -53,7 +56,7 @@ class ProtocolConfig:
     layout_seed: int = 7
     walking_speed_mps: float = 1.3
     clips_per_policy: int = 1  # the first attempt of the first success scenario on the first road
-    inference: str = "onnx"  # "onnx" (ONNX Runtime, the deployment path) or "torch" (eager PyTorch)
+    inference: str = "onnx"  # a runtime of crowdpilot.policy.runtime: onnx, torch, torch-bf16, torch-compile
 
     def __post_init__(self) -> None:
         require(self.attempts >= 1, "evaluation.attempts", self.attempts, "at least 1")
@@ -62,7 +65,8 @@ class ProtocolConfig:
         for s in self.scenarios:
             require(s in SUCCESS_SCENARIOS + TWI_SCENARIOS, "evaluation.scenarios", s,
                     f"one of {', '.join(SUCCESS_SCENARIOS + TWI_SCENARIOS)}")
-        require(self.inference in ("onnx", "torch"), "evaluation.inference", self.inference, "onnx or torch")
+        require(self.inference in INFERENCE, "evaluation.inference", self.inference,
+                f"one of {', '.join(INFERENCE)}")
         require(self.clips_per_policy >= 0, "evaluation.clips_per_policy", self.clips_per_policy, "at least 0")
 
     def resolved_roads(self) -> tuple[str, ...]:
@@ -125,6 +129,9 @@ class _ClipRecorder:
         self.writer.close()
 
 
+UNASSISTED = DriveConfig(takeover="restart", assist_subtask=False)
+
+
 def run_attempt(job: Attempt) -> dict:
     """Drive one attempt in this worker (its env and policy cached); returns its record."""
     learner, cfg = worker_cache(("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.inference),
@@ -149,7 +156,7 @@ def drive_attempt(env, learner, job: Attempt) -> dict:
             clip(tick)
 
     try:
-        final = drive_episode(env, job.seed, expert, learner, DriveConfig(takeover="restart"), on_tick,
+        final = drive_episode(env, job.seed, expert, learner, UNASSISTED, on_tick,
                               options={"scenario": job.scenario, "region": job.road, "layout_seed": job.layout_seed})
     finally:
         if clip:

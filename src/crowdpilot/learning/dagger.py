@@ -50,8 +50,9 @@ from crowdpilot.learning.bc import TrainConfig, train_bc
 from crowdpilot.learning.dataset import CachedSamples, cache_samples
 from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_method, meta_mask
 from crowdpilot.policy.checkpoint import load_checkpoint, read_checkpoint
-from crowdpilot.policy.export import load_driver, onnx_for
+from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.model import HierarchicalPolicy
+from crowdpilot.policy.runtime import INFERENCE, load_driver
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
@@ -74,8 +75,8 @@ class DaggerConfig:
     sirius_steps: int = 15
     sirius_weight: float = 0.2
     label_budget: tuple[int, ...] = ()  # bc: expert-labelled frames to add in iteration 1, 2, ...
-    inference: str = "onnx"  # how the learner runs while collecting: "onnx" (ONNX Runtime) or "torch"
-    interactive_share: float = 0.25  # least share of the training weight for the method's own data (0: plain merge)
+    inference: str = "onnx"  # the learner's runtime while collecting (crowdpilot.policy.runtime)
+    interactive_share: float = 0.0  # least share of the training weight for the method's own data (0: plain merge)
     scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     regions: tuple[str, ...] = ("train",)
     seed: int = 0
@@ -90,7 +91,7 @@ class DaggerConfig:
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
                 "within 0..1 (1 excluded)")
-        require(self.inference in ("onnx", "torch"), "dagger.inference", self.inference, "onnx or torch")
+        require(self.inference in INFERENCE, "dagger.inference", self.inference, f"one of {', '.join(INFERENCE)}")
         require(self.sirius_steps >= 1, "dagger.sirius_steps", self.sirius_steps, "at least 1")
         require(0.0 <= self.sirius_weight <= 1.0, "dagger.sirius_weight", self.sirius_weight, "within 0..1")
         require(0.0 <= self.dagger_beta0 <= 1.0, "dagger.dagger_beta0", self.dagger_beta0, "within 0..1")

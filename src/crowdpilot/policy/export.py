@@ -81,16 +81,3 @@ class OnnxPolicy:
 
         meta, steer, speed = onnx_probabilities(self.session, np.ascontiguousarray(frame))
         return decide(meta[0], steer[0], speed[0], self.bins, self.decode, subtask)
-
-
-def load_driver(checkpoint: str | Path, inference: str = "onnx"):
-    """(learner, policy config) of a checkpoint for the drive loop: ``learner(frame, subtask)`` runs
-    ONNX Runtime on one thread (``"onnx"``, exporting the checkpoint when needed) or eager PyTorch."""
-    from crowdpilot.policy.checkpoint import load_checkpoint, policy_config, read_checkpoint
-    from crowdpilot.policy.model import act
-
-    if inference == "onnx":
-        cfg = policy_config(read_checkpoint(checkpoint), checkpoint)
-        return OnnxPolicy(onnx_for(checkpoint), cfg.bins), cfg
-    model = load_checkpoint(checkpoint)[0]
-    return (lambda frame, subtask: act(model, frame, subtask=subtask)), model.cfg

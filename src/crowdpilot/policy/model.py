@@ -129,7 +129,10 @@ class HierarchicalPolicy(nn.Module):
 
     def heads(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Logits from stem features (B, C, h, w)."""
-        z = self.trunk(features)
+        return self.head_logits(self.trunk(features))
+
+    def head_logits(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Logits from the pooled trunk output (B, feature_dim)."""
         b, bins = z.shape[0], self.cfg.bins
         out = self.task_out(self.tasks(z).unsqueeze(-1)).view(b, N_TASKS, bins.n_steer + bins.n_speed)
         return self.meta(z), out[..., : bins.n_steer], out[..., bins.n_steer:]

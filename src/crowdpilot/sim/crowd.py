@@ -23,6 +23,7 @@ SHIRTS: tuple[RGB, ...] = (
 )
 TROUSERS: tuple[RGB, ...] = ((0.12, 0.14, 0.25), (0.20, 0.20, 0.20), (0.45, 0.40, 0.32), (0.30, 0.35, 0.55),
                              (0.08, 0.08, 0.08))
+HAIRS: tuple[RGB, ...] = ((0.05, 0.04, 0.03), (0.18, 0.11, 0.06), (0.10, 0.08, 0.07))
 SKINS: tuple[RGB, ...] = ((0.93, 0.78, 0.65), (0.80, 0.60, 0.45), (0.58, 0.40, 0.28), (0.40, 0.27, 0.18))
 
 
@@ -37,6 +38,17 @@ class PedestrianSpec:
     shirt_rgb: RGB
     trousers_rgb: RGB
     skin_rgb: RGB
+
+    @property
+    def hair_rgb(self) -> RGB:
+        """Dark hair on the back of the head: with the backpack, what tells a back from a face."""
+        return HAIRS[int(self.height_m * 1000) % len(HAIRS)]
+
+    @property
+    def backpack_rgb(self) -> RGB:
+        """A backpack that stands out from the shirt (dark on a light shirt, light on a dark one)."""
+        r, g, b = self.shirt_rgb
+        return (0.08, 0.08, 0.10) if 0.3 * r + 0.59 * g + 0.11 * b > 0.35 else (0.78, 0.76, 0.70)
 
 
 def random_pedestrian(rng: np.random.Generator, speed_range_mps: tuple[float, float] = (0.8, 1.6),

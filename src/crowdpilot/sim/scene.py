@@ -219,6 +219,11 @@ def _pedestrian_xml(i: int, p: PedestrianSpec, xy: np.ndarray) -> str:
         f'<geom type="ellipsoid" size="{0.11 * h / 1.7:.3f} {0.8 * p.radius_m:.3f} {torso_rz:.3f}" '
         f'pos="0 0 {hip + torso_rz - 0.04:.3f}" rgba="{_rgba(p.shirt_rgb)}"/>'
         f'<geom type="sphere" size="{head_r:.3f}" pos="0 0 {h - head_r:.3f}" rgba="{_rgba(p.skin_rgb)}"/>'
+        # the body faces +x (its walking direction): hair and a backpack show its back, a face its front
+        f'<geom type="sphere" size="{1.04 * head_r:.3f}" pos="{-0.3 * head_r:.3f} 0 {h - 0.85 * head_r:.3f}" '
+        f'rgba="{_rgba(p.hair_rgb)}"/>'
+        f'<geom type="box" size="{0.05 * h / 1.7:.3f} {0.6 * p.radius_m:.3f} {0.75 * torso_rz:.3f}" '
+        f'pos="{-0.14 * h / 1.7:.3f} 0 {hip + 1.15 * torso_rz:.3f}" rgba="{_rgba(p.backpack_rgb)}"/>'
         f"{legs}</body>"
     )
 

@@ -1,0 +1,106 @@
+"""How a checkpoint runs for inference: one centre frame in, one :class:`PolicyOutput` out.
+
+Four runtimes, named in configs as ``inference``:
+
+- ``"onnx"``: the exported graph under ONNX Runtime (:mod:`crowdpilot.policy.export`), the
+  deployment path and the rollouts' default;
+- ``"torch"``: eager PyTorch in float32, the reference every other runtime is checked against;
+- ``"torch-bf16"``: eager PyTorch for a CPU with bfloat16 units (AVX512-BF16, AMX): batch norm
+  folded into the convolutions, which run as oneDNN modules with prepacked bfloat16 weights
+  (re-laying weights out on every call is what makes plain eager convolutions slow at batch 1);
+  the input normalisation, pooling and heads stay float32; probabilities stay within ~1e-2 of
+  ``"torch"``. Refused with a clear message on a CPU without bfloat16 support;
+- ``"torch-compile"``: the float32 model through ``torch.compile`` (TorchInductor, weights frozen)
+  under bfloat16 autocast; the first call compiles (about half a minute here), so it suits a
+  long-running process (the robot), not short rollout workers.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from crowdpilot.policy.model import HierarchicalPolicy, decide
+
+INFERENCE = ("onnx", "torch", "torch-bf16", "torch-compile")
+
+
+class _Bf16Graph(nn.Module):
+    """The policy's convolutions as oneDNN (MKL-DNN) modules with folded batch norm and prepacked
+    bfloat16 weights (``torch.utils.mkldnn``); pooling and the small heads stay float32."""
+
+    def __init__(self, model: HierarchicalPolicy):
+        super().__init__()
+        from torch.fx.experimental.optimization import fuse
+        from torch.utils import mkldnn
+
+        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            raise ValueError("runtime torch-bf16 needs a CPU with bfloat16 support (AVX512-BF16 or AMX); "
+                             "use torch or onnx")
+        model = copy.deepcopy(model).eval()
+        self.model = model
+        body = nn.Sequential(*(m for m in model.trunk if not isinstance(m, nn.AdaptiveAvgPool2d | nn.Flatten)))
+        with warnings.catch_warnings():  # torch.utils.mkldnn's modules are TorchScript (deprecated in 2.14)
+            warnings.simplefilter("ignore", FutureWarning)
+            self.convs = mkldnn.to_mkldnn(nn.Sequential(fuse(model.stem), fuse(body)), torch.bfloat16)
+        model.stem, model.trunk = nn.Identity(), nn.Identity()  # kept: preprocess and the heads
+        try:
+            with torch.no_grad():
+                self(torch.zeros(1, model.cfg.image_height, model.cfg.image_width, 3, dtype=torch.uint8))
+        except RuntimeError as exc:
+            raise ValueError(f"runtime torch-bf16 cannot run backbone {model.cfg.backbone!r} "
+                             f"({str(exc).splitlines()[0]}); use torch or onnx") from None
+
+    def forward(self, frames: torch.Tensor):
+        x = self.model.preprocess(frames).to_mkldnn(torch.bfloat16)
+        z = self.convs(x).to_dense().float().mean((2, 3))  # the trunk's global average pool
+        return self.model.head_logits(z)
+
+
+class TorchPolicy:
+    """A checkpoint's model under PyTorch, called like the drive loop's learner:
+    ``policy(frame, subtask) -> PolicyOutput``; ``probabilities(frames)`` gives the three
+    distributions for a uint8 (B, H, W, 3) batch."""
+
+    def __init__(self, model: HierarchicalPolicy, runtime: str = "torch", decode: str = "peak"):
+        if runtime not in INFERENCE[1:]:
+            raise ValueError(f"unknown PyTorch runtime {runtime!r} (known: {', '.join(INFERENCE[1:])})")
+        model = model.eval()
+        self.bins, self.decode, self.runtime = model.cfg.bins, decode, runtime
+        if runtime == "torch-bf16":
+            self.graph: nn.Module = _Bf16Graph(model)
+        elif runtime == "torch-compile":
+            import torch._inductor.config as inductor
+
+            inductor.freezing = True  # weights are constants of the compiled graph
+            self.graph = torch.compile(model)
+        else:
+            self.graph = model
+
+    @torch.inference_mode()
+    def probabilities(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.runtime == "torch-compile"):
+            meta, steer, speed = self.graph(frames)
+        return meta.float().softmax(-1), steer.float().softmax(-1), speed.float().softmax(-1)
+
+    def __call__(self, frame: np.ndarray, subtask=None):
+        meta, steer, speed = self.probabilities(torch.as_tensor(np.ascontiguousarray(frame)).unsqueeze(0))
+        return decide(meta[0].numpy(), steer[0].numpy(), speed[0].numpy(), self.bins, self.decode, subtask)
+
+
+def load_driver(checkpoint: str | Path, inference: str = "onnx"):
+    """(learner, policy config) of a checkpoint for the drive loop, run by ``inference`` (one of
+    :data:`INFERENCE`); ONNX Runtime gets one thread and the export is written when missing."""
+    from crowdpilot.policy.checkpoint import load_checkpoint, policy_config, read_checkpoint
+    from crowdpilot.policy.export import OnnxPolicy, onnx_for
+
+    if inference == "onnx":
+        cfg = policy_config(read_checkpoint(checkpoint), checkpoint)
+        return OnnxPolicy(onnx_for(checkpoint), cfg.bins), cfg
+    model = load_checkpoint(checkpoint)[0]
+    return TorchPolicy(model, inference), model.cfg

@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+import torch
+
+from crowdpilot.errors import ConfigError
+from crowdpilot.learning.dagger import DaggerConfig
+from crowdpilot.policy.checkpoint import save_checkpoint
+from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, act
+from crowdpilot.policy.runtime import TorchPolicy, load_driver
+
+SMALL = PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32)
+
+
+def _model_with_batchnorm_statistics() -> HierarchicalPolicy:
+    """A policy whose batch norms are not the identity (as after ImageNet or any training)."""
+    torch.manual_seed(0)
+    m = HierarchicalPolicy(SMALL)
+    g = torch.Generator().manual_seed(1)
+    for bn in (mod for mod in m.modules() if isinstance(mod, torch.nn.BatchNorm2d)):
+        bn.running_mean.copy_(0.2 * torch.randn(bn.num_features, generator=g))
+        bn.running_var.copy_(0.5 + torch.rand(bn.num_features, generator=g))
+        bn.weight.data.copy_(0.5 + torch.rand(bn.num_features, generator=g))
+        bn.bias.data.copy_(0.1 * torch.randn(bn.num_features, generator=g))
+    return m.eval()
+
+
+def _reference(m, frames):
+    with torch.no_grad():
+        return [t.softmax(-1) for t in m(frames)]
+
+
+def test_bf16_runtime_folds_batchnorm_and_stays_close_to_float32():
+    m = _model_with_batchnorm_statistics()
+    frames = torch.randint(0, 256, (6, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    fast = TorchPolicy(m, "torch-bf16")
+    assert not any(isinstance(mod, torch.nn.BatchNorm2d) for mod in fast.graph.modules())
+    convs = [mod for mod in fast.graph.convs.modules() if hasattr(mod, "weight")]
+    assert len(convs) == 20 and {c.weight.dtype for c in convs} == {torch.bfloat16}  # ResNet-18: 20 convolutions
+    got = fast.probabilities(frames)
+    for a, b in zip(got, _reference(m, frames), strict=True):
+        assert a.dtype == torch.float32 and a.shape == b.shape
+        torch.testing.assert_close(a.sum(-1), torch.ones(a.shape[:-1]))
+        assert float((a - b).abs().max()) < 2e-2
+    # the model it was made from is untouched
+    assert any(isinstance(mod, torch.nn.BatchNorm2d) for mod in m.modules())
+    assert next(m.parameters()).dtype == torch.float32
+
+
+def test_torch_runtime_decides_exactly_as_act():
+    m = _model_with_batchnorm_statistics()
+    frame = np.random.default_rng(3).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    assert TorchPolicy(m, "torch")(frame) == act(m, frame)
+
+
+def test_load_driver_runs_every_eager_runtime(tmp_path):
+    m = _model_with_batchnorm_statistics()
+    save_checkpoint(tmp_path / "p.pt", m)
+    frame = np.random.default_rng(4).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    ref = act(m, frame)
+    for runtime in ("torch", "torch-bf16", "onnx"):
+        learner, cfg = load_driver(tmp_path / "p.pt", runtime)
+        out = learner(frame, None)
+        assert cfg == SMALL
+        np.testing.assert_allclose(out.meta_probs, ref.meta_probs, atol=2e-2)
+        assert len(out.steer_probs) == SMALL.bins.n_steer and len(out.speed_probs) == SMALL.bins.n_speed
+
+
+def test_unknown_runtime_is_refused_by_name():
+    with pytest.raises(ConfigError, match="dagger.inference"):
+        DaggerConfig(inference="tensorrt")
+    with pytest.raises(ValueError, match="unknown PyTorch runtime 'onnx'"):
+        TorchPolicy(_model_with_batchnorm_statistics(), "onnx")
+
+
+@pytest.mark.slow
+def test_compiled_runtime_matches_float32():
+    """torch.compile takes about half a minute; benchmarks/train_speed.py runs it every time."""
+    m = _model_with_batchnorm_statistics()
+    frames = torch.randint(0, 256, (1, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(5))
+    got = TorchPolicy(m, "torch-compile").probabilities(frames)
+    for a, b in zip(got, _reference(m, frames), strict=True):
+        assert float((a - b).abs().max()) < 2e-2
