@@ -52,3 +52,24 @@ def test_torchvision_imports_after_rendering():
             "print('fine')\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "fine", out.stderr[-2000:]
+
+
+def test_a_person_shows_a_face_in_front_and_hair_and_a_backpack_behind():
+    """One frame tells an oncoming walker from one walking away (a symmetric body would not)."""
+    w = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 0, standing=((3.0, 0.0),))
+    r = CameraRenderer(CameraRig(width=96, height=72))
+    r.load(w.campus, w.specs, w.crowd.positions)
+    person = int(np.argmin(np.hypot(*(w.crowd.positions - [w.car.x + 3.0, w.car.y]).T)))  # the one standing ahead
+    views = {}
+    for name, vx in (("front", -1.0), ("back", 1.0)):  # walking towards the car, or away from it
+        vel = np.zeros_like(w.crowd.velocities)
+        vel[person] = (vx * np.cos(w.car.yaw), vx * np.sin(w.car.yaw))
+        views[name] = r.render(w.car, w.crowd.positions, vel, 0.1)["center"].astype(int)
+    r.close()
+    changed = np.abs(views["front"] - views["back"]).sum(-1) > 60
+    assert changed.sum() > 30  # 76 pixels differ here; 4 did for the symmetric body
+    spec = w.specs[person]
+    backpack = np.array(spec.backpack_rgb) * 255
+    # the backpack's colour (shaded) shows from behind only
+    near = {k: (np.abs(v - backpack * 0.8).max(-1) < 45) & changed for k, v in views.items()}
+    assert near["back"].sum() > near["front"].sum()

@@ -7,7 +7,7 @@ Four runtimes, named in configs as ``inference``:
 - ``"torch"``: eager PyTorch in float32, the reference every other runtime is checked against;
 - ``"torch-bf16"``: eager PyTorch for a CPU with bfloat16 units (AVX512-BF16, AMX): batch norm
   folded into the convolutions, which run as oneDNN modules with prepacked bfloat16 weights
-  (re-laying weights out on every call is what makes plain eager convolutions slow at batch 1);
+  (under plain bf16 autocast, preparing the weights on every call took most of a batch-1 call);
   the input normalisation, pooling and heads stay float32; probabilities stay within ~1e-2 of
   ``"torch"``. Refused with a clear message on a CPU without bfloat16 support;
 - ``"torch-compile"``: the float32 model through ``torch.compile`` (TorchInductor, weights frozen)
