@@ -1,4 +1,4 @@
-"""Training and inference speed of the default policy, against this machine's own limit.
+"""Training and inference speed of the demo's policy, against this machine's own limit.
 
 Prints, in one run:
 - the measured matrix-multiply rate (fp32 and bf16, GFLOP/s) of this CPU with torch;
@@ -8,15 +8,16 @@ Prints, in one run:
   sets (the goal is at least half);
 - batch-1 inference latency on one centre frame (p50, p99, and the first call, which compiles for
   torch-compile) for each runtime of :mod:`crowdpilot.policy.runtime`: eager float32, eager
-  bfloat16 (folded batch norm, channels-last), TorchInductor, ONNX Runtime;
+  bfloat16 (folded batch norm, prepacked oneDNN convolutions), TorchInductor, ONNX Runtime;
 - peak resident memory of the process.
 
-    python benchmarks/train_speed.py [--samples 4096] [--threads 2]
+    python benchmarks/train_speed.py [--samples 4096] [--threads 2] [--freeze-until layer3]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 import statistics
 import tempfile
@@ -60,17 +61,23 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=4096, help="cached samples to train one epoch on")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--freeze-until", default=None,
+                    help="last frozen stage (default: the demo's, from crowdpilot.experiment)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
 
+    from crowdpilot.experiment import ExperimentConfig
     from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
     from crowdpilot.learning.dataset import CachedSamples
     from crowdpilot.policy.export import export_onnx, onnx_session
-    from crowdpilot.policy.model import PolicyConfig
     from crowdpilot.policy.runtime import TorchPolicy
 
-    cfg = PolicyConfig()
+    cfg = ExperimentConfig().policy  # the demo's policy
+    if args.freeze_until:
+        cfg = dataclasses.replace(cfg, freeze_until=args.freeze_until)
+    print(f"policy: {cfg.backbone} frozen to {cfg.freeze_until}, {cfg.image_width}x{cfg.image_height} "
+          f"cropped by {cfg.crop_top} rows")
     model = new_policy(cfg)
     frames = torch.randint(0, 256, (64, cfg.image_height, cfg.image_width, 3), dtype=torch.uint8)
     feats = model.stem_features(frames[:1])

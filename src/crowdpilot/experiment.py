@@ -62,7 +62,9 @@ class ExperimentConfig:
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     pedestrians: int = 12  # background walkers per episode, 0..20
     seed: int = 0
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
+    # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained
+    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(freeze_until="layer2"))
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=32_768))
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
