@@ -52,7 +52,7 @@ def test_torch_runtime_decides_exactly_as_act():
     assert TorchPolicy(m, "torch")(frame) == act(m, frame)
 
 
-def test_load_driver_runs_every_eager_runtime(tmp_path):
+def test_load_driver_runs_every_runtime_but_the_compiled_one(tmp_path):
     m = _model_with_batchnorm_statistics()
     save_checkpoint(tmp_path / "p.pt", m)
     frame = np.random.default_rng(4).integers(0, 256, (48, 64, 3), dtype=np.uint8)

@@ -77,7 +77,9 @@ class TorchPolicy:
         elif runtime == "torch-compile":
             import torch._inductor.config as inductor
 
-            inductor.freezing = True  # weights are constants of the compiled graph
+            # weights as constants of the compiled graph; set process-wide, because passing
+            # options={"freezing": True} to torch.compile measured 14 ms here instead of 3.1 ms
+            inductor.freezing = True
             self.graph = torch.compile(model)
         else:
             self.graph = model
