@@ -104,12 +104,14 @@ def main() -> None:
         steer_deg=torch.from_numpy(rng.uniform(-30, 30, n).astype(np.float32)),
         speed_mps=torch.from_numpy(rng.uniform(0, 1.5, n).astype(np.float32)),
         weight=torch.ones(n), meta_weight=torch.ones(n))
-    for dtype, enabled in (("bf16", True), ("fp32", False)):
+    for name, enabled, matmul_grad in (("bf16", True, True), ("bf16, oneDNN weight grads", True, False),
+                                       ("fp32", False, False)):
         with tempfile.TemporaryDirectory() as tmp:
-            rows = train_bc(new_policy(cfg), samples, f"{tmp}/p.pt", TrainConfig(epochs=1, bf16=enabled))
+            rows = train_bc(new_policy(cfg), samples, f"{tmp}/p.pt",
+                            TrainConfig(epochs=1, bf16=enabled, matmul_weight_grad=matmul_grad))
         rate = rows[0]["samples_per_s"]
         limit = (bf16 if enabled else fp32) * 1e9 / (3 * head_flops)
-        print(f"training (trunk + heads), {dtype}: {rate:7.0f} samples/s, limit {limit:7.0f}, ratio {rate / limit:.2f}")
+        print(f"training (trunk + heads), {name}: {rate:7.0f} samples/s, limit {limit:7.0f}, ratio {rate / limit:.2f}")
 
     model.eval()
     frame = frames[0].numpy()

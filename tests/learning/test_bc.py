@@ -81,3 +81,21 @@ def test_interrupted_training_resumes_to_the_same_weights(store, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(CheckpointError, match="exists for other data"):
         train_bc(new_policy(CFG), samples, tmp_path / "part.pt", TrainConfig(epochs=3), "data-v2")
+
+
+def test_epoch_order_balances_subtasks_when_asked():
+    from crowdpilot.errors import ConfigError
+    from crowdpilot.learning.bc import epoch_order
+
+    subtask = np.array([0] * 900 + [1] * 30 + [3] * 70)  # no pedestrian following at all
+    plain = epoch_order(subtask, TrainConfig(), 0).numpy()
+    assert sorted(plain) == list(range(1000))  # a permutation: every sample once
+    cfg = TrainConfig(balance="subtask", samples_per_epoch=6000)
+    order = epoch_order(subtask, cfg, 0).numpy()
+    counts = np.bincount(subtask[order], minlength=4)
+    assert len(order) == 6000 and counts[2] == 0
+    assert np.all(np.abs(counts[[0, 1, 3]] - 2000) < 150), counts  # a third each, not 90% path following
+    assert np.array_equal(order, epoch_order(subtask, cfg, 0).numpy())  # seeded
+    assert not np.array_equal(order, epoch_order(subtask, cfg, 1).numpy())  # a fresh draw per epoch
+    with pytest.raises(ConfigError, match="train.balance"):
+        TrainConfig(balance="inverse")

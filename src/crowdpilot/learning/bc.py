@@ -13,6 +13,7 @@ complete checkpoint is returned as is.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import time
@@ -26,10 +27,14 @@ import torch.nn.functional as F
 
 from crowdpilot.config import require, require_positive
 from crowdpilot.errors import CheckpointError
+from crowdpilot.learning.conv_grad import matmul_weight_grads
 from crowdpilot.learning.dataset import CachedSamples
 from crowdpilot.policy.actions import ActionBins
 from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+
+
+BALANCE = ("none", "subtask")
 
 
 @dataclass(frozen=True)
@@ -42,13 +47,16 @@ class TrainConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     bf16: bool = True
+    matmul_weight_grad: bool = True  # bf16 only: convolution weight gradients as matmuls (learning.conv_grad)
     one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
     samples_per_epoch: int = 0  # 0: every sample; else a fresh random subset of this many per epoch
+    balance: str = "none"  # "subtask": every epoch draws the sub-tasks (mu*) equally often
 
     def __post_init__(self) -> None:
         require_positive(self, "train", ("epochs", "batch_size", "lr"))
         require(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must not be negative")
         require(self.samples_per_epoch >= 0, "train.samples_per_epoch", self.samples_per_epoch, "at least 0")
+        require(self.balance in BALANCE, "train.balance", self.balance, f"one of {', '.join(BALANCE)}")
 
 
 def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
@@ -93,6 +101,24 @@ def soft_targets(samples: CachedSamples, bins: ActionBins, one_hot: bool = False
     return s, v, torch.from_numpy(has_action)
 
 
+def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.Tensor:
+    """The sample indices of one epoch (``samples_per_epoch`` of them, or every sample once).
+
+    ``balance="none"``: a permutation (cut to ``samples_per_epoch``). ``"subtask"``: drawn with
+    replacement so that every sub-task present is drawn equally often, as conditional imitation
+    learning balances its command branches (Codevilla et al. 2018): a walker is in view for a few
+    seconds of an episode, so unbalanced, path following outweighs confronting about ten to one.
+    """
+    n = len(subtask)
+    rng = np.random.default_rng(cfg.seed * 1000 + epoch)
+    if cfg.balance == "none":
+        order = rng.permutation(n)
+        return torch.from_numpy(order[:cfg.samples_per_epoch] if cfg.samples_per_epoch else order)
+    counts = np.bincount(subtask, minlength=int(subtask.max(initial=0)) + 1)
+    p = 1.0 / counts[subtask]
+    return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p / p.sum()))
+
+
 def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
     na, nm = max(stats["n_action"], 1), max(stats["n_meta"], 1)
     return {"epoch": epoch, "meta_ce": stats["meta_ce"] / nm, "action_ce": stats["action_ce"] / na,
@@ -109,9 +135,8 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
     Returns the per-epoch log rows (those of earlier, resumed epochs included).
     """
     out = Path(out)
-    log_path = out.with_suffix(out.suffix + ".csv")
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     start, rows = 0, []
     if out.exists():
         payload = read_checkpoint(out)
@@ -123,13 +148,20 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
             return training.get("log", [])
         opt.load_state_dict(payload["optimizer"])
         start, rows = int(training.get("epoch", 0)), list(training.get("log", []))
+    with matmul_weight_grads(model) if cfg.bf16 and cfg.matmul_weight_grad else contextlib.nullcontext():
+        _train_epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch)
+    return rows
+
+
+def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, cfg: TrainConfig,
+                  dataset_fingerprint: str | None, opt: torch.optim.Optimizer, start: int, rows: list[dict],
+                  on_batch: Callable[[int, int], None] | None) -> None:
     n = len(samples)
+    log_path = out.with_suffix(out.suffix + ".csv")
     steer_t, speed_t, has_action = soft_targets(samples, model.cfg.bins, cfg.one_hot)
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
-        order = torch.from_numpy(np.random.default_rng(cfg.seed * 1000 + epoch).permutation(n))
-        if cfg.samples_per_epoch:
-            order = order[:cfg.samples_per_epoch]
+        order = epoch_order(samples.subtask.numpy(), cfg, epoch)
         model.train()
         totals: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -153,7 +185,6 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
                         training={"epoch": epoch + 1, "complete": complete, "log": rows,
                                   "config": asdict(cfg), "samples": n},
                         optimizer=None if complete else opt.state_dict())  # a finished run needs no resume state
-    return rows
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
