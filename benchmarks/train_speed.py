@@ -71,7 +71,7 @@ def main() -> None:
     from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
     from crowdpilot.learning.dataset import CachedSamples
     from crowdpilot.policy.export import export_onnx, onnx_session
-    from crowdpilot.policy.runtime import TorchPolicy
+    from crowdpilot.policy.runtime import TorchPolicy, prepacked_stem
 
     cfg = ExperimentConfig().policy  # the demo's policy
     if args.freeze_until:
@@ -79,21 +79,27 @@ def main() -> None:
     print(f"policy: {cfg.backbone} frozen to {cfg.freeze_until}, {cfg.image_width}x{cfg.image_height} "
           f"cropped by {cfg.crop_top} rows")
     model = new_policy(cfg)
-    frames = torch.randint(0, 256, (64, cfg.image_height, cfg.image_width, 3), dtype=torch.uint8)
+    frames = torch.randint(0, 256, (256, cfg.image_height, cfg.image_width, 3), dtype=torch.uint8)
     feats = model.stem_features(frames[:1])
     stem_flops = flops(model.stem_features, frames[:1])
     head_flops = flops(model.heads, feats)
     fp32, bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
 
+    prepacked = prepacked_stem(model)
     with torch.no_grad():
-        for dtype, enabled in (("bf16", True), ("fp32", False)):
-            t = time.perf_counter()
-            for _ in range(2):
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled):
-                    model.stem_features(frames)
+        for name, enabled, stem in (("bf16 prepacked (what training uses)", True, prepacked),
+                                    ("bf16 autocast", True, None), ("fp32", False, None)):
+            if name.startswith("bf16 prepacked") and stem is None:
+                print("caching: no prepacked bf16 stem on this CPU")
+                continue
+            for rep in range(3):  # the first call creates oneDNN's primitives
+                if rep == 1:
+                    t = time.perf_counter()
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled and stem is None):
+                    (stem or model.stem_features)(frames)
             rate = 2 * len(frames) / (time.perf_counter() - t)
             limit = (bf16 if enabled else fp32) * 1e9 / stem_flops
-            print(f"caching (frozen stem fwd), {dtype}: {rate:7.0f} samples/s, limit {limit:7.0f}, "
+            print(f"caching (frozen stem fwd), {name}: {rate:7.0f} samples/s, limit {limit:7.0f}, "
                   f"ratio {rate / limit:.2f}")
 
     rng = np.random.default_rng(0)

@@ -129,6 +129,8 @@ def collect(
     pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
     width: int = typer.Option(128, help="camera image width, pixels"),
     height: int = typer.Option(96, help="camera image height, pixels"),
+    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
+    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
 ) -> None:
     """The expert drives and the store fills: demonstrations for behaviour cloning (Algorithm 1)."""
     from crowdpilot.data.collect import collect_expert
@@ -149,7 +151,7 @@ def collect(
                   TimeElapsedColumn(), console=err, transient=True) as progress:
         task = progress.add_task(f"recording {episodes} expert episodes", total=None)
         ids = collect_expert(store, chosen, region_list, episodes, seed, world, rig,
-                             on_frame=lambda: progress.advance(task))
+                             on_frame=lambda: progress.advance(task), backend=_backend(workers, ray))
     console.print(f"{len(ids)} new episodes ({episodes - len(ids)} already there) in {out}")
 
 

@@ -57,7 +57,10 @@ STAGES = ("collect", "bc", "dagger", "evaluate", "baselines", "report")
 class ExperimentConfig:
     """Everything a run depends on; saved in ``run.json`` and checked when a run is resumed."""
 
-    demo_episodes: int = 20
+    # 60, not 20: with 20 the meta-controller memorised the episodes (on new expert-driven episodes
+    # in the training regions it named confronting on 1% of its frames, pedestrian following on 8%);
+    # with 60, 50% and 88%, and closed-loop successes on the training roads 9 -> 17 of 32
+    demo_episodes: int = 60
     demo_regions: tuple[str, ...] = ("train",)
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     pedestrians: int = 12  # background walkers per episode, 0..20
@@ -257,7 +260,7 @@ def stage_collect(ctx: Context) -> None:
             progress("expert frames", count[0], 0)
 
     collect_expert(store, [Scenario.parse(s) for s in cfg.demo_scenarios], resolve_regions(list(cfg.demo_regions)),
-                   cfg.demo_episodes, cfg.seed, cfg.world, on_frame=frame)
+                   cfg.demo_episodes, cfg.seed, cfg.world, on_frame=frame, backend=ctx.backend)
     log(f"collect: {len(store.episode_ids())} demonstrations in {store.root}")
 
 

@@ -2,6 +2,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pyarrow as pa
 
 from crowdpilot.data.collect import collect_expert
 from crowdpilot.data.store import EpisodeStore, summarize
@@ -33,6 +34,29 @@ def test_collect_records_expert_frames_and_resumes(tmp_path):
     assert collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 3, seed=5,
                           world=world) == ["ep-000002"]
     assert summarize(store)["episodes"] == 3
+
+
+def test_collection_on_worker_processes_stores_what_serial_collection_stores(tmp_path):
+    from crowdpilot.drive.parallel import Backend
+
+    world = WorldConfig(scenario=ScenarioConfig(n_background=2))
+    stores = []
+    for name, backend in (("serial", Backend(kind="serial")), ("local", Backend(kind="local", workers=2))):
+        store = EpisodeStore.create(tmp_path / name, 32, 24)
+        assert collect_expert(store, [Scenario.CONFRONTING, Scenario.PATH_FOLLOWING, Scenario.CROSSING], ["test-1"],
+                              3, seed=2, world=world, backend=backend) == ["ep-000000", "ep-000001", "ep-000002"]
+        stores.append(store)
+    serial, local = stores
+    for ep in serial.episode_ids():
+        assert serial.meta(ep)["scenario"] == local.meta(ep)["scenario"]
+        a, b = serial.frames(ep), local.frames(ep)
+        assert a.schema.equals(b.schema) and a.num_rows == b.num_rows > 0
+        for col in a.column_names:  # NaN (no learner) equals NaN here
+            assert np.array_equal(a.column(col).to_numpy(zero_copy_only=False),
+                                  b.column(col).to_numpy(zero_copy_only=False),
+                                  equal_nan=a.schema.field(col).type in (pa.float32(), pa.float64())), col
+        for cam in ("left", "center", "right"):
+            assert np.array_equal(serial.images(ep, cam), local.images(ep, cam))
 
 
 def test_collect_and_data_info_commands(tmp_path):

@@ -6,7 +6,7 @@ from crowdpilot.errors import ConfigError
 from crowdpilot.learning.dagger import DaggerConfig
 from crowdpilot.policy.checkpoint import save_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, act
-from crowdpilot.policy.runtime import TorchPolicy, load_driver
+from crowdpilot.policy.runtime import TorchPolicy, load_driver, prepacked_stem
 
 SMALL = PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32)
 
@@ -44,6 +44,21 @@ def test_bf16_runtime_folds_batchnorm_and_stays_close_to_float32():
     # the model it was made from is untouched
     assert any(isinstance(mod, torch.nn.BatchNorm2d) for mod in m.modules())
     assert next(m.parameters()).dtype == torch.float32
+
+
+def test_prepacked_stem_gives_the_stems_features_and_leaves_the_model_as_it_was():
+    m = _model_with_batchnorm_statistics().train()  # as a model is while training: the stem stays eval
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    frames = torch.randint(0, 256, (5, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(3))
+    stem = prepacked_stem(m)
+    assert stem is not None  # this CPU has bfloat16 units (the runtime test above needs them too)
+    convs = [mod for mod in stem.modules() if hasattr(mod, "weight")]
+    assert len(convs) == 15 and {c.weight.dtype for c in convs} == {torch.bfloat16}  # conv1, layer1..layer3
+    with torch.no_grad():
+        got, ref = stem(frames), m.stem_features(frames)
+    assert got.dtype == torch.float32 and got.shape == ref.shape
+    assert float((got - ref).abs().max() / ref.abs().max()) < 3e-2
+    assert m.training and all(torch.equal(v, before[k]) for k, v in m.state_dict().items())
 
 
 def test_torch_runtime_decides_exactly_as_act():

@@ -2,14 +2,19 @@
 
 Each frame keeps the three images, the expert's action (also the executed one: the expert drives),
 ``mu*`` as ``subtask_expert`` and the sim clock. Episodes are keyed by (source, scenario, seed):
-re-running a collection skips the episodes already stored, so an interrupted one resumes.
+re-running a collection skips the episodes already stored, so an interrupted one resumes. Episodes
+are independent rollouts, driven in parallel like DAgger's (:mod:`crowdpilot.drive.parallel`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
 
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
+from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source
@@ -21,42 +26,72 @@ from crowdpilot.sim.world import WorldConfig
 SOURCE = Source.EXPERT.value
 
 
+@dataclass(frozen=True)
+class DemoJob:
+    """One demonstration episode, as a job for a rollout worker."""
+
+    scenario: str
+    seed: int
+    regions: tuple[str, ...]
+    world: WorldConfig
+    camera: CameraRig
+
+
+def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict]:
+    """Drive one demonstration in this worker (its env cached); returns (frames, images per camera, final info)."""
+    env = worker_cache(("demo-env", job.regions, job.world, job.camera),
+                       lambda: CampusEnv(scenario="path_following", region=list(job.regions), camera=job.camera,
+                                         world=job.world))
+    expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    frames: list[Frame] = []
+    images: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
+
+    def record(obs: dict, info: dict, action) -> None:
+        if action is None:
+            return  # the last observation has no action to pair with
+        t = info["state"].t_s
+        frames.append(Frame(timestamp_s=t, speed_mps=float(obs["speed"][0]),
+                            expert_steer_deg=action[0], expert_speed_mps=action[1],
+                            executed_steer_deg=action[0], executed_speed_mps=action[1],
+                            driver=int(Driver.EXPERT), subtask_expert=int(info["subtask"]),
+                            t_left_s=t, t_center_s=t, t_right_s=t))
+        for c in CAMERAS:
+            images[c].append(obs[c])
+
+    final = expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario})
+    return frames, {c: np.stack(v) for c, v in images.items()}, {k: final[k] for k in ("region", "outcome", "metrics")}
+
+
 def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
                    seed: int = 0, world: WorldConfig = WorldConfig(), camera: CameraRig | None = None,
-                   on_frame: Callable[[], None] | None = None) -> list[str]:
+                   on_frame: Callable[[], None] | None = None, backend: Backend = Backend(kind="serial"),
+                   ) -> list[str]:
     """Record ``episodes`` expert episodes, cycling through ``scenarios``; returns the new episode ids.
 
     Episode ``k`` uses scenario ``scenarios[k % len]`` and seed ``seed + k`` (which also draws its
-    region from ``regions``).
+    region from ``regions``). The episodes are driven on ``backend`` and stored in episode order
+    as they finish (the same store whichever backend drove them); ``on_frame`` is called once per
+    stored frame.
     """
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
     done = {(m.get("source"), m.get("scenario"), m.get("seed")) for m in map(store.meta, store.episode_ids())}
-    env = CampusEnv(scenario=scenarios[0].value, region=list(regions), camera=camera, world=world)
-    expert = ScriptedExpert(car=world.car, scenario=world.scenario)
+    jobs = [DemoJob(scenarios[k % len(scenarios)].value, seed + k, tuple(regions), world, camera)
+            for k in range(episodes) if (SOURCE, scenarios[k % len(scenarios)].value, seed + k) not in done]
     new_ids: list[str] = []
-    try:
-        for k in range(episodes):
-            scenario, ep_seed = scenarios[k % len(scenarios)], seed + k
-            if (SOURCE, scenario.value, ep_seed) in done:
-                continue
-            with store.writer(source=SOURCE, iteration=0, scenario=scenario.value, seed=ep_seed) as writer:
+    pending: dict[int, tuple] = {}
 
-                def record(obs: dict, info: dict, action, writer=writer) -> None:
-                    if action is None:
-                        return  # the last observation has no action to pair with
-                    t = info["state"].t_s
-                    writer.add(Frame(timestamp_s=t, speed_mps=float(obs["speed"][0]),
-                                     expert_steer_deg=action[0], expert_speed_mps=action[1],
-                                     executed_steer_deg=action[0], executed_speed_mps=action[1],
-                                     driver=int(Driver.EXPERT), subtask_expert=int(info["subtask"]),
-                                     t_left_s=t, t_center_s=t, t_right_s=t),
-                               {c: obs[c] for c in CAMERAS})
+    def write_in_order(index: int, result: tuple) -> None:
+        pending[index] = result
+        while len(new_ids) in pending:
+            job = jobs[len(new_ids)]
+            frames, images, final = pending.pop(len(new_ids))
+            with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed) as writer:
+                for i, frame in enumerate(frames):
+                    writer.add(frame, {c: images[c][i] for c in CAMERAS})
                     if on_frame:
                         on_frame()
-
-                final = expert_episode(env, expert, ep_seed, record, options={"scenario": scenario.value})
                 new_ids.append(writer.commit(region=final["region"], outcome=final["outcome"],
                                              metrics=final["metrics"]))
-    finally:
-        env.close()
+
+    run_jobs(run_demo_job, jobs, backend, on_result=write_in_order)
     return new_ids

@@ -6,8 +6,9 @@ sub-task label ``mu*`` (for ``D_h``, the meta-controller) and the action target 
 head of that sub-task); what a frame teaches depends on its episode's source (see
 ``_episode_samples``).
 
-The frozen stem runs once per sample here; training then reads its cached outputs (float16),
-which is what makes training on 2 CPU cores practical.
+The frozen stem runs once per sample here (in bfloat16: prepacked oneDNN convolutions with folded
+batch norm where the CPU has bfloat16 units, else bf16 autocast); training then reads its cached
+outputs (float16), which is what makes training on 2 CPU cores practical.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from crowdpilot.labels import Source
 from crowdpilot.learning.augment import AugmentConfig, camera_steer_labels, mirror, side_camera_correction_deg
 from crowdpilot.learning.methods import meta_mask
 from crowdpilot.policy.model import HierarchicalPolicy
+from crowdpilot.policy.runtime import prepacked_stem
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.scene import CameraRig
 
@@ -95,13 +97,17 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
     correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
     rng = np.random.default_rng(seed)
     model.eval()
+    stem = prepacked_stem(model) if bf16 else None
     feats, tasks, steers, speeds, weights, metas = [], [], [], [], [], []
     for ep in episode_ids:
         for images, steer, speed, task, weight, meta_w in _episode_samples(store, ep, augment, correction,
                                                                            car.max_steer_deg, rng):
             for i in range(0, len(images), batch):
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    f = model.stem_features(torch.from_numpy(images[i:i + batch]))
+                if stem is not None:
+                    f = stem(torch.from_numpy(images[i:i + batch]))
+                else:
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                        f = model.stem_features(torch.from_numpy(images[i:i + batch]))
                 feats.append(f.to(torch.float16))
             tasks.append(task)
             steers.append(steer)

@@ -30,24 +30,59 @@ from crowdpilot.policy.model import HierarchicalPolicy, decide
 INFERENCE = ("onnx", "torch", "torch-bf16", "torch-compile")
 
 
+def _prepacked(body: nn.Sequential) -> nn.Module:
+    """A copy of ``body`` (a sequence of fx-traceable stages) with batch norm folded into the
+    convolutions and their weights prepacked for oneDNN in bfloat16; takes and gives MKL-DNN tensors."""
+    from torch.fx.experimental.optimization import fuse
+    from torch.utils import mkldnn
+
+    with warnings.catch_warnings():  # torch.utils.mkldnn's modules are TorchScript (deprecated in 2.14)
+        warnings.simplefilter("ignore", FutureWarning)
+        return mkldnn.to_mkldnn(nn.Sequential(*(fuse(copy.deepcopy(m).eval(), inplace=True) for m in body)),
+                                torch.bfloat16)
+
+
+class PrepackedStem(nn.Module):
+    """The frozen stem alone, prepacked as in ``torch-bf16``: uint8 (B, H, W, 3) frames to float32
+    features, what caching runs over every training sample (1.7x the stem under bf16 autocast here).
+    Build it with :func:`prepacked_stem`; it reads the stem's weights once, when built."""
+
+    def __init__(self, model: HierarchicalPolicy):
+        super().__init__()
+        self.preprocess = model.preprocess
+        self.stem = _prepacked(nn.Sequential(model.stem))
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.stem(self.preprocess(frames).to_mkldnn(torch.bfloat16)).to_dense().float()
+
+
+def prepacked_stem(model: HierarchicalPolicy) -> PrepackedStem | None:
+    """:class:`PrepackedStem` of ``model``, or None on a CPU without bfloat16 units or for a stem
+    these modules cannot run (the caller then uses bf16 autocast)."""
+    if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        return None
+    try:
+        stem = PrepackedStem(model)
+        with torch.no_grad():
+            stem(torch.zeros(1, model.cfg.image_height, model.cfg.image_width, 3, dtype=torch.uint8))
+    except (RuntimeError, torch.fx.proxy.TraceError):
+        return None
+    return stem
+
+
 class _Bf16Graph(nn.Module):
     """The policy's convolutions as oneDNN (MKL-DNN) modules with folded batch norm and prepacked
     bfloat16 weights (``torch.utils.mkldnn``); pooling and the small heads stay float32."""
 
     def __init__(self, model: HierarchicalPolicy):
         super().__init__()
-        from torch.fx.experimental.optimization import fuse
-        from torch.utils import mkldnn
-
         if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
             raise ValueError("runtime torch-bf16 needs a CPU with bfloat16 support (AVX512-BF16 or AMX); "
                              "use torch or onnx")
         model = copy.deepcopy(model).eval()
         self.model = model
         body = nn.Sequential(*(m for m in model.trunk if not isinstance(m, nn.AdaptiveAvgPool2d | nn.Flatten)))
-        with warnings.catch_warnings():  # torch.utils.mkldnn's modules are TorchScript (deprecated in 2.14)
-            warnings.simplefilter("ignore", FutureWarning)
-            self.convs = mkldnn.to_mkldnn(nn.Sequential(fuse(model.stem), fuse(body)), torch.bfloat16)
+        self.convs = _prepacked(nn.Sequential(model.stem, body))
         model.stem, model.trunk = nn.Identity(), nn.Identity()  # kept: preprocess and the heads
         try:
             with torch.no_grad():
