@@ -29,6 +29,7 @@ def test_a_takeover_ends_the_attempt_and_its_time_is_the_twi(straight_region, mo
                         _attempt(straight_region))
     env.close()
     assert rec["outcome"] == "intervention" and not rec["success"] and rec["interventions"] == 1
+    assert rec["takeover_reason"].startswith("predicted to come within")  # the person straight ahead
     assert not rec["censored"]
     # the takeover came at the last step the learner proposed an action for
     assert rec["twi_s"] == pytest.approx(ticks[-1]) and 4.5 < rec["twi_s"] < 7.5
@@ -41,6 +42,7 @@ def test_an_attempt_nobody_takes_over_is_censored_at_its_length(straight_region)
     rec = drive_attempt(env, StraightLearner(), _attempt(straight_region))
     env.close()
     assert rec["outcome"] == "success" and rec["success"] and rec["interventions"] == 0
+    assert rec["takeover_reason"] is None
     assert rec["censored"] and rec["twi_s"] == rec["duration_s"] == rec["metrics"]["time_s"]
     # 1 m/s (after the speed lag) over the whole route
     assert rec["route_length_m"] - 1.0 < rec["duration_s"] < rec["route_length_m"] + 2.0

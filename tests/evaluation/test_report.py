@@ -25,8 +25,11 @@ def attempt(p: int, road: str, scenario: str, k: int) -> dict:
     r = ROADS.index(road)
     collision = p == 0 and k == 0 and scenario == "confronting"
     success = p == 1 or k == 1
+    outcome = "success" if success else "collision" if collision else "intervention"
+    reason = {"crossing": "predicted to come within 0.30 m of pedestrian 1 in 0.5 s",
+              "path_following": "about to leave the path in 1.0 s"}.get(scenario)  # following: not recorded
     return {"policy": POLICIES[p], "iteration": p, "road": road, "scenario": scenario, "attempt": k, "seed": 100 + k,
-            "outcome": "success" if success else "collision" if collision else "intervention", "success": success,
+            "outcome": outcome, "success": success, "takeover_reason": reason if outcome == "intervention" else None,
             "interventions": 0 if k else 1, "twi_s": 10.0 + 4 * k + 2 * p + r + (5 if scenario == "pedestrian_following"
                                                                                   else 0),
             "censored": k == 1, "duration_s": 15.0, "route_length_m": ROUTE_M[road],
@@ -119,6 +122,9 @@ def test_tables_carry_the_fixture_numbers(built):
     # social: 2 collisions of policy-000; min surface distance mean of 0.5 and 0.7
     assert row("policy-000 (BC)", "16", "2", "0.60", "0.250", "0.100", "0.125", "0.50") in page
     assert row("1", "5240", "3010", "915", "705", "610", "40", "10", "15", "5", "10", "6", "40") in page
+    # takeovers of policy-000: crossing and path following on two roads each, following not recorded
+    assert row("policy-000 (BC)", "6", "2", "2", "0", "2") in page
+    assert row("policy-001 (DAgger 1)", "0", "0", "0", "0", "0") in page
     # baselines: lfi iteration 2, 5/8 everywhere -> rate 0.625
     assert row("2", "40", "5280", "4", "20.1", "60.3", "80.4", "5/8", "5/8", "5/8", "5/8", "0.625") in page
     assert "LfI DAgger (ours)" in page and "HG-DAgger" in page

@@ -49,3 +49,19 @@ def test_mirrored_left_view_looks_like_the_right_view():
     same = np.abs(flipped_left - views["right"].astype(int)).mean()
     other = np.abs(views["left"].astype(int) - views["right"].astype(int)).mean()
     assert same < 0.5 * other
+
+
+def test_photometric_changes_each_images_lighting_within_its_bounds():
+    from crowdpilot.learning.augment import photometric
+
+    rng = np.random.default_rng(0)
+    images = np.full((400, 6, 8, 3), 100, np.uint8)
+    images[:, :3] = 60  # some contrast to stretch
+    out = photometric(images, np.random.default_rng(1), 0.3)
+    assert out.dtype == np.uint8 and out.shape == images.shape
+    ratio = out.reshape(400, -1, 3).mean(1) / images.reshape(400, -1, 3).mean(1)  # brightness x cast per channel
+    assert ratio.min() > 0.7 * 0.9 - 0.01 and ratio.max() < 1.3 * 1.1 + 0.01
+    assert ratio.std() > 0.1  # every image its own factors
+    assert not np.allclose(ratio[:, 0], ratio[:, 1])  # a colour cast, not only brightness
+    assert np.array_equal(out, photometric(images, np.random.default_rng(1), 0.3))  # seeded
+    assert np.array_equal(photometric(images, rng, 0.0), images)

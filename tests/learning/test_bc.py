@@ -99,3 +99,14 @@ def test_epoch_order_balances_subtasks_when_asked():
     assert not np.array_equal(order, epoch_order(subtask, cfg, 1).numpy())  # a fresh draw per epoch
     with pytest.raises(ConfigError, match="train.balance"):
         TrainConfig(balance="inverse")
+
+
+def test_photometric_augmentation_reaches_the_cached_features_and_keeps_the_labels(store):
+    model = new_policy(CFG, seed=0)
+    plain = _samples(store, model)
+    lit = cache_samples(store, store.episode_ids(), model, AugmentConfig(side_cameras=False, photometric=0.3))
+    assert len(lit) == len(plain)
+    assert torch.equal(lit.subtask, plain.subtask) and torch.equal(lit.speed_mps, plain.speed_mps)
+    assert float((lit.steer_deg - plain.steer_deg).abs().max()) < 6.0  # only the flip noise is drawn anew
+    change = (lit.features.float() - plain.features.float()).abs().mean((1, 2, 3))
+    assert float(change.min()) > 0  # every sample's image was relit

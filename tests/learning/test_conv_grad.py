@@ -2,7 +2,6 @@ import contextlib
 
 import pytest
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from crowdpilot.learning.conv_grad import conv_weight_grad, matmul_weight_grads

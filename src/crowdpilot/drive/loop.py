@@ -70,12 +70,13 @@ Learner = Callable[[Any, SubTask | None], PolicyOutput]
 def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | None = None,
                   cfg: DriveConfig = DriveConfig(), on_tick: Callable[[Tick], None] | None = None,
                   options: dict | None = None) -> dict:
-    """Run one episode; returns the final info, with ``interventions`` and ``ended_by_takeover``."""
+    """Run one episode; returns the final info, with ``interventions``, ``ended_by_takeover`` and
+    ``takeover_reasons`` (the gate's reason for each intervention, in order)."""
     expert.reset()
     obs, info = env.reset(seed=seed, options=options)
     driver = Driver.LEARNER if learner is not None else Driver.EXPERT
     expert_until = -1.0
-    interventions = 0
+    reasons: list[str] = []
     index = 0
     mixture = np.random.default_rng([seed, 0xBE7A])
     while True:
@@ -92,7 +93,7 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
             verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)
             if verdict.fire:
                 driver, intervention, expert_until = Driver.EXPERT, True, state.t_s + cfg.correction_s
-                interventions += 1
+                reasons.append(verdict.reason)
         step_driver = driver
         if driver is Driver.LEARNER and cfg.beta > 0 and mixture.random() < cfg.beta:
             step_driver = Driver.EXPERT
@@ -104,7 +105,7 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
         index += 1
         restart = intervention and cfg.takeover == "restart"
         if restart or terminated or truncated:
-            return dict(info, interventions=interventions, ended_by_takeover=restart)
+            return dict(info, interventions=len(reasons), ended_by_takeover=restart, takeover_reasons=reasons)
         if driver is Driver.EXPERT and learner is not None and info["state"].t_s >= expert_until:
             driver = Driver.LEARNER
             expert.reset()

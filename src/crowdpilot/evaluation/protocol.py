@@ -14,6 +14,9 @@ sub-task shows as the mistake it leads to.
   the start until the expert's first takeover, in seconds; when nobody took over it is the whole
   episode's time and the attempt is *censored* (a lower bound). It is compared with the time a
   person needs to walk the road, ``route_length_m / walking_speed_mps``.
+- Each record keeps the gate's reason for the takeover (``takeover_reason``: a predicted
+  collision or clearance breach, leaving the path, or an action far from the expert's), so a
+  reader can see what the policy got wrong.
 - Social-navigation measures of every attempt come from the simulator's episode metrics (minimum
   surface distance, time inside intimate and personal space, lateral deviation, jerk), cut at the
   takeover.
@@ -173,6 +176,7 @@ def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None) -
     return {"policy": job.policy, "iteration": job.iteration, "road": job.road, "scenario": job.scenario,
             "attempt": job.attempt, "seed": job.seed, "outcome": outcome, "success": outcome == "success",
             "interventions": int(final["interventions"]),
+            "takeover_reason": final["takeover_reasons"][0] if final.get("takeover_reasons") else None,
             "twi_s": float(metrics["time_s"]) if takeover_s is None else float(takeover_s),
             "censored": takeover_s is None, "duration_s": float(metrics["time_s"]), "route_length_m": length,
             "walk_time_s": length / job.walking_speed_mps, "metrics": metrics}

@@ -65,6 +65,7 @@ class _Attempt:
     censored: bool
     walk_time_s: float | None
     metrics: dict[str, Any]
+    takeover_reason: str | None = None  # the gate's words; None: no takeover, or not recorded
 
 
 def _read_json(path: Path, missing: str | None = None) -> dict | None:
@@ -153,7 +154,8 @@ def _load_evaluation(run_dir: Path) -> _Evaluation:
             road=_field(a, "road", str, path, where), scenario=_field(a, "scenario", str, path, where),
             outcome=_field(a, "outcome", str, path, where), success=_field(a, "success", bool, path, where),
             twi_s=_number(a, "twi_s", path, where), censored=_field(a, "censored", bool, path, where),
-            walk_time_s=_number(a, "walk_time_s", path, where, None), metrics=_field(a, "metrics", dict, path, where)))
+            walk_time_s=_number(a, "walk_time_s", path, where, None), metrics=_field(a, "metrics", dict, path, where),
+            takeover_reason=_field(a, "takeover_reason", (str, type(None)), path, where, None)))
     policies = _ordered(_field(data, "policies", list, path, ""), (a.policy for a in attempts))
     roads = _ordered(_field(data, "roads", list, path, ""), (a.road for a in attempts))
     return _Evaluation(policies, roads, _number(data, "walking_speed_mps", path, "", None), attempts)
@@ -619,6 +621,28 @@ def _social_section(ev: _Evaluation, labels: list[str]) -> _Section:
     return _Section("Social navigation", [_Table(header, rows, caption)])
 
 
+TAKEOVER_KINDS = (  # (prefix of the gate's reason, column header)
+    ("predicted to come within", "too close to a person"),
+    ("about to leave the path", "leaving the path"),
+    ("action differs", "far from the expert's action"),
+)
+
+
+def _takeover_section(ev: _Evaluation, labels: list[str]) -> _Section:
+    by_policy = _group(ev.attempts, "policy")
+    rows = []
+    for p, label in zip(ev.policies, labels, strict=True):
+        taken = [a for a in by_policy.get((p,), []) if a.outcome == "intervention"]
+        counts = [sum(bool(a.takeover_reason and a.takeover_reason.startswith(prefix)) for a in taken)
+                  for prefix, _ in TAKEOVER_KINDS]
+        rows.append([label, str(len(taken)), *map(str, counts), str(len(taken) - sum(counts))])
+    header = ["policy", "takeovers", *(h for _, h in TAKEOVER_KINDS), "other or not recorded"]
+    caption = ("The gate's reason for each attempt's takeover (`takeover_reason` in `attempts.jsonl`): the "
+               "learner's action, held for the gate's horizon, was predicted to break a person's clearance or "
+               "leave the path, or stayed far from the expert's for a second.")
+    return _Section("Why the expert took over", [_Table(header, rows, caption)])
+
+
 def _clips_section(clips: list[dict] | None, run_dir: Path) -> _Section:
     if clips is None:
         return _Section("Clips", [_Text("No clips (no clips.json).")])
@@ -674,7 +698,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Repo
     dataset, dataset_image = _growth_section(growth)
     baselines, baselines_image = _baselines_section(methods, run_dir)
     images = [im for im in (success_image, twi_image, dataset_image, baselines_image) if im is not None]
-    sections = [success, twi, dataset, baselines, _social_section(ev, labels), _clips_section(clips, run_dir),
+    sections = [success, twi, dataset, baselines, _social_section(ev, labels), _takeover_section(ev, labels),
+                _clips_section(clips, run_dir),
                 _run_section(run)]
     found = [n for n in ("run.json", "evaluation.json", "growth.json", "baselines.json", "clips.json")
              if (run_dir / n).is_file()]

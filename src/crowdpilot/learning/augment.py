@@ -8,6 +8,11 @@ brings such a displaced car back onto the centre camera's line: pure pursuit to 
 model. With the default rig (0.10 m, 30 degrees) and a 2 m recovery distance that is about
 -10.2 degrees for the left camera (steer right) and +10.2 for the right one.
 
+**Lighting** (not in the paper; off unless ``photometric > 0``): each sample's image gets its own
+brightness and contrast factor from U[1 - s, 1 + s] and a colour cast (per-channel gains from
+U[1 - s/3, 1 + s/3]), so that the unseen roads' evening sun or dim light are not new to the
+policy; labels are unchanged.
+
 **Mirroring.** A horizontally flipped image comes with the steering label negated plus Gaussian
 noise (``flip_noise_deg``, the paper's "normal distribution noise"); speed and sub-task stay. The
 flip is consistent across cameras: the flipped left image plays the right camera's part, so a
@@ -35,10 +40,12 @@ class AugmentConfig:
     flip: bool = True
     recovery_distance_m: float = 2.0
     flip_noise_deg: float = 1.0
+    photometric: float = 0.0  # strength of the per-sample lighting change (0: off), see photometric()
 
     def __post_init__(self) -> None:
         require_positive(self, "augment", ("recovery_distance_m",))
         require(self.flip_noise_deg >= 0, "augment.flip_noise_deg", self.flip_noise_deg, "must not be negative")
+        require(0.0 <= self.photometric < 1.0, "augment.photometric", self.photometric, "within 0..1 (1 excluded)")
 
 
 def side_camera_correction_deg(rig: CameraRig, car: CarConfig, recovery_distance_m: float) -> float:
@@ -73,3 +80,15 @@ def mirror(images: np.ndarray, steer_deg: np.ndarray, rng: np.random.Generator |
     if rng is not None and noise_deg > 0:
         steer = steer + rng.normal(0.0, noise_deg, size=steer.shape)
     return flipped, steer
+
+
+def photometric(images: np.ndarray, rng: np.random.Generator, strength: float) -> np.ndarray:
+    """(N, H, W, 3) uint8 images, each with its own brightness, contrast and colour cast (see above)."""
+    n = len(images)
+    x = images.astype(np.float32)
+    mean = x.mean(axis=(1, 2, 3), keepdims=True)
+    contrast = rng.uniform(1 - strength, 1 + strength, (n, 1, 1, 1)).astype(np.float32)
+    brightness = rng.uniform(1 - strength, 1 + strength, (n, 1, 1, 1)).astype(np.float32)
+    cast = rng.uniform(1 - strength / 3, 1 + strength / 3, (n, 1, 1, 3)).astype(np.float32)
+    out = ((x - mean) * contrast + mean) * brightness * cast
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)

@@ -33,7 +33,6 @@ from crowdpilot.policy.actions import ActionBins
 from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 
-
 BALANCE = ("none", "subtask")
 
 

@@ -21,7 +21,13 @@ import torch
 
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.labels import Source
-from crowdpilot.learning.augment import AugmentConfig, camera_steer_labels, mirror, side_camera_correction_deg
+from crowdpilot.learning.augment import (
+    AugmentConfig,
+    camera_steer_labels,
+    mirror,
+    photometric,
+    side_camera_correction_deg,
+)
 from crowdpilot.learning.methods import meta_mask
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.policy.runtime import prepacked_stem
@@ -76,15 +82,20 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     task, weight = cols["subtask_expert"][keep], cols["weight"][keep]
     steer, speed, meta_weight = steer[keep], speed[keep], meta_weight[keep]
     cameras = ("left", "center", "right") if augment.side_cameras else ("center",)
+
+    def lit(images: np.ndarray) -> np.ndarray:
+        return photometric(images, rng, augment.photometric) if augment.photometric > 0 else images
+
     for cam in cameras:
         images = store.images(episode_id, cam)[keep]
         cam_steer = camera_steer_labels(steer, cam, correction_deg, max_steer_deg)
-        yield images, cam_steer, speed, task, weight, meta_weight
+        yield lit(images), cam_steer, speed, task, weight, meta_weight
         if augment.flip:
             # a flipped left image stands for the right camera of the mirrored world, and its
             # mirrored label, -(centre + left correction), is exactly that camera's label
             flipped, flipped_steer = mirror(images, cam_steer, rng, augment.flip_noise_deg)
-            yield flipped, np.clip(flipped_steer, -max_steer_deg, max_steer_deg), speed, task, weight, meta_weight
+            yield (lit(flipped), np.clip(flipped_steer, -max_steer_deg, max_steer_deg), speed, task, weight,
+                   meta_weight)
 
 
 @torch.no_grad()
