@@ -369,6 +369,9 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         last = rows[-1]
         log(f"{cfg.method} iteration {i}: trained on {len(samples)} samples ({t2 - t1:.0f} s): meta accuracy "
             f"{last['meta_acc']:.2f}, steering {last['steer_acc']:.2f}, speed {last['speed_acc']:.2f}")
+        # the concatenation is a copy of the cached features (~5 GB at the demo's size): drop it before
+        # the next iteration builds its own, so at most one lives beside the cache
+        del samples
         stats.append(iteration_stats(store, i, cfg.source) | {"collect_s": round(t1 - t0, 2),
                                                               "train_s": round(t2 - t1, 2)})
         log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
