@@ -68,7 +68,9 @@ class ExperimentConfig:
     # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
     # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(freeze_until="layer2"))
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    # per-sample lighting (off in the library): the warm start trained without it named pedestrian
+    # following or crossing on the unseen roads' empty starts and crept; see README for both runs
+    augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=32_768))
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=24, train=TrainConfig(epochs=1, samples_per_epoch=16_384)))
