@@ -57,10 +57,11 @@ STAGES = ("collect", "bc", "dagger", "evaluate", "baselines", "report")
 class ExperimentConfig:
     """Everything a run depends on; saved in ``run.json`` and checked when a run is resumed."""
 
-    # 60, not 20: with 20 the meta-controller memorised the episodes (on new expert-driven episodes
+    # 48, not 20: with 20 the meta-controller memorised the episodes (on new expert-driven episodes
     # in the training regions it named confronting on 1% of its frames, pedestrian following on 8%);
-    # with 60, 50% and 88%, and closed-loop successes on the training roads 9 -> 17 of 32
-    demo_episodes: int = 60
+    # with 60, 50% and 88%, and closed-loop successes on the training roads 9 -> 17 of 32; 48 keeps
+    # the demo within 20 minutes once the policies drive long enough to meet the walkers
+    demo_episodes: int = 48
     demo_regions: tuple[str, ...] = ("train",)
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     pedestrians: int = 12  # background walkers per episode, 0..20
@@ -71,9 +72,9 @@ class ExperimentConfig:
     # per-sample lighting (off in the library): the warm start trained without it named pedestrian
     # following or crossing on the unseen roads' empty starts and crept; see README for both runs
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
-    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=32_768))
+    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=28_672))
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=24, train=TrainConfig(epochs=1, samples_per_epoch=16_384)))
+        iterations=3, episodes_per_iteration=24, train=TrainConfig(epochs=1, samples_per_epoch=12_288)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=4))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
