@@ -52,7 +52,7 @@ from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_m
 from crowdpilot.policy.checkpoint import load_checkpoint, read_checkpoint
 from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.model import HierarchicalPolicy
-from crowdpilot.policy.runtime import INFERENCE, load_driver
+from crowdpilot.policy.runtime import INFERENCE, load_driver, prepacked_stem
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
@@ -303,9 +303,10 @@ def cache_episodes(store: EpisodeStore, episodes: list[str], model: Hierarchical
                    ) -> CachedSamples:
     """The samples of ``episodes``, cached per episode in ``cache`` (episode k's flip noise is drawn
     from ``seed + k``, so every caller caches the same samples)."""
+    stem = prepacked_stem(model) if any(ep not in cache for ep in episodes) else None  # once, not per episode
     for ep in episodes:
         if ep not in cache:
-            cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]))
+            cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]), stem=stem)
         if on_episode:
             on_episode()
     return CachedSamples.concat([cache[e] for e in episodes])

@@ -30,7 +30,7 @@ from crowdpilot.learning.augment import (
 )
 from crowdpilot.learning.methods import meta_mask
 from crowdpilot.policy.model import HierarchicalPolicy
-from crowdpilot.policy.runtime import prepacked_stem
+from crowdpilot.policy.runtime import PrepackedStem, prepacked_stem
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.scene import CameraRig
 
@@ -102,13 +102,16 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
 def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: HierarchicalPolicy,
                   augment: AugmentConfig = AugmentConfig(), rig: CameraRig | None = None,
                   car: CarConfig = CarConfig(), seed: int = 0, batch: int = 256, bf16: bool = True,
-                  on_episode: Callable[[], None] | None = None) -> CachedSamples:
-    """Decode, augment and run the frozen stem over every sample of ``episode_ids``."""
+                  on_episode: Callable[[], None] | None = None, stem: PrepackedStem | None = None,
+                  ) -> CachedSamples:
+    """Decode, augment and run the frozen stem over every sample of ``episode_ids`` (in bf16 through
+    ``stem``, or one built here from ``model``)."""
     rig = rig or CameraRig(width=store.info["width"], height=store.info["height"])
     correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
     rng = np.random.default_rng(seed)
     model.eval()
-    stem = prepacked_stem(model) if bf16 else None
+    if stem is None and bf16:
+        stem = prepacked_stem(model)
     feats, tasks, steers, speeds, weights, metas = [], [], [], [], [], []
     for ep in episode_ids:
         for images, steer, speed, task, weight, meta_w in _episode_samples(store, ep, augment, correction,
