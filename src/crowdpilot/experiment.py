@@ -73,9 +73,12 @@ class ExperimentConfig:
     # following or crossing on the unseen roads' empty starts and crept; see README for both runs
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=28_672))
+    # each iteration fine-tunes the last policy with a fresh optimiser: the rate rises over the first
+    # tenth of its steps, then falls to 0 (cosine), so no policy is one draw of constant-rate noise
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=24, train=TrainConfig(epochs=1, samples_per_epoch=12_288)))
-    evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=4))
+        iterations=3, episodes_per_iteration=24,
+        train=TrainConfig(epochs=1, samples_per_epoch=12_288, warmup_frac=0.1)))
+    evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=5))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
     def __post_init__(self) -> None:

@@ -110,3 +110,23 @@ def test_photometric_augmentation_reaches_the_cached_features_and_keeps_the_labe
     assert float((lit.steer_deg - plain.steer_deg).abs().max()) < 6.0  # only the flip noise is drawn anew
     change = (lit.features.float() - plain.features.float()).abs().mean((1, 2, 3))
     assert float(change.min()) > 0  # every sample's image was relit
+
+
+def test_cosine_schedule_warms_up_decays_to_zero_and_constant_stays_flat():
+    from crowdpilot.errors import ConfigError
+    from crowdpilot.learning.bc import learning_rate
+
+    cfg = TrainConfig(lr=1e-3, warmup_frac=0.1)
+    lrs = [learning_rate(cfg, s, 100) for s in range(100)]
+    assert lrs[:10] == pytest.approx([1e-3 * (s + 1) / 11 for s in range(10)])  # linear rise over 10 steps
+    assert lrs[10] == pytest.approx(1e-3)
+    assert lrs[55] == pytest.approx(0.5e-3)  # half way through the decay: half the rate
+    assert all(a > b for a, b in zip(lrs[10:], lrs[11:]))  # falls on every step after the warmup
+    assert 0 < lrs[-1] < 1e-6
+    assert TrainConfig().schedule == "cosine" and learning_rate(TrainConfig(), 0, 10) == pytest.approx(1e-3)
+    flat = TrainConfig(lr=2e-3, schedule="constant")
+    assert {learning_rate(flat, s, 50) for s in range(50)} == {2e-3}
+    with pytest.raises(ConfigError, match="train.schedule"):
+        TrainConfig(schedule="step")
+    with pytest.raises(ConfigError, match="train.warmup_frac"):
+        TrainConfig(warmup_frac=1.0)

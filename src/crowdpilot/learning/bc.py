@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -34,6 +35,7 @@ from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_ch
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 
 BALANCE = ("none", "subtask")
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -50,12 +52,18 @@ class TrainConfig:
     one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
     samples_per_epoch: int = 0  # 0: every sample; else a fresh random subset of this many per epoch
     balance: str = "none"  # "subtask": every epoch draws the sub-tasks (mu*) equally often
+    # "cosine": the learning rate falls from lr to 0 over the run (after warmup_frac of its steps
+    # rising linearly), so the weights kept are not one draw of constant-rate SGD noise
+    schedule: str = "cosine"
+    warmup_frac: float = 0.0
 
     def __post_init__(self) -> None:
         require_positive(self, "train", ("epochs", "batch_size", "lr"))
         require(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must not be negative")
         require(self.samples_per_epoch >= 0, "train.samples_per_epoch", self.samples_per_epoch, "at least 0")
         require(self.balance in BALANCE, "train.balance", self.balance, f"one of {', '.join(BALANCE)}")
+        require(self.schedule in SCHEDULES, "train.schedule", self.schedule, f"one of {', '.join(SCHEDULES)}")
+        require(0.0 <= self.warmup_frac < 1.0, "train.warmup_frac", self.warmup_frac, "within 0..1 (1 excluded)")
 
 
 def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
@@ -118,6 +126,23 @@ def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.Tens
     return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p / p.sum()))
 
 
+def learning_rate(cfg: TrainConfig, step: int, total_steps: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) of a run of ``total_steps``.
+
+    ``constant``: ``lr`` throughout. ``cosine``: a linear rise over the first ``warmup_frac`` of the
+    steps, then ``lr * (1 + cos(pi * p)) / 2`` with p the progress through the remaining steps, so
+    the last step is taken at a rate near 0 (Loshchilov and Hutter's SGDR without restarts). A
+    function of the step alone: a resumed run continues on the same curve.
+    """
+    if cfg.schedule == "constant":
+        return cfg.lr
+    warmup = int(cfg.warmup_frac * total_steps)
+    if step < warmup:
+        return cfg.lr * (step + 1) / (warmup + 1)
+    p = (step - warmup) / max(total_steps - warmup, 1)
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * p))
+
+
 def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
     na, nm = max(stats["n_action"], 1), max(stats["n_meta"], 1)
     return {"epoch": epoch, "meta_ce": stats["meta_ce"] / nm, "action_ce": stats["action_ce"] / na,
@@ -158,17 +183,24 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
     n = len(samples)
     log_path = out.with_suffix(out.suffix + ".csv")
     steer_t, speed_t, has_action = soft_targets(samples, model.cfg.bins, cfg.one_hot)
+    per_epoch = cfg.samples_per_epoch or n
+    per_epoch = min(per_epoch, n) if cfg.balance == "none" else per_epoch  # as epoch_order draws them
+    steps = (per_epoch + cfg.batch_size - 1) // cfg.batch_size
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
         order = epoch_order(samples.subtask.numpy(), cfg, epoch)
         model.train()
         totals: dict[str, float] = {}
         t0 = time.perf_counter()
-        steps = (len(order) + cfg.batch_size - 1) // cfg.batch_size
         for b in range(steps):
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(cfg, epoch * steps + b, cfg.epochs * steps)
+            # bf16: the trunk's convolutions take NHWC bfloat16 as it is (learning.conv_grad), one copy here
+            feats = (samples.features[idx].to(torch.bfloat16, memory_format=torch.channels_last) if cfg.bf16
+                     else samples.features[idx].float())
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                loss, stats = batch_loss(model, samples.features[idx].float(), samples.subtask[idx], steer_t[idx],
+                loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx],
                                          speed_t[idx], has_action[idx], samples.weight[idx], samples.meta_weight[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()

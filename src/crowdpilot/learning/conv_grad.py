@@ -1,16 +1,20 @@
-"""Convolution weight gradients as matrix multiplies, for bfloat16 training on small feature maps.
+"""The trainable convolutions as matrix multiplies, for bfloat16 training on small feature maps.
 
 The trainable trunk runs on cached stem features, so its maps are small (5x8 in layer3, 3x4 in
-layer4 at the default 128x96 input). On such maps oneDNN's bfloat16 weight-gradient kernel
-(``brgconv_bwd_w``) runs at a fraction of its own forward convolution's rate: for the 512-channel
-3x3 convolution at batch 128, 34.8 ms against 10.5 ms forward (``benchmarks/train_speed.py``
-prints the whole step). The same gradient written as one matrix multiply per kernel offset,
+layer4 at the default 128x96 input). On such maps oneDNN's bfloat16 kernels run far below this
+CPU's matmul rate: its weight gradient (``brgconv_bwd_w``) for the 512-channel 3x3 convolution of
+layer4 at batch 128 took 34.8 ms against 10.5 ms for its own forward pass, and that forward pass
+and the input gradient ran at about half the matmul rate on the 3x4 map (``ONEDNN_VERBOSE``).
+Within :func:`matmul_weight_grads`, the trainable convolutions of a model
 
-    dW[:, :, i, j] = dY^T  X[:, i::stride, j::stride]   (batch x rows x columns folded into one axis),
-
-ran in 10.7 ms, and faster than oneDNN for every convolution of the trunk. Within
-:func:`matmul_weight_grads` the trainable convolutions of a model compute their forward pass and
-their input gradient with oneDNN as before and only the weight gradient this way.
+- take their input and weight in channels-last bfloat16 (given NCHW, oneDNN copies both on every
+  call) and hand back the weight gradient in the weight's own dtype and layout in one copy;
+- compute the weight gradient as one matmul of the output gradient with the input's columns
+  (im2col, :func:`conv_columns`): ``dW = dY^T cols``;
+- on maps of at most ``SMALL_MAP`` output positions per image, compute the forward pass and the
+  input gradient as matmuls as well (``Y = cols W^T``, ``dcols = dY W`` folded back by col2im),
+  keeping the columns from the forward pass for the backward; larger maps keep oneDNN's forward
+  pass and input gradient, which run near the matmul rate there.
 """
 
 from __future__ import annotations
@@ -22,44 +26,108 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+SMALL_MAP = 16  # output positions per image at or below which the whole convolution runs as matmuls
+
+
+def _padded_nhwc(x: torch.Tensor, padding: tuple[int, int]) -> torch.Tensor:
+    ph, pw = padding
+    xp = F.pad(x, (pw, pw, ph, ph)) if ph or pw else x  # F.pad keeps channels-last, and copies even for 0
+    return xp.permute(0, 2, 3, 1)  # (N, H, W, C): a view of NHWC memory
+
+
+def conv_columns(x: torch.Tensor, kernel: tuple[int, int], stride: tuple[int, int],
+                 padding: tuple[int, int]) -> torch.Tensor:
+    """im2col: (N * out_rows * out_cols, kh * kw * C_in), the input window of every output position,
+    ordered (kernel row, kernel column, channel), which is a channels-last weight's flattening."""
+    (kh, kw), (sh, sw) = kernel, stride
+    win = _padded_nhwc(x, padding).unfold(1, kh, sh).unfold(2, kw, sw)  # (N, oh, ow, C, kh, kw), a view
+    n, oh, ow, c = win.shape[:4]
+    return win.permute(0, 1, 2, 4, 5, 3).reshape(n * oh * ow, kh * kw * c)
+
 
 def conv_weight_grad(x: torch.Tensor, grad_out: torch.Tensor, kernel: tuple[int, int], stride: tuple[int, int],
                      padding: tuple[int, int]) -> torch.Tensor:
-    """The gradient of an ungrouped, undilated 2-D convolution's weight, (out, in, kh, kw), in ``x``'s dtype."""
-    n, c_in = x.shape[:2]
-    c_out, oh, ow = grad_out.shape[1:]
-    (kh, kw), (sh, sw), (ph, pw) = kernel, stride, padding
-    xp = F.pad(x, (pw, pw, ph, ph)).permute(0, 2, 3, 1)  # (N, H, W, C_in), a view
-    g = grad_out.permute(1, 0, 2, 3).reshape(c_out, n * oh * ow)
-    out = torch.empty(c_out, kh, kw, c_in, dtype=x.dtype)
+    """The gradient of an ungrouped, undilated 2-D convolution's weight, (out, in, kh, kw), in ``x``'s
+    dtype (channels-last strides): one matmul of the output gradient with the input's columns."""
+    return _weight_grad(conv_columns(x, kernel, stride, padding), grad_out, kernel)
+
+
+def _weight_grad(cols: torch.Tensor, grad_out: torch.Tensor, kernel: tuple[int, int]) -> torch.Tensor:
+    c_out = grad_out.shape[1]
+    g = grad_out.permute(0, 2, 3, 1).reshape(-1, c_out)  # a view when grad_out is channels-last
+    return (g.t() @ cols).view(c_out, *kernel, -1).permute(0, 3, 1, 2)
+
+
+def _col2im(dcols: torch.Tensor, x_shape: torch.Size, out_hw: tuple[int, int], kernel: tuple[int, int],
+            stride: tuple[int, int], padding: tuple[int, int]) -> torch.Tensor:
+    """The adjoint of :func:`conv_columns`: every window's gradient added back onto the input,
+    accumulated in float32 at least; (N, C, H, W) with channels-last strides."""
+    n, c, h, w = x_shape
+    (oh, ow), (kh, kw), (sh, sw), (ph, pw) = out_hw, kernel, stride, padding
+    d = dcols.view(n, oh, ow, kh, kw, c)
+    acc = torch.zeros(n, h + 2 * ph, w + 2 * pw, c, dtype=torch.promote_types(dcols.dtype, torch.float32))
     for i in range(kh):
         for j in range(kw):
-            shifted = xp[:, i:i + sh * (oh - 1) + 1:sh, j:j + sw * (ow - 1) + 1:sw, :].reshape(n * oh * ow, c_in)
-            torch.mm(g, shifted, out=out[:, i, j, :])
-    return out.permute(0, 3, 1, 2)
+            acc[:, i:i + sh * (oh - 1) + 1:sh, j:j + sw * (ow - 1) + 1:sw, :] += d[:, :, :, i, j, :]
+    return acc[:, ph:ph + h, pw:pw + w, :].permute(0, 3, 1, 2)
 
 
-class _Conv2dMatmulWeightGrad(torch.autograd.Function):
+class _Conv2dMatmul(torch.autograd.Function):
+    """conv2d that casts its input and weight to ``dtype`` in channels-last layout itself (oneDNN's
+    bfloat16 kernels want NHWC: given NCHW they copy the input and the weight on every call, forward
+    and backward) and returns the weight gradient in the weight's own dtype and layout, so the
+    cast-back and the layout copy are one copy, not three.
+
+    Weight gradients are always a matmul on the input's columns. On small maps (at most
+    ``SMALL_MAP`` output positions per image: layer4's 3x4) the forward pass and the input
+    gradient are matmuls too (``columns @ W^T`` and ``dY @ W`` folded back by :func:`_col2im`),
+    the columns computed once in the forward pass and kept for the backward.
+    """
+
     @staticmethod
-    def forward(ctx, x, weight, bias, stride, padding):
-        ctx.save_for_backward(x, weight)
-        ctx.stride, ctx.padding, ctx.has_bias = stride, padding, bias is not None
-        return F.conv2d(x, weight, bias, stride, padding)
+    def forward(ctx, x, weight, bias, stride, padding, dtype):
+        xc = x.to(dtype, memory_format=torch.channels_last)
+        wc = weight.to(dtype, memory_format=torch.channels_last)
+        bc = None if bias is None else bias.to(dtype)
+        kernel = tuple(weight.shape[2:])
+        n, _, h, w = x.shape
+        oh = (h + 2 * padding[0] - kernel[0]) // stride[0] + 1
+        ow = (w + 2 * padding[1] - kernel[1]) // stride[1] + 1
+        ctx.small = oh * ow <= SMALL_MAP
+        ctx.stride, ctx.padding, ctx.kernel, ctx.has_bias = stride, padding, kernel, bias is not None
+        ctx.x_shape, ctx.out_hw, ctx.x_dtype, ctx.w_dtype = x.shape, (oh, ow), x.dtype, weight.dtype
+        nhwc = weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
+        ctx.w_format = torch.channels_last if nhwc else torch.contiguous_format
+        if not ctx.small:
+            ctx.save_for_backward(xc, wc)
+            return F.conv2d(xc, wc, bc, stride, padding)
+        cols = conv_columns(xc, kernel, stride, padding)
+        w2d = wc.permute(0, 2, 3, 1).reshape(wc.shape[0], -1)  # (C_out, kh*kw*C_in), a view
+        y = torch.addmm(bc, cols, w2d.t()) if bc is not None else cols @ w2d.t()
+        ctx.save_for_backward(cols, wc)
+        return y.view(n, oh, ow, -1).permute(0, 3, 1, 2)  # NCHW shape, channels-last memory
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, weight = ctx.saved_tensors
-        grad_out = grad_out.contiguous()
+        saved, weight = ctx.saved_tensors
+        grad_out = grad_out.to(weight.dtype, memory_format=torch.channels_last)
         grad_x = grad_w = grad_b = None
+        cols = saved if ctx.small else conv_columns(saved, ctx.kernel, ctx.stride, ctx.padding)
         if ctx.needs_input_grad[0]:
-            grad_x = torch.ops.aten.convolution_backward(
-                grad_out, x, weight, None, list(ctx.stride), list(ctx.padding), [1, 1], False, [0, 0], 1,
-                [True, False, False])[0]
+            if ctx.small:
+                g = grad_out.permute(0, 2, 3, 1).reshape(-1, weight.shape[0])
+                dcols = g @ weight.permute(0, 2, 3, 1).reshape(weight.shape[0], -1)
+                grad_x = _col2im(dcols, ctx.x_shape, ctx.out_hw, ctx.kernel, ctx.stride, ctx.padding)
+            else:
+                grad_x = torch.ops.aten.convolution_backward(
+                    grad_out, saved, weight, None, list(ctx.stride), list(ctx.padding), [1, 1], False, [0, 0], 1,
+                    [True, False, False])[0]
+            grad_x = grad_x.to(ctx.x_dtype)
         if ctx.needs_input_grad[1]:
-            grad_w = conv_weight_grad(x, grad_out, tuple(weight.shape[2:]), ctx.stride, ctx.padding)
+            grad_w = _weight_grad(cols, grad_out, ctx.kernel).to(ctx.w_dtype, memory_format=ctx.w_format)
         if ctx.has_bias and ctx.needs_input_grad[2]:
-            grad_b = grad_out.sum((0, 2, 3))
-        return grad_x, grad_w, grad_b, None, None
+            grad_b = grad_out.sum((0, 2, 3)).to(ctx.w_dtype)
+        return grad_x, grad_w, grad_b, None, None, None
 
 
 def _supported(m: nn.Module) -> bool:
@@ -69,9 +137,8 @@ def _supported(m: nn.Module) -> bool:
 
 def _forward(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
-    bias = None if conv.bias is None else conv.bias.to(dtype)
     with torch.autocast("cpu", enabled=False):
-        return _Conv2dMatmulWeightGrad.apply(x.to(dtype), conv.weight.to(dtype), bias, conv.stride, conv.padding)
+        return _Conv2dMatmul.apply(x, conv.weight, conv.bias, conv.stride, conv.padding, dtype)
 
 
 @contextmanager
