@@ -20,7 +20,7 @@ Layout of a run directory::
     RUN/data/             the episode store (demonstrations and every method's episodes)
     RUN/bc.pt  RUN/dagger/  RUN/baselines/  RUN/evaluation.json  RUN/growth.json  RUN/report/
 
-The defaults are the demo's size (about 10 minutes on 2 cores); ``full.toml`` in this package is
+The defaults are the demo's size (about 18 minutes on 2 cores); ``full.toml`` in this package is
 the paper's size (5 iterations, 20 attempts on all four test roads).
 """
 
