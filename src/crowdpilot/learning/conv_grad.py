@@ -96,6 +96,7 @@ class _Conv2dMatmul(torch.autograd.Function):
         ctx.small = oh * ow <= SMALL_MAP
         ctx.stride, ctx.padding, ctx.kernel, ctx.has_bias = stride, padding, kernel, bias is not None
         ctx.x_shape, ctx.out_hw, ctx.x_dtype, ctx.w_dtype = x.shape, (oh, ow), x.dtype, weight.dtype
+        ctx.b_dtype = None if bias is None else bias.dtype
         nhwc = weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
         ctx.w_format = torch.channels_last if nhwc else torch.contiguous_format
         if not ctx.small:
@@ -112,7 +113,6 @@ class _Conv2dMatmul(torch.autograd.Function):
         saved, weight = ctx.saved_tensors
         grad_out = grad_out.to(weight.dtype, memory_format=torch.channels_last)
         grad_x = grad_w = grad_b = None
-        cols = saved if ctx.small else conv_columns(saved, ctx.kernel, ctx.stride, ctx.padding)
         if ctx.needs_input_grad[0]:
             if ctx.small:
                 g = grad_out.permute(0, 2, 3, 1).reshape(-1, weight.shape[0])
@@ -124,9 +124,10 @@ class _Conv2dMatmul(torch.autograd.Function):
                     [True, False, False])[0]
             grad_x = grad_x.to(ctx.x_dtype)
         if ctx.needs_input_grad[1]:
+            cols = saved if ctx.small else conv_columns(saved, ctx.kernel, ctx.stride, ctx.padding)
             grad_w = _weight_grad(cols, grad_out, ctx.kernel).to(ctx.w_dtype, memory_format=ctx.w_format)
         if ctx.has_bias and ctx.needs_input_grad[2]:
-            grad_b = grad_out.sum((0, 2, 3)).to(ctx.w_dtype)
+            grad_b = grad_out.sum((0, 2, 3)).to(ctx.b_dtype)
         return grad_x, grad_w, grad_b, None, None, None
 
 
