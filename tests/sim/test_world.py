@@ -105,3 +105,25 @@ def test_mixed_route_changes_sub_task_within_an_episode():
     assert len(w.encounters) >= 2
     assert kinds <= set(seen)
     assert seen[0] is SubTask.PATH_FOLLOWING and seen.count(SubTask.PATH_FOLLOWING) >= 2
+
+
+def test_a_crosser_is_the_sub_task_only_from_when_it_sets_off():
+    from crowdpilot.expert import ScriptedExpert
+    from crowdpilot.sim.scenarios import Crossing
+
+    ex = ScriptedExpert()
+    w = World(Scenario.CROSSING, get_region("train-1"), 2, EMPTY)
+    enc = next(e for e in w.encounters if isinstance(e, Crossing))
+    rows = []  # (label, crosser walking, metres to the crossing, expert speed m/s)
+    while w.outcome is None:
+        action = ex.act(w.privileged())
+        rows.append((w.subtask, enc.started, enc.cross_s - w.car_s, action[1]))
+        w.step(*action)
+    labelled = [r for r in rows if r[0] is SubTask.CROSSING]
+    assert w.outcome is Outcome.SUCCESS and len(labelled) >= 10 and all(r[1] for r in labelled)
+    # standing beside the path within 10 m ahead, the crosser was a bystander, and the expert drove on
+    waiting = [r for r in rows if not r[1] and r[2] <= 10.0]
+    assert len(waiting) >= 30 and all(r[0] is SubTask.PATH_FOLLOWING and r[3] > 1.1 for r in waiting)
+    first = rows.index(labelled[0])
+    assert not rows[first - 1][1] and labelled[0][2] > 0  # from the step it set off, before the crossing
+    assert min(r[3] for r in labelled) < 0.1  # and under the label, the expert yielded

@@ -4,7 +4,8 @@ Each encounter owns one scripted pedestrian and three things about it:
 
 - its *intent*, a preferred velocity each step (ORCA, or the person's own line when unaware);
 - when it is the *active sub-task* (the label ``mu*``): the walker is within ``ACTIVE_AHEAD_M``
-  ahead and not yet passed, cleared or gone;
+  ahead and not yet passed, cleared or gone; a crosser only from when it sets off (standing
+  beside the path it looks like any bystander, and the expert drives on as on an empty path);
 - its *rule*, checked every step, whose breach ends the episode as a violation.
 
 Success, per type (the episode must also reach the route end with no collision and stay on the path):
@@ -224,7 +225,7 @@ class Crossing:
         direction = np.sign(self.end_d - self.start_d)
         if not self.cleared and (v.ped_d - v.car_d) * direction > self.radius_m + 0.5:
             self.cleared = True
-        return not self.cleared and -0.5 < self.cross_s - v.car_s <= ACTIVE_AHEAD_M
+        return self.started and not self.cleared and -0.5 < self.cross_s - v.car_s <= ACTIVE_AHEAD_M
 
     def check(self, v: EncounterView) -> str | None:
         if v.surface_m < self.clearance_m:
