@@ -305,7 +305,8 @@ def _dagger_growth(store, stats: list[dict]) -> dict:
             d_g[g] += n
         rows.append({"iteration": s["iteration"], "d_h": d_h, "d_g": dict(d_g), "added_d_h": s["added_d_h"],
                      "added_d_g": s["added_d_g"], "interventions": s["interventions"],
-                     "expert_labelled_frames": s["expert_labelled_frames"]})
+                     "expert_labelled_frames": s["expert_labelled_frames"],
+                     **{k: s[k] for k in ("learner_frames", "meta_agreed") if k in s}})
     return {"iterations": rows}
 
 

@@ -67,7 +67,9 @@ def make_run(root, baselines: bool = True, growth: bool = True):
             {"iteration": 0, "d_h": 5200, "d_g": d_g0, "added_d_h": 5200, "added_d_g": d_g0, "interventions": 0,
              "expert_labelled_frames": 5200},
             {"iteration": 1, "d_h": 5240, "d_g": d_g1, "added_d_h": 40,
-             "added_d_g": {k: d_g1[k] - d_g0[k] for k in d_g0}, "interventions": 6, "expert_labelled_frames": 40}]})
+             "added_d_g": {k: d_g1[k] - d_g0[k] for k in d_g0}, "interventions": 6, "expert_labelled_frames": 40,
+             "learner_frames": {"path_following": 150, "confronting": 20, "pedestrian_following": 20, "crossing": 10},
+             "meta_agreed": {"path_following": 140, "confronting": 5, "pedestrian_following": 15, "crossing": 0}}]})
     if baselines:
         write_json(run / "baselines.json", {"format_version": 1, "methods": {
             "lfi": baseline("LfI DAgger (ours)", 3), "hg_dagger": baseline("HG-DAgger", 1)}})
@@ -122,6 +124,10 @@ def test_tables_carry_the_fixture_numbers(built):
     # social: 2 collisions of policy-000; min surface distance mean of 0.5 and 0.7
     assert row("policy-000 (BC)", "16", "2", "0.60", "0.250", "0.100", "0.125", "0.50") in page
     assert row("1", "5240", "3010", "915", "705", "610", "40", "10", "15", "5", "10", "6", "40") in page
+    # the meta-controller on iteration 1's frames: 160 of 200 named mu*, the other 40 are its D_h
+    assert row("1", "140/150 (93%)", "5/20 (25%)", "15/20 (75%)", "0/10 (0%)", "160/200 (80%)") in page
+    table = page.split("What D_h is made of")[1].split("</table>")[0]
+    assert table.count("<tr>") == 2  # the header and iteration 1: the demonstrations had no learner
     # takeovers of policy-000: crossing and path following on two roads each, following not recorded
     assert row("policy-000 (BC)", "6", "2", "2", "0", "2") in page
     assert row("policy-001 (DAgger 1)", "0", "0", "0", "0", "0") in page

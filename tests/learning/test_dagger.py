@@ -59,6 +59,10 @@ def test_d_h_grows_only_on_meta_disagreement(straight_region, tmp_path):
     assert stats["interventions"] == 0 and stats["added_d_g"]["path_following"] == 0
     assert stats["added_d_h"] == 15  # every other step of the second 30-step episode disagreed
     assert stats["expert_labelled_frames"] == 15
+    # what D_h is made of: 60 frames under mu* = path following, the meta-controller right on 45
+    assert stats["learner_frames"] == {"path_following": 60, "confronting": 0, "pedestrian_following": 0,
+                                       "crossing": 0}
+    assert stats["meta_agreed"] == {"path_following": 45, "confronting": 0, "pedestrian_following": 0, "crossing": 0}
 
 
 def test_collection_hands_the_learner_mu_star_and_unassisted_driving_does_not(straight_region):

@@ -192,7 +192,8 @@ def _load_growth(run_dir: Path) -> list[dict] | None:
             "added_d_g": added_d_g if added_d_g is not None else {s: v - prev["d_g"].get(s, 0.0)
                                                                   for s, v in d_g.items()},
             "interventions": _number(it, "interventions", path, where, None),
-            "expert_labelled_frames": _number(it, "expert_labelled_frames", path, where, None)})
+            "expert_labelled_frames": _number(it, "expert_labelled_frames", path, where, None),
+            **{k: _frames(it, k, path, where) if k in it else None for k in ("learner_frames", "meta_agreed")}})
         if out[-1]["added_d_h"] is None:
             out[-1]["added_d_h"] = out[-1]["d_h"] - prev["d_h"]
     return out
@@ -567,7 +568,20 @@ def _growth_section(growth: list[dict] | None) -> tuple[_Section, _Image]:
              _count(it["interventions"]), _count(it["expert_labelled_frames"])] for it in growth]
     header = ["iteration", "D_h", *(f"D_g {s}" for s in subtasks), "added D_h", *(f"added D_g {s}" for s in subtasks),
               "interventions", "expert-labelled frames"]
-    return _Section("Dataset growth", [image, _Table(header, rows, "Frames per dataset, cumulative and added.")]), image
+    blocks = [image, _Table(header, rows, "Frames per dataset, cumulative and added.")]
+    decided = [it for it in growth if it["learner_frames"] is not None and it["meta_agreed"] is not None]
+    if decided:
+        def agreed(it: dict, keys: Sequence[str]) -> str:
+            return _pct(int(sum(it["meta_agreed"].get(k, 0) for k in keys)),
+                        int(sum(it["learner_frames"].get(k, 0) for k in keys)))
+
+        blocks.append(_Table(
+            ["iteration", *subtasks, "all"],
+            [[str(it["iteration"]), *(agreed(it, [s]) for s in subtasks), agreed(it, subtasks)] for it in decided],
+            "What D_h is made of: of the iteration's frames on which the learner's meta-controller chose a "
+            "sub-task (the previous iteration's policy), those on which it named mu*, per mu*; every other "
+            "one joined D_h."))
+    return _Section("Dataset growth", blocks), image
 
 
 def _baseline_rate(success: dict[str, tuple[int, int]]) -> float | None:

@@ -264,29 +264,39 @@ def episode_counts(store: EpisodeStore, episode_id: str) -> dict:
     meta = meta_mask(source, col["subtask_expert"], col["subtask_learner"], col["driver"])
     has_target = np.ones(t.num_rows, bool) if source == Source.EXPERT else ~np.isnan(col["target_steer_deg"])
     labelled = meta | (col["driver"] == int(Driver.EXPERT))
+    decided = col["subtask_learner"] >= 0  # frames the learner's meta-controller chose a sub-task on
+    right = col["subtask_learner"] == col["subtask_expert"]
+    per = {g.slug: decided & (col["subtask_expert"] == int(g)) for g in SubTask}
     return {"frames": t.num_rows, "d_h": int(meta.sum()),
             "d_g": {g.slug: int((has_target & (col["subtask_expert"] == int(g))).sum()) for g in SubTask},
-            "interventions": int(col["intervention"].sum()), "expert_labelled_frames": int(labelled.sum())}
+            "interventions": int(col["intervention"].sum()), "expert_labelled_frames": int(labelled.sum()),
+            "learner_frames": {g: int(m.sum()) for g, m in per.items()},
+            "meta_agreed": {g: int((m & right).sum()) for g, m in per.items()}}
 
 
 def _sum_counts(store: EpisodeStore, episodes: list[str]) -> dict:
-    total = {"episodes": len(episodes), "frames": 0, "d_h": 0, "d_g": {g.slug: 0 for g in SubTask},
-             "interventions": 0, "expert_labelled_frames": 0}
+    per_subtask = ("d_g", "learner_frames", "meta_agreed")
+    total = {"episodes": len(episodes), "frames": 0, "d_h": 0, "interventions": 0, "expert_labelled_frames": 0,
+             **{k: {g.slug: 0 for g in SubTask} for k in per_subtask}}
     for ep in episodes:
         c = episode_counts(store, ep)
         for k in ("frames", "d_h", "interventions", "expert_labelled_frames"):
             total[k] += c[k]
-        for g, n in c["d_g"].items():
-            total["d_g"][g] += n
+        for k in per_subtask:
+            for g, n in c[k].items():
+                total[k][g] += n
     return total
 
 
 def iteration_stats(store: EpisodeStore, iteration: int, source: str = Source.LFI) -> dict:
-    """What Fig. 8 shows for one iteration of ``source``, from the stored episodes."""
+    """What Fig. 8 shows for one iteration of ``source``, from the stored episodes, and what explains
+    D_h: per sub-task ``mu*``, the frames the learner's meta-controller decided and those it named
+    ``mu*`` on (``learner_frames``, ``meta_agreed``)."""
     c = _sum_counts(store, _method_episodes(store, source, iteration))
     return {"iteration": iteration, "episodes": c["episodes"], "frames_driven": c["frames"], "added_d_h": c["d_h"],
             "added_d_g": c["d_g"], "interventions": c["interventions"],
-            "expert_labelled_frames": c["expert_labelled_frames"]}
+            "expert_labelled_frames": c["expert_labelled_frames"], "learner_frames": c["learner_frames"],
+            "meta_agreed": c["meta_agreed"]}
 
 
 def demonstration_stats(store: EpisodeStore) -> dict:
