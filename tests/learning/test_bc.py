@@ -121,7 +121,7 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_constant_stays_flat():
     assert lrs[:10] == pytest.approx([1e-3 * (s + 1) / 11 for s in range(10)])  # linear rise over 10 steps
     assert lrs[10] == pytest.approx(1e-3)
     assert lrs[55] == pytest.approx(0.5e-3)  # half way through the decay: half the rate
-    assert all(a > b for a, b in zip(lrs[10:], lrs[11:]))  # falls on every step after the warmup
+    assert all(a > b for a, b in zip(lrs[10:-1], lrs[11:], strict=True))  # falls on every step after the warmup
     assert 0 < lrs[-1] < 1e-6
     assert TrainConfig().schedule == "cosine" and learning_rate(TrainConfig(), 0, 10) == pytest.approx(1e-3)
     flat = TrainConfig(lr=2e-3, schedule="constant")

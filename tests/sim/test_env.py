@@ -34,6 +34,18 @@ def test_observation_is_three_images_and_speed():
     env.close()
 
 
+def test_centre_camera_only_env_observes_and_checks_as_a_gymnasium_env():
+    env = CampusEnv(scenario="crossing", region="test-1", camera=CameraRig(width=64, height=48), cameras=("center",))
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"center", "speed"} and set(env.observation_space.spaces) == {"center", "speed"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env, skip_render_check=True)
+    env.close()
+    with pytest.raises(ValueError, match="cameras=\\(\\): distinct names"):
+        CampusEnv(cameras=())
+
+
 def test_same_seed_gives_byte_identical_frames_and_metrics():
     def run():
         env = CampusEnv(scenario="mixed", region="test-3", camera=CameraRig(width=64, height=48))

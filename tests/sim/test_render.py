@@ -73,3 +73,22 @@ def test_a_person_shows_a_face_in_front_and_hair_and_a_backpack_behind():
     # the backpack's colour (shaded) shows from behind only
     near = {k: (np.abs(v - backpack * 0.8).max(-1) < 45) & changed for k, v in views.items()}
     assert near["back"].sum() > near["front"].sum()
+
+
+def test_the_centre_camera_alone_renders_the_same_view():
+    """What evaluation renders: the policy drives from the centre camera alone."""
+    import pytest
+
+    w = World(Scenario.MIXED, get_region("train-2"), 1)
+    views = []
+    for cameras in (("left", "center", "right"), ("center",)):
+        r = CameraRenderer(CameraRig(width=96, height=72), cameras=cameras)
+        r.load(w.campus, w.specs, w.crowd.positions)
+        views.append(r.render(w.car, w.crowd.positions, w.crowd.velocities, 0.1))
+        r.close()
+    assert set(views[1]) == {"center"} and views[1]["center"].shape == (72, 96, 3)
+    # the same up to the rasteriser's rounding at another viewport offset (1 pixel of 6,912 off by 1 here)
+    diff = np.abs(views[0]["center"].astype(int) - views[1]["center"].astype(int))
+    assert diff.max() <= 2 and (diff > 0).any(-1).mean() < 1e-3
+    with pytest.raises(ValueError, match="cameras=\\('middle',\\): distinct names among left, center, right"):
+        CameraRenderer(cameras=("middle",))

@@ -40,7 +40,7 @@ def evaluate(model: HierarchicalPolicy, scenarios: Sequence[Scenario], regions: 
     cfg = model.cfg
     rig = CameraRig(width=cfg.image_width, height=cfg.image_height)
     results: dict[str, dict] = {}
-    env = CampusEnv(scenario=scenarios[0].value, region=list(regions), camera=rig, world=world)
+    env = CampusEnv(scenario=scenarios[0].value, region=list(regions), camera=rig, world=world, cameras=("center",))
     try:
         for scenario in scenarios:
             outcomes: collections.Counter = collections.Counter()

@@ -100,12 +100,12 @@ class Attempt:
         return (self.policy, self.road, self.scenario, self.attempt)
 
 
-def _env(world: WorldConfig, width: int, height: int):
+def _env(world: WorldConfig, width: int, height: int, cameras: tuple[str, ...]):
     from crowdpilot.sim.env import CampusEnv
     from crowdpilot.sim.scene import CameraRig
 
     return CampusEnv(scenario="path_following", region="test", camera=CameraRig(width=width, height=height),
-                     world=world)
+                     world=world, cameras=cameras)
 
 
 class _ClipRecorder:
@@ -139,8 +139,10 @@ def run_attempt(job: Attempt) -> dict:
     """Drive one attempt in this worker (its env and policy cached); returns its record."""
     learner, cfg = worker_cache(("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.inference),
                                 lambda: load_driver(job.checkpoint, job.inference))
-    env = worker_cache(("env", job.world, cfg.image_width, cfg.image_height),
-                       lambda: _env(job.world, cfg.image_width, cfg.image_height))
+    # the policy sees the centre camera alone; a clip shows all three
+    cameras = ("left", "center", "right") if job.clip else ("center",)
+    env = worker_cache(("env", job.world, cfg.image_width, cfg.image_height, cameras),
+                       lambda: _env(job.world, cfg.image_width, cfg.image_height, cameras))
     return drive_attempt(env, learner, job)
 
 

@@ -2,7 +2,8 @@
 
 Observation: a dict of the three camera images ``left``, ``center``, ``right`` (uint8, H x W x 3)
 and ``speed`` (the car's measured speed, m/s, shape (1,)); with ``render_cameras=False`` only
-``speed`` (a state-only mode for fast expert runs). Action: physical ``[steering_deg, speed_mps]``
+``speed`` (a state-only mode for fast expert runs); ``cameras`` names a subset to render (the
+policy drives from ``center`` alone, so evaluation renders only that). Action: physical ``[steering_deg, speed_mps]``
 within [-50, 50] x [0, 1.5] by default; discretisation belongs to the policy.
 
 A collision, leaving the path, an encounter rule broken or success *terminate*; the time limit
@@ -32,7 +33,7 @@ import numpy as np
 from crowdpilot.errors import ActionError
 from crowdpilot.sim.regions import SPLITS, get_region, region_names
 from crowdpilot.sim.scenarios import Scenario
-from crowdpilot.sim.scene import CAMERAS, CameraRig
+from crowdpilot.sim.scene import CAMERAS, CameraRig, camera_subset
 from crowdpilot.sim.world import World, WorldConfig
 
 ENV_ID = "crowdpilot/Campus-v0"
@@ -52,11 +53,12 @@ class CampusEnv(gym.Env):
 
     def __init__(self, scenario: str = "mixed", region: str | Sequence[str] = "train",
                  render_cameras: bool = True, camera: CameraRig = CameraRig(), world: WorldConfig = WorldConfig(),
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, cameras: tuple[str, ...] = CAMERAS):
         self.scenario = Scenario.parse(scenario)
         self.regions = resolve_regions(region)
         self.render_cameras = render_cameras
         self.camera = camera
+        self.cameras = camera_subset(cameras)
         self.world_cfg = world
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: expected None or 'rgb_array'")
@@ -64,7 +66,7 @@ class CampusEnv(gym.Env):
         car = world.car
         spaces: dict[str, gym.Space] = {}
         if render_cameras:
-            for name in CAMERAS:
+            for name in self.cameras:
                 spaces[name] = gym.spaces.Box(0, 255, (camera.height, camera.width, 3), np.uint8)
         spaces["speed"] = gym.spaces.Box(0.0, car.max_speed_mps, (1,), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
@@ -90,7 +92,7 @@ class CampusEnv(gym.Env):
             if self._renderer is None:
                 from crowdpilot.sim.render import CameraRenderer
 
-                self._renderer = CameraRenderer(self.camera, self.world_cfg.car)
+                self._renderer = CameraRenderer(self.camera, self.world_cfg.car, self.cameras)
             self._renderer.load(self.world.campus, self.world.specs, self.world.crowd.positions)
         if self._composer is not None:
             self._composer.reset()

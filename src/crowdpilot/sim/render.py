@@ -24,7 +24,7 @@ import numpy as np
 
 from crowdpilot.errors import RenderBackendError
 from crowdpilot.sim.car import CarConfig
-from crowdpilot.sim.scene import CAMERAS, CameraRig, build_scene
+from crowdpilot.sim.scene import CAMERAS, CameraRig, build_scene, camera_subset
 
 _PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
 _INSTALL = {"egl": "libegl1 and libgl1-mesa-dri", "osmesa": "libosmesa6"}
@@ -84,9 +84,13 @@ def _load_triton_first() -> None:
 
 
 class CameraRenderer:
-    """Renders the car's three cameras for successive episodes; ``load`` a layout, then ``render``."""
+    """Renders the car's cameras (all three, or the ``cameras`` named) for successive episodes;
+    ``load`` a layout, then ``render``. A view is the same whichever others are drawn, up to the
+    rasteriser's rounding (a level on a pixel or two)."""
 
-    def __init__(self, rig: CameraRig = CameraRig(), car: CarConfig = CarConfig()):
+    def __init__(self, rig: CameraRig = CameraRig(), car: CarConfig = CarConfig(),
+                 cameras: tuple[str, ...] = CAMERAS):
+        self.cameras = camera_subset(cameras)
         _load_triton_first()
         backend = select_gl_backend()
         import mujoco  # after the backend is fixed
@@ -94,13 +98,14 @@ class CameraRenderer:
         self._mj = mujoco
         self.rig = rig
         self.car = car
+        n = len(self.cameras)
         # the backend's own context class, whatever mujoco picked when it was first imported
         gl_context = importlib.import_module(f"mujoco.{backend}").GLContext
-        self._gl = gl_context(3 * rig.width, rig.height)
+        self._gl = gl_context(n * rig.width, rig.height)
         self._gl.make_current()
         self._con = None
         self._model = None
-        self._buffer = np.empty((rig.height, 3 * rig.width, 3), dtype=np.uint8)
+        self._buffer = np.empty((rig.height, n * rig.width, 3), dtype=np.uint8)
         _LIVE.add(self)
 
     def load(self, campus, specs, ped_xy: np.ndarray) -> None:
@@ -118,7 +123,7 @@ class CameraRenderer:
         self._opt = mj.MjvOption()
         self._pert = mj.MjvPerturb()
         self._cams = []
-        for name in CAMERAS:
+        for name in self.cameras:
             cam = mj.MjvCamera()
             cam.type = mj.mjtCamera.mjCAMERA_FIXED
             cam.fixedcamid = self._model.camera(name).id
@@ -137,11 +142,12 @@ class CameraRenderer:
         self._ped_alpha = self._model.geom_rgba[self._ped_geom_ids, 3].copy()
         half_hfov = math.atan(math.tan(math.radians(self.rig.fovy_deg) / 2) * self.rig.width / self.rig.height)
         self._cull_half_angle = half_hfov
-        self._cam_poses = [self.rig.pose(name) for name in CAMERAS]
+        self._cam_poses = [self.rig.pose(name) for name in self.cameras]
         self._yaw = np.zeros(n)
         self._phase = np.zeros(n)
-        self._rects = [mj.MjrRect(i * self.rig.width, 0, self.rig.width, self.rig.height) for i in range(3)]
-        self._full = mj.MjrRect(0, 0, 3 * self.rig.width, self.rig.height)
+        k = len(self.cameras)
+        self._rects = [mj.MjrRect(i * self.rig.width, 0, self.rig.width, self.rig.height) for i in range(k)]
+        self._full = mj.MjrRect(0, 0, k * self.rig.width, self.rig.height)
 
     def _pose(self, car, ped_xy: np.ndarray, ped_velocity: np.ndarray, dt_s: float) -> None:
         d = self._data
@@ -177,7 +183,7 @@ class CameraRenderer:
         self._model.geom_rgba[self._ped_geom_ids, 3] = np.where(visible[self._geom_owner], self._ped_alpha, 0.0)
 
     def render(self, car, ped_xy: np.ndarray, ped_velocity: np.ndarray, dt_s: float) -> dict[str, np.ndarray]:
-        """The three views as ``{"left", "center", "right"}`` uint8 (H, W, 3) arrays, top row first."""
+        """The views as ``{camera name: uint8 (H, W, 3)}`` arrays, top row first."""
         mj = self._mj
         self._pose(car, ped_xy, ped_velocity, dt_s)
         self._gl.make_current()
@@ -189,7 +195,7 @@ class CameraRenderer:
         mj.mjr_readPixels(self._buffer, None, self._full, self._con)
         frame = self._buffer[::-1]
         w = self.rig.width
-        return {name: np.ascontiguousarray(frame[:, i * w:(i + 1) * w]) for i, name in enumerate(CAMERAS)}
+        return {name: np.ascontiguousarray(frame[:, i * w:(i + 1) * w]) for i, name in enumerate(self.cameras)}
 
     def close(self) -> None:
         if self._con is not None:

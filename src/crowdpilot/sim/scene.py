@@ -22,6 +22,14 @@ from crowdpilot.sim.textures import region_textures
 CAMERAS = ("left", "center", "right")
 
 
+def camera_subset(cameras) -> tuple[str, ...]:
+    """``cameras`` as a tuple, checked to be distinct names among :data:`CAMERAS` (at least one)."""
+    cameras = tuple(cameras)
+    if not cameras or len(set(cameras)) != len(cameras) or any(c not in CAMERAS for c in cameras):
+        raise ValueError(f"cameras={cameras!r}: distinct names among {', '.join(CAMERAS)}")
+    return cameras
+
+
 @dataclass(frozen=True)
 class CameraRig:
     """Three cameras on the car, in the car frame (x forward, y left, z up; metres and degrees).

@@ -46,7 +46,7 @@ class FrameComposer:
         """An RGB uint8 frame (height, width, 3); both sides are even, as H.264 needs."""
         parts = []
         if views:
-            row = np.concatenate([views[n] for n in CAMERAS], axis=1)
+            row = np.concatenate([views[n] for n in CAMERAS if n in views], axis=1)
             k = max(1, self.width // row.shape[1])
             row = np.repeat(np.repeat(row, k, axis=0), k, axis=1)
             pad = self.width - row.shape[1]
