@@ -28,6 +28,7 @@ epochs = 1
 [dagger]
 iterations = 2
 episodes_per_iteration = 2
+seconds_per_iteration = 8.0
 scenarios = ["path_following", "crossing"]
 
 [dagger.train]
@@ -94,6 +95,8 @@ def test_the_demo_runs_every_stage_and_writes_the_report(tiny_run):
     assert [g["iteration"] for g in growth] == [0, 1, 2]
     assert growth[0]["d_h"] == growth[0]["expert_labelled_frames"] > 0  # the demonstrations
     assert all(g["d_h"] >= p["d_h"] for p, g in zip(growth, growth[1:], strict=False))
+    stats = json.loads((run / "dagger" / "iterations.json").read_text())["iterations"]
+    assert [s["frames_driven"] for s in stats] == [80, 80]  # 8 s of driving per iteration at 10 Hz
     html = (run / "report" / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 3 and "<video" in html
     assert (run / "report" / "report.md").exists()

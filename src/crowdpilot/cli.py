@@ -260,6 +260,7 @@ def dagger(
     out: Path = typer.Option(..., help="run folder: policy-000.pt .. policy-NNN.pt and iterations.json"),
     iterations: int = typer.Option(5, help="learn-from-intervention iterations"),
     episodes: int = typer.Option(10, help="learner episodes per iteration"),
+    seconds: float = typer.Option(0.0, help="drive this long per iteration instead (s; 0: --episodes whole episodes)"),
     backtrack_length: int = typer.Option(10, help="L: learner steps relabelled before an intervention"),
     weight: str = typer.Option("linear", help="backtrack weight: linear, exponential or logarithmic"),
     takeover: str = typer.Option("restart", help="restart: episode ends after the correction; return: hand back"),
@@ -280,8 +281,8 @@ def dagger(
         raise CrowdpilotError("--method bc: behaviour cloning at equal labels needs LfI's budget; "
                               "run it with `crowdpilot baselines RUN`")
     cfg = DaggerConfig(method=method, iterations=iterations, episodes_per_iteration=episodes,
-                       backtrack_length=backtrack_length, weight=weight, takeover=takeover,
-                       train=TrainConfig(epochs=epochs))
+                       seconds_per_iteration=seconds, backtrack_length=backtrack_length, weight=weight,
+                       takeover=takeover, train=TrainConfig(epochs=epochs))
     store = EpisodeStore.open(data)
     stats = run_dagger(store, init, out, cfg, WorldConfig(scenario=ScenarioConfig(n_background=pedestrians)),
                        log=lambda line: err.print(line, markup=False, highlight=False),

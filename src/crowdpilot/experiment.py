@@ -20,7 +20,7 @@ Layout of a run directory::
     RUN/data/             the episode store (demonstrations and every method's episodes)
     RUN/bc.pt  RUN/dagger/  RUN/baselines/  RUN/evaluation.json  RUN/growth.json  RUN/report/
 
-The defaults are the demo's size (about 18 minutes on 2 cores); ``full.toml`` in this package is
+The defaults are the demo's size (about 15 minutes on 2 cores); ``full.toml`` in this package is
 the paper's size (5 iterations, 20 attempts on all four test roads).
 """
 
@@ -73,11 +73,16 @@ class ExperimentConfig:
     # following or crossing on the unseen roads' empty starts and crept; see README for both runs
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=28_672))
-    # each iteration fine-tunes the last policy with a fresh optimiser: the rate rises over the first
-    # tenth of its steps, then falls to 0 (cosine), so no policy is one draw of constant-rate noise
+    # each iteration the learner drives 7 minutes (episodes end at a takeover: with a number of
+    # episodes instead, a better policy drove more frames and D_h grew with it). Then the warm start
+    # is fine-tuned on everything so far: fine-tuning the last policy on what it got wrong swung its
+    # meta-controller from one kind of mistake to the other (crossing recalled on 4, 19, 5, 31, 4%
+    # of the next frames over five iterations; successes 32, 26, 37, 29, 37, 25 of 80). A fresh
+    # optimiser, the rate rising over the first tenth of the steps to 3e-4 (at 1e-3 D_h added went
+    # 1,007, 1,189, 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=24,
-        train=TrainConfig(epochs=1, samples_per_epoch=12_288, warmup_frac=0.1)))
+        iterations=3, episodes_per_iteration=20, seconds_per_iteration=420.0, fine_tune_from="warm_start",
+        train=TrainConfig(epochs=1, samples_per_epoch=12_288, lr=3e-4, warmup_frac=0.1)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=5))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 

@@ -130,3 +130,54 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_constant_stays_flat():
         TrainConfig(schedule="step")
     with pytest.raises(ConfigError, match="train.warmup_frac"):
         TrainConfig(warmup_frac=1.0)
+
+
+def test_balanced_meta_classes_make_every_sub_task_teach_equally(store):
+    from crowdpilot.errors import ConfigError
+    from crowdpilot.learning.bc import batch_loss, meta_class_weights
+
+    subtask = torch.tensor([0] * 60 + [1] * 5 + [2] * 15 + [3] * 20)
+    meta_weight = torch.ones(100)
+    meta_weight[70:80] = 0  # ten frames that do not teach mu (learn-from-intervention's agreed ones)
+    weight = torch.ones(100)
+    assert torch.equal(meta_class_weights(subtask, meta_weight, weight, "none"), torch.ones(100))
+    w = meta_class_weights(subtask, meta_weight, weight, "balanced")
+    taught = meta_weight * w
+    per_class = [float(taught[subtask == c].sum()) for c in range(4)]
+    assert per_class == pytest.approx([90 / 4] * 4)  # the 90 teaching frames' weight, a quarter per class
+    assert float(w[60]) / float(w[0]) == pytest.approx(60 / 5)  # a frame of the rarest class counts 12 times
+    s = meta_class_weights(subtask, meta_weight, weight, "sqrt")
+    assert float(s[60]) / float(s[0]) == pytest.approx((60 / 5) ** 0.5)
+    assert float((meta_weight * s).sum()) == pytest.approx(90)  # the total is kept
+    # in the loss: with every sample teaching, the meta-controller's loss is the mean of the classes' means
+    model = new_policy(CFG, seed=0)
+    feats = _samples(store, model).features[:100].float()
+    ones = torch.ones(100)
+    nan = torch.zeros(100, model.cfg.bins.n_steer), torch.zeros(100, model.cfg.bins.n_speed)
+    no_action = torch.zeros(100, dtype=torch.bool)
+    with torch.no_grad():
+        loss, _ = batch_loss(model, feats, subtask, *nan, no_action, ones,
+                             meta_class_weights(subtask, ones, ones, "balanced"))
+        ce = torch.nn.functional.cross_entropy(model.heads(feats)[0], subtask, reduction="none")
+    assert float(loss) == pytest.approx(float(torch.stack([ce[subtask == c].mean() for c in range(4)]).mean()),
+                                        rel=1e-5)
+    with pytest.raises(ConfigError, match="train.meta_classes"):
+        TrainConfig(meta_classes="inverse")
+
+
+def test_balanced_meta_classes_raise_a_rare_sub_tasks_recall(store, tmp_path):
+    model = new_policy(CFG, seed=3)
+    full = _samples(store, model)
+    rare = torch.nonzero(full.subtask == int(SubTask.CONFRONTING)).flatten()
+    keep = torch.cat([torch.nonzero(full.subtask != int(SubTask.CONFRONTING)).flatten(), rare[:8]])
+    samples = type(full)(*(getattr(full, f)[keep] for f in
+                           ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+    recall = {}
+    for mode in ("none", "balanced"):
+        m = new_policy(CFG, seed=3)
+        train_bc(m, samples, tmp_path / f"{mode}.pt", TrainConfig(epochs=10, lr=3e-3, bf16=False, meta_classes=mode))
+        m.eval()
+        with torch.no_grad():
+            named = m.heads(full.features[rare].float())[0].argmax(-1)
+        recall[mode] = float((named == int(SubTask.CONFRONTING)).float().mean())
+    assert recall["none"] < 0.1 and recall["balanced"] > 0.3, recall  # 0.0 and 0.38 when written

@@ -103,6 +103,8 @@ def test_unknown_method_and_bc_without_a_budget_are_refused():
         DaggerConfig(method="gail")
     with pytest.raises(ConfigError, match="label_budget"):
         DaggerConfig(method="bc", iterations=2, label_budget=(10,))
+    with pytest.raises(ConfigError, match="dagger.seconds_per_iteration"):
+        DaggerConfig(seconds_per_iteration=-1.0)
 
 
 @pytest.fixture(scope="module")
@@ -196,3 +198,62 @@ def test_own_samples_are_raised_to_their_share_and_never_lowered():
     assert out.weight[8:].sum() == pytest.approx(out.weight[:8].sum()) and (out.weight[:8] == 1).all()
     assert (_balanced(samples, own, 0.1).weight == 1).all()  # 2 of 10 is above 0.1 already
     assert (_balanced(samples, own, 0.0).weight == 1).all()
+
+
+def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_batches(warm_start, tmp_path):
+    from crowdpilot.learning.dagger import collect_iteration, frame_budget
+
+    root, world, _ = warm_start
+    runs = {}
+    for first_batch in (1, 6):  # one episode, then top-ups sized from the mean so far; or one batch of six
+        cfg = DaggerConfig(iterations=1, episodes_per_iteration=first_batch, seconds_per_iteration=12.0,
+                           scenarios=("crossing", "path_following"), regions=("train-1",))
+        assert frame_budget(cfg, 1, world) == 120  # 12 s at the car's 0.1 s step
+        shutil.copytree(root / "s", tmp_path / str(first_batch))
+        store = EpisodeStore.open(tmp_path / str(first_batch))
+        new = collect_iteration(store, root / "bc.pt", 1, cfg, world, Backend(kind="serial"))
+        metas = [store.meta(e) for e in new]
+        assert sum(m["n_frames"] for m in metas) == 120  # exactly the budget
+        assert [m["seed"] for m in metas] == list(range(1_000_000, 1_000_000 + len(new)))  # in seed order
+        assert [m["truncated_at_budget"] for m in metas] == [False] * (len(new) - 1) + [True]
+        for e, m in zip(new, metas, strict=True):  # a cut episode counts only the takeovers it kept
+            assert m["interventions"] == int(store.frames(e).column("intervention").to_numpy().sum())
+        assert not metas[-1]["ended_by_takeover"]
+        runs[first_batch] = [(m["seed"], m["n_frames"]) for m in metas]
+    assert runs[1] == runs[6] and len(runs[1]) >= 2
+
+
+@pytest.mark.parametrize("start", ["previous", "warm_start"])
+def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, tmp_path, monkeypatch):
+    import torch
+
+    from crowdpilot.learning import dagger
+    from crowdpilot.learning.bc import TrainConfig
+    from crowdpilot.policy.checkpoint import load_checkpoint
+
+    root, world, augment = warm_start
+    shutil.copytree(root / "s", tmp_path / "s")
+    starts = []
+    real = dagger.train_bc
+
+    def recording(model, samples, out, *args, **kwargs):
+        starts.append({k: v.clone() for k, v in model.state_dict().items()})
+        return real(model, samples, out, *args, **kwargs)
+
+    monkeypatch.setattr(dagger, "train_bc", recording)
+    cfg = DaggerConfig(iterations=2, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
+                       fine_tune_from=start, train=TrainConfig(epochs=1))
+    dagger.run_dagger(EpisodeStore.open(tmp_path / "s"), root / "bc.pt", tmp_path / "run", cfg, world, augment,
+                      log=lambda _: None, backend=Backend(kind="serial"))
+    policies = [load_checkpoint(tmp_path / "run" / f"policy-00{i}.pt")[0].state_dict() for i in range(2)]
+
+    def same(a, b):
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    assert len(starts) == 2 and same(starts[0], policies[0])  # iteration 1 starts from the warm start
+    assert not same(policies[0], policies[1])
+    assert same(starts[1], policies[0 if start == "warm_start" else 1])
+    from crowdpilot.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="dagger.fine_tune_from"):
+        DaggerConfig(fine_tune_from="scratch")

@@ -35,6 +35,7 @@ from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_ch
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 
 BALANCE = ("none", "subtask")
+META_CLASSES = {"none": 0.0, "sqrt": 0.5, "balanced": 1.0}  # exponent of 1 / (the class's share)
 SCHEDULES = ("constant", "cosine")
 
 
@@ -52,6 +53,9 @@ class TrainConfig:
     one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
     samples_per_epoch: int = 0  # 0: every sample; else a fresh random subset of this many per epoch
     balance: str = "none"  # "subtask": every epoch draws the sub-tasks (mu*) equally often
+    # the meta-controller's loss weighted per class of mu*: "balanced" (1 / the class's share of
+    # the frames that teach it), "sqrt" (its square root) or "none"; the action heads unchanged
+    meta_classes: str = "none"
     # "cosine": the learning rate falls from lr to 0 over the run (after warmup_frac of its steps
     # rising linearly), so the weights kept are not one draw of constant-rate SGD noise
     schedule: str = "cosine"
@@ -62,6 +66,8 @@ class TrainConfig:
         require(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must not be negative")
         require(self.samples_per_epoch >= 0, "train.samples_per_epoch", self.samples_per_epoch, "at least 0")
         require(self.balance in BALANCE, "train.balance", self.balance, f"one of {', '.join(BALANCE)}")
+        require(self.meta_classes in META_CLASSES, "train.meta_classes", self.meta_classes,
+                f"one of {', '.join(META_CLASSES)}")
         require(self.schedule in SCHEDULES, "train.schedule", self.schedule, f"one of {', '.join(SCHEDULES)}")
         require(0.0 <= self.warmup_frac < 1.0, "train.warmup_frac", self.warmup_frac, "within 0..1 (1 excluded)")
 
@@ -126,6 +132,31 @@ def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.Tens
     return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p / p.sum()))
 
 
+def meta_class_weights(subtask: torch.Tensor, meta_weight: torch.Tensor, weight: torch.Tensor,
+                       mode: str) -> torch.Tensor:
+    """Per-sample multipliers (N,) of the meta-controller's loss that weight each class of ``mu*``
+    by its share ``s_c`` of the teaching frames (counted with their weights) to the power
+    ``-META_CLASSES[mode]``, scaled so the teaching frames' total weight is unchanged.
+
+    With ``"balanced"`` every sub-task present teaches the meta-controller equally: a rare class
+    is not outvoted by the frequent ones. That matters under learn-from-intervention's rule, where
+    ``mu*`` teaches only the frames where ``mu`` disagreed: the frames wrongly named confronting,
+    labelled path following, outnumbered the confronting frames it missed four to one.
+    """
+    alpha = META_CLASSES[mode]
+    if alpha == 0.0:
+        return torch.ones(len(subtask))
+    teach = (meta_weight * weight).double()
+    counts = torch.zeros(int(subtask.max()) + 1 if len(subtask) else 1, dtype=torch.float64)
+    counts.index_add_(0, subtask, teach)
+    present = counts > 0
+    per_class = torch.zeros_like(counts)
+    per_class[present] = (counts[present] / counts.sum()) ** -alpha
+    out = per_class[subtask]
+    total = (teach * out).sum()
+    return (out * teach.sum() / total if total > 0 else torch.ones(len(subtask), dtype=torch.float64)).float()
+
+
 def learning_rate(cfg: TrainConfig, step: int, total_steps: int) -> float:
     """The learning rate of optimiser step ``step`` (0-based) of a run of ``total_steps``.
 
@@ -183,6 +214,8 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
     n = len(samples)
     log_path = out.with_suffix(out.suffix + ".csv")
     steer_t, speed_t, has_action = soft_targets(samples, model.cfg.bins, cfg.one_hot)
+    meta_w = samples.meta_weight * meta_class_weights(samples.subtask, samples.meta_weight, samples.weight,
+                                                      cfg.meta_classes)
     per_epoch = cfg.samples_per_epoch or n
     per_epoch = min(per_epoch, n) if cfg.balance == "none" else per_epoch  # as epoch_order draws them
     steps = (per_epoch + cfg.batch_size - 1) // cfg.batch_size
@@ -201,7 +234,7 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
                      else samples.features[idx].float())
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx],
-                                         speed_t[idx], has_action[idx], samples.weight[idx], samples.meta_weight[idx])
+                                         speed_t[idx], has_action[idx], samples.weight[idx], meta_w[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

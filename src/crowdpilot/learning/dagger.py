@@ -12,9 +12,10 @@ its method's source ("lfi" for Algorithm 2) and iteration i:
   joins D_g of the frames' sub-task (their ``target_*`` columns);
 - all other frames are kept in the store (who drove, what each side did) but teach nothing.
 
-Then the policy is fine-tuned on everything its method has gathered so far (the demonstrations and
-its own iterations) and written as ``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning
-start. The baselines (:mod:`crowdpilot.learning.methods`) change only who drives and what is
+Then the last policy (or, with ``fine_tune_from="warm_start"``, the behaviour-cloning one) is
+fine-tuned on everything its method has gathered so far (the demonstrations and its own
+iterations) and written as ``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning start.
+An iteration drives ``episodes_per_iteration`` episodes, or ``seconds_per_iteration`` of driving. The baselines (:mod:`crowdpilot.learning.methods`) change only who drives and what is
 labelled; behaviour cloning adds demonstrations up to ``label_budget`` frames per iteration (cut at
 the budget, so its expert-labelled frames equal the budget exactly). Every step is keyed (episodes
 by source, iteration and seed, checkpoints by name), so a killed run resumes where it stopped
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import time
@@ -58,6 +60,8 @@ from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
+FINE_TUNE_FROM = ("previous", "warm_start")
+
 
 @dataclass(frozen=True)
 class DaggerConfig:
@@ -66,6 +70,14 @@ class DaggerConfig:
     method: str = "lfi"
     iterations: int = 5
     episodes_per_iteration: int = 10
+    # > 0: each iteration drives this long (s, frames at the car's dt) instead of a number of
+    # episodes: episodes in seed order until the stored frames reach it, the last cut there, so a
+    # policy that drives longer before a takeover is not given more frames to make mistakes on;
+    # episodes_per_iteration is then the size of the first batch sent to the workers
+    seconds_per_iteration: float = 0.0
+    # what each iteration fine-tunes: "previous" (the last policy) or "warm_start" (the behaviour-
+    # cloning policy, on everything gathered so far, as DAgger trains each policy on the aggregate)
+    fine_tune_from: str = "previous"
     backtrack_length: int = 10  # L, steps (1 s at 10 Hz)
     weight: str = "linear"
     takeover: str = "restart"
@@ -87,6 +99,10 @@ class DaggerConfig:
         require(self.iterations >= 1, "dagger.iterations", self.iterations, "at least 1")
         require(self.episodes_per_iteration >= 1, "dagger.episodes_per_iteration", self.episodes_per_iteration,
                 "at least 1")
+        require(self.seconds_per_iteration >= 0, "dagger.seconds_per_iteration", self.seconds_per_iteration,
+                "at least 0 (0: episodes_per_iteration episodes)")
+        require(self.fine_tune_from in FINE_TUNE_FROM, "dagger.fine_tune_from", self.fine_tune_from,
+                f"one of {', '.join(FINE_TUNE_FROM)}")
         require(self.backtrack_length >= 1, "dagger.backtrack_length", self.backtrack_length, "at least 1")
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
@@ -181,22 +197,29 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
     them in episode order (whatever order the workers finish in); returns the new episode ids.
 
     Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` and scenario ``scenarios[k % n]``.
-    Methods with a frame budget (bc) drive batches of episodes until the budget is met and cut the
-    last episode at it.
+    With a frame budget (bc's ``label_budget``, or ``seconds_per_iteration`` of driving) batches of
+    episodes are driven until the budget is met and the last episode is cut at it; which episodes
+    and frames are kept depends on the seeds alone, not on the batches or the workers.
     """
     method = get_method(cfg.method)
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
-    budget = cfg.label_budget[iteration - 1] if method.name == "bc" else None
+    budget = frame_budget(cfg, iteration, world)
     if method.learner_drives and cfg.inference == "onnx":
         onnx_for(checkpoint)  # once here, not in every worker
-    batch = cfg.episodes_per_iteration if budget is None else max(1, backend.workers or os.cpu_count() or 1)
+    workers = max(1, backend.workers or os.cpu_count() or 1)
     new_ids: list[str] = []
     labelled, k = 0, 0
     while (k < cfg.episodes_per_iteration) if budget is None else (labelled < budget):
+        if budget is None:
+            batch = cfg.episodes_per_iteration - k
+        elif k == 0:
+            batch = workers if method.name == "bc" else cfg.episodes_per_iteration
+        else:  # enough episodes of the mean length so far to meet the budget, a multiple of the workers
+            batch = workers * -(-math.ceil((budget - labelled) * k / max(labelled, 1)) // workers)
         jobs = []
-        for _ in range(batch if budget is not None else cfg.episodes_per_iteration - k):
+        for _ in range(batch):
             seed, scenario = cfg.seed + 1_000_000 * iteration + k, scenarios[k % len(scenarios)].value
             k += 1
             if (source, iteration, seed) in stored:
@@ -218,18 +241,30 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
                 if n <= 0:
                     continue
                 labelled += n
+                cut = n < len(frames)
                 with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed) as w:
                     for i in range(n):
                         w.add(frames[i], {c: images[c][i] for c in CAMERAS})
                     new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
-                                            interventions=final["interventions"],
-                                            ended_by_takeover=final["ended_by_takeover"], method=method.name,
-                                            truncated_at_budget=n < len(frames)))
+                                            interventions=sum(f.intervention for f in frames[:n]) if cut
+                                            else final["interventions"],
+                                            ended_by_takeover=final["ended_by_takeover"] and not cut,
+                                            method=method.name, truncated_at_budget=cut))
                 if on_episode:
                     on_episode()
 
         run_jobs(run_collect_job, jobs, backend, on_result=write_in_order)
     return new_ids
+
+
+def frame_budget(cfg: DaggerConfig, iteration: int, world: WorldConfig) -> int | None:
+    """Frames iteration ``iteration`` stores: bc's ``label_budget``, ``seconds_per_iteration`` of
+    driving at the car's time step, or ``None`` (``episodes_per_iteration`` whole episodes)."""
+    if cfg.method == "bc":
+        return cfg.label_budget[iteration - 1]
+    if cfg.seconds_per_iteration > 0:
+        return max(1, round(cfg.seconds_per_iteration / world.car.dt_s))
+    return None
 
 
 def _method_episodes(store: EpisodeStore, source: str, iteration: int | None = None) -> list[str]:
@@ -371,6 +406,8 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         t1 = time.perf_counter()
         log(f"{cfg.method} iteration {i}: {len(new)} new episodes ({t1 - t0:.0f} s)")
         episodes = training_episodes(store, cfg.source, i)
+        if cfg.fine_tune_from == "warm_start":
+            model, _ = load_checkpoint(first)
         samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache)
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
         samples = _balanced(samples, [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))],
