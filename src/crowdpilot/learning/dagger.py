@@ -15,7 +15,8 @@ its method's source ("lfi" for Algorithm 2) and iteration i:
 Then the last policy (or, with ``fine_tune_from="warm_start"``, the behaviour-cloning one) is
 fine-tuned on everything its method has gathered so far (the demonstrations and its own
 iterations) and written as ``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning start.
-An iteration drives ``episodes_per_iteration`` episodes, or ``seconds_per_iteration`` of driving. The baselines (:mod:`crowdpilot.learning.methods`) change only who drives and what is
+An iteration drives ``episodes_per_iteration`` episodes, or ``seconds_per_iteration`` of
+driving. The baselines (:mod:`crowdpilot.learning.methods`) change only who drives and what is
 labelled; behaviour cloning adds demonstrations up to ``label_budget`` frames per iteration (cut at
 the budget, so its expert-labelled frames equal the budget exactly). Every step is keyed (episodes
 by source, iteration and seed, checkpoints by name), so a killed run resumes where it stopped
