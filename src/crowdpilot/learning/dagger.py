@@ -187,7 +187,7 @@ def run_collect_job(job: CollectJob) -> tuple[list[Frame], dict[str, np.ndarray]
     final = drive_episode(env, job.seed, expert, learner, method.arbiter(job.cfg.settings(), job.iteration), rec,
                           options={"scenario": job.scenario})
     images = {c: np.stack([im[c] for im in rec.images]) for c in CAMERAS}
-    keep = ("region", "outcome", "interventions", "ended_by_takeover")
+    keep = ("region", "outcome", "ended_by_takeover")
     return rec.frames, images, {k: final[k] for k in keep}
 
 
@@ -218,7 +218,8 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
         elif k == 0:
             batch = workers if method.name == "bc" else cfg.episodes_per_iteration
         else:  # enough episodes of the mean length so far to meet the budget, a multiple of the workers
-            batch = workers * -(-math.ceil((budget - labelled) * k / max(labelled, 1)) // workers)
+            needed = math.ceil((budget - labelled) * k / max(labelled, 1))
+            batch = workers * math.ceil(needed / workers)
         jobs = []
         for _ in range(batch):
             seed, scenario = cfg.seed + 1_000_000 * iteration + k, scenarios[k % len(scenarios)].value
@@ -247,8 +248,7 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
                     for i in range(n):
                         w.add(frames[i], {c: images[c][i] for c in CAMERAS})
                     new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
-                                            interventions=sum(f.intervention for f in frames[:n]) if cut
-                                            else final["interventions"],
+                                            interventions=sum(f.intervention for f in frames[:n]),
                                             ended_by_takeover=final["ended_by_takeover"] and not cut,
                                             method=method.name, truncated_at_budget=cut))
                 if on_episode:
