@@ -96,7 +96,7 @@ def test_html_is_self_contained_with_every_figure_and_the_clip(built):
     assert isinstance(paths, ReportPaths)
     assert paths.html == run / "report" / "report.html" and paths.markdown == run / "report" / "report.md"
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(images) == len(paths.figures) == 4
+    assert len(images) == len(paths.figures) == 5
     for data, path in zip(images, paths.figures, strict=True):
         assert base64.b64decode(data).startswith(b"\x89PNG") and base64.b64decode(data) == path.read_bytes()
     videos = re.findall(r'<video controls[^>]*><source src="data:video/mp4;base64,([A-Za-z0-9+/=]+)" '
@@ -135,6 +135,12 @@ def test_tables_carry_the_fixture_numbers(built):
     assert row("2", "40", "5280", "4", "20.1", "60.3", "80.4", "5/8", "5/8", "5/8", "5/8", "0.625") in page
     assert "LfI DAgger (ours)" in page and "HG-DAgger" in page
     assert "policy-001 (DAgger 1) with 8/8 (100%)" in page  # summary: best policy
+    # the trend: 2/4 per scenario (Wilson 15-85%) and 8/16 (28-72%) against 16/16 (81-100%); policy-001
+    # won the 8 attempts policy-000 lost on the same seeds and lost none: exact McNemar p = 2 / 2^8
+    assert row("policy-000 (BC)", *["2/4 (50%; 15-85%)"] * 4, "8/16 (50%; 28-72%)", "–", "–") in page
+    assert row("policy-001 (DAgger 1)", *["4/4 (100%; 51-100%)"] * 4, "16/16 (100%; 81-100%)", "+8 / -0 of 16",
+               "0.01") in page
+    assert "with 4 attempts a scenario&#x27;s rate near one half is known to about +-35 percentage points" in page
     assert "rose from 15.0 s (policy-000 (BC)) to 17.0 s (policy-001 (DAgger 1))" in page
 
 
@@ -169,7 +175,7 @@ def test_without_baselines_or_growth_the_report_says_so(tmp_path):
     run = make_run(tmp_path, baselines=False, growth=False)
     paths = build_report(run, tmp_path / "out")
     page, md = paths.html.read_text(encoding="utf-8"), paths.markdown.read_text(encoding="utf-8")
-    assert len(paths.figures) == 3 and page.count("data:image/png;base64,") == 3
+    assert len(paths.figures) == 4 and page.count("data:image/png;base64,") == 4
     for doc in (page, md):
         assert "baselines were not run" in doc and f"crowdpilot baselines {run}" in doc
         assert "No DAgger run" in doc

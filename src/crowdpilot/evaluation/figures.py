@@ -81,6 +81,41 @@ def successes_png(counts: Mapping[tuple[str, str, str], tuple[int, int]], polici
     return _png(fig)
 
 
+def trend_png(rates: Mapping[str, Sequence[tuple[int, int]]], labels: Sequence[str],
+              intervals: Mapping[str, Sequence[tuple[float, float]]]) -> bytes:
+    """Success rate per policy (x, in the order of ``labels``), one line per series of ``rates``
+    (a scenario, or "all"), with each point's interval as an error bar.
+
+    ``rates[name][j]`` is ``(successes, attempts)`` of policy j and ``intervals[name][j]`` its
+    (lo, hi) in 0..1; a point without attempts is left out. Series are nudged sideways so their
+    bars do not overlap.
+    """
+    fig = Figure(figsize=(max(6.0, 1.4 * len(labels) + 2.5), 4.8), layout="constrained")
+    ax = fig.subplots()
+    names = list(rates)
+    x = np.arange(len(labels), dtype=float)
+    nudge = _group_offsets(len(names), 0.06)
+    for k, name in enumerate(names):
+        every = name == "all"
+        color = "black" if every else colormaps["tab10"](k % 10)
+        pts = [(x[j] + nudge[k], s / n, lo, hi) for j, ((s, n), (lo, hi))
+               in enumerate(zip(rates[name], intervals[name], strict=True)) if n]
+        if not pts:
+            continue
+        px, py, lo, hi = (np.array(v) for v in zip(*pts, strict=True))
+        ax.errorbar(px, py, yerr=np.vstack([py - lo, hi - py]), fmt="-o", color=color, capsize=3,
+                    linewidth=2.2 if every else 1.2, markersize=6 if every else 4,
+                    label="all scenarios" if every else _nice(name))
+    ax.set_xticks(x, [str(lb) for lb in labels], fontsize=8)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel("success rate (95% interval)")
+    ax.grid(axis="y", alpha=0.3)
+    handles, names = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, names, loc="outside lower center", ncols=min(len(names), 5), fontsize=8)
+    return _png(fig)
+
+
 def twi_png(samples: Mapping[tuple[str, str, str], Sequence[tuple[float, bool]]],
             walk_s: Mapping[tuple[str, str], float], policies: Sequence[str], labels: Sequence[str],
             roads: Sequence[str], scenarios: Sequence[str]) -> bytes:

@@ -25,6 +25,7 @@ from typing import Any
 
 from crowdpilot.errors import RunError
 from crowdpilot.evaluation import figures
+from crowdpilot.evaluation.stats import CONFIDENCE, paired_change, wilson_interval
 from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS, SubTask
 
 SUBTASKS = tuple(s.slug for s in SubTask)
@@ -59,6 +60,7 @@ class _Attempt:
     iteration: int | None
     road: str
     scenario: str
+    attempt: int  # its index on the road: with road and scenario, the seed (the same people for every policy)
     outcome: str
     success: bool
     twi_s: float
@@ -152,6 +154,7 @@ def _load_evaluation(run_dir: Path) -> _Evaluation:
             policy=_field(a, "policy", str, path, where), iteration=_field(a, "iteration", (int, type(None)), path,
                                                                             where, None),
             road=_field(a, "road", str, path, where), scenario=_field(a, "scenario", str, path, where),
+            attempt=_field(a, "attempt", int, path, where),
             outcome=_field(a, "outcome", str, path, where), success=_field(a, "success", bool, path, where),
             twi_s=_number(a, "twi_s", path, where), censored=_field(a, "censored", bool, path, where),
             walk_time_s=_number(a, "walk_time_s", path, where, None), metrics=_field(a, "metrics", dict, path, where),
@@ -469,7 +472,7 @@ def _summary(ev: _Evaluation, labels: list[str]) -> str:
     if len(medians) >= 2:
         (p0, m0), (p1, m1) = medians[0], medians[-1]
         text += " Median time without intervention on the TWI scenarios (path following, pedestrian following) "
-        if m0 == m1:
+        if f"{m0:.1f}" == f"{m1:.1f}":  # equal as printed
             text += f"stayed at {m0:.1f} s from {label[p0]} to {label[p1]}"
         else:
             text += f"{'rose' if m1 > m0 else 'fell'} from {m0:.1f} s ({label[p0]}) to {m1:.1f} s ({label[p1]})"
@@ -486,6 +489,12 @@ def _summary(ev: _Evaluation, labels: list[str]) -> str:
         total = sum(len(v) for v in twi.values())
         text += (f"; {censored} of {total} of these attempts ended with no takeover (censored, so their time is a "
                  f"lower bound); the routes' mean walking time is {_fmt(walks)} s.")
+    trend = _trend(ev, labels)
+    if len(trend) >= 2:
+        label, _, _, change = trend[-1]
+        text += (f" Successful attempts over all scenarios per policy: {', '.join(_pct(s, n) for _, s, n, _ in trend)};"
+                 f" {label} against {trend[0][0]} on the same attempts: +{change.gained} / -{change.lost}, exact "
+                 f"McNemar p = {change.p_value:.2f}.")
     return text
 
 
@@ -514,6 +523,65 @@ def _success_section(ev: _Evaluation, labels: list[str]) -> tuple[_Section, _Ima
                     for p, label in zip(ev.policies, labels, strict=True)]
     outcome_table = _Table(["policy", "attempts", *outcomes], outcome_rows, "How the attempts ended, per policy.")
     return _Section("Successful attempts per road", [image, table, outcome_table]), image
+
+
+def _interval(s: int, n: int) -> str:
+    if not n:
+        return NONE
+    lo, hi = wilson_interval(s, n)
+    return f"{s}/{n} ({100 * s / n:.0f}%; {100 * lo:.0f}-{100 * hi:.0f}%)"
+
+
+def _outcomes(ev: _Evaluation, policy: str) -> dict[tuple[str, str, int], bool]:
+    """Success per attempt (road, scenario, attempt index) of ``policy``: the same key is the same seed,
+    so the same people, for every policy."""
+    return {(a.road, a.scenario, a.attempt): a.success for a in ev.attempts if a.policy == policy}
+
+
+def _trend(ev: _Evaluation, labels: list[str]) -> list[tuple[str, int, int, object]]:
+    """(label, successes, attempts, change against the first policy or None) per policy, all scenarios."""
+    first = _outcomes(ev, ev.policies[0]) if ev.policies else {}
+    out = []
+    for k, (p, label) in enumerate(zip(ev.policies, labels, strict=True)):
+        mine = _outcomes(ev, p)
+        out.append((label, sum(mine.values()), len(mine), paired_change(mine, first) if k else None))
+    return out
+
+
+def _trend_section(ev: _Evaluation, labels: list[str]) -> tuple[_Section, _Image]:
+    scenarios = _ordered_scenarios(a.scenario for a in ev.attempts)
+    cells = _group(ev.attempts, "scenario", "policy")
+    rates: dict[str, list[tuple[int, int]]] = {}
+    for name in [*scenarios, "all"]:
+        rates[name] = []
+        for p in ev.policies:
+            these = [a for s in (scenarios if name == "all" else [name]) for a in cells.get((s, p), [])]
+            rates[name].append((sum(a.success for a in these), len(these)))
+    intervals = {name: [wilson_interval(s, n) for s, n in v] for name, v in rates.items()}
+    pct = f"{100 * CONFIDENCE:.0f}%"
+    png = figures.trend_png(rates, labels, intervals)
+    image = _Image("trend", "success rate over the iterations",
+                   f"Success rate per policy over all roads, per scenario and for all scenarios together, with "
+                   f"{pct} Wilson intervals (success: the episode ended at its goal with no takeover).", png)
+    trend = _trend(ev, labels)
+    rows = []
+    for j, (label, s, n, change) in enumerate(trend):
+        vs = [NONE, NONE] if change is None else [f"+{change.gained} / -{change.lost} of {change.paired}",
+                                                   f"{change.p_value:.2f}"]
+        rows.append([label, *(_interval(*rates[sc][j]) for sc in scenarios), _interval(s, n), *vs])
+    table = _Table(["policy", *scenarios, "all", "against the first policy: gained / lost", "McNemar p"], rows,
+                   f"Successful attempts / attempts ({pct} Wilson interval) per policy and scenario over all roads, "
+                   "and each policy against the first on the same attempts (same road, scenario and seed): the "
+                   "attempts it won that the first lost, those it lost, and the two-sided p of the exact McNemar "
+                   "test on them.")
+    sizes = [n for name in scenarios for _, n in rates[name] if n]
+    n = statistics.median_low(sizes) if sizes else 0
+    lo, hi = wilson_interval(n // 2, n) if n else (0.0, 1.0)
+    text = _Text(f"How far to trust a trend: with {n} attempts a scenario's rate near one half is known to about "
+                 f"+-{50 * (hi - lo):.0f} percentage points (its interval). Policies are compared on the same "
+                 "attempts; p below 0.05 says the difference is unlikely under no change (with several policies "
+                 "compared, one in twenty such calls is wrong by chance).")
+    return _Section("Success over the iterations", [image, table, text]), image
 
 
 def _twi_section(ev: _Evaluation, labels: list[str]) -> tuple[_Section, _Image]:
@@ -707,12 +775,13 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Repo
     growth, methods, clips = _load_growth(run_dir), _load_baselines(run_dir), _load_clips(run_dir)
     labels = _policy_labels(ev)
 
+    trend, trend_image = _trend_section(ev, labels)
     success, success_image = _success_section(ev, labels)
     twi, twi_image = _twi_section(ev, labels)
     dataset, dataset_image = _growth_section(growth)
     baselines, baselines_image = _baselines_section(methods, run_dir)
-    images = [im for im in (success_image, twi_image, dataset_image, baselines_image) if im is not None]
-    sections = [success, twi, dataset, baselines, _social_section(ev, labels), _takeover_section(ev, labels),
+    images = [im for im in (trend_image, success_image, twi_image, dataset_image, baselines_image) if im is not None]
+    sections = [trend, success, twi, dataset, baselines, _social_section(ev, labels), _takeover_section(ev, labels),
                 _clips_section(clips, run_dir),
                 _run_section(run)]
     found = [n for n in ("run.json", "evaluation.json", "growth.json", "baselines.json", "clips.json")
