@@ -79,10 +79,14 @@ class ExperimentConfig:
     # meta-controller from one kind of mistake to the other (crossing recalled on 4, 19, 5, 31, 4%
     # of the next frames over five iterations; successes 32, 26, 37, 29, 37, 25 of 80). A fresh
     # optimiser, the rate rising over the first tenth of the steps to 3e-4 (at 1e-3 D_h added went
-    # 1,007, 1,189, 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise
+    # 1,007, 1,189, 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise.
+    # The iterations' samples carry half the loss (Intervention Weighted Regression's balance): merged
+    # plainly, an iteration's ~1,100 frames beside 16,624 demonstrations barely moved the policy
+    # (successes 32, 26, 37, 33 of 80; with half the loss 32, 43, 37, 34), and each fine-tuning draws
+    # 24,576 samples, a fifth of the aggregate (32, 39, 44, 33)
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=420.0, fine_tune_from="warm_start",
-        train=TrainConfig(epochs=1, samples_per_epoch=12_288, lr=3e-4, warmup_frac=0.1)))
+        interactive_share=0.5, train=TrainConfig(epochs=1, samples_per_epoch=24_576, lr=3e-4, warmup_frac=0.1)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=5))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 

@@ -105,6 +105,8 @@ def test_unknown_method_and_bc_without_a_budget_are_refused():
         DaggerConfig(method="bc", iterations=2, label_budget=(10,))
     with pytest.raises(ConfigError, match="dagger.seconds_per_iteration"):
         DaggerConfig(seconds_per_iteration=-1.0)
+    with pytest.raises(ConfigError, match=r"dagger.action_share=1.0: within 0..1"):
+        DaggerConfig(action_share=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -257,3 +259,28 @@ def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, t
 
     with pytest.raises(ConfigError, match="dagger.fine_tune_from"):
         DaggerConfig(fine_tune_from="scratch")
+
+
+def test_own_action_targets_get_their_share_of_each_head_and_the_meta_term_is_unchanged():
+    import torch
+
+    from crowdpilot.learning.dagger import _action_weighted
+    from crowdpilot.learning.dataset import CachedSamples
+
+    # sub-task 0: 6 demonstration targets, 2 own; sub-task 1: 3 demonstration targets, 1 own, and an
+    # own meta-only sample (no target); sub-task 2: demonstrations only
+    subtask = torch.tensor([0] * 8 + [1] * 5 + [2] * 2)
+    own = [False] * 6 + [True] * 2 + [False] * 3 + [True, True] + [False] * 2
+    steer = torch.zeros(15)
+    steer[12] = float("nan")
+    samples = CachedSamples(torch.zeros(15, 1, 1, 1), subtask, steer, torch.zeros(15), torch.ones(15),
+                            torch.ones(15))
+    out = _action_weighted(samples, own, 0.5)
+    w = out.weight
+    assert w[6:8].sum() == pytest.approx(w[:6].sum()) and (w[:6] == 1).all()  # head 0: half its weight
+    assert w[11] == pytest.approx(w[8:11].sum())  # head 1: its one own target weighs as its three others
+    assert w[12] == 1 and out.meta_weight[12] == 1  # no target: untouched
+    assert (w[13:] == 1).all()
+    assert torch.allclose(out.weight * out.meta_weight, samples.weight * samples.meta_weight)  # meta term as it was
+    assert torch.equal(_action_weighted(samples, own, 0.0).weight, samples.weight)
+    assert torch.equal(_action_weighted(samples, own, 0.2).weight[8:], samples.weight[8:])  # 1 of 4 is above 0.2

@@ -23,7 +23,8 @@ by source, iteration and seed, checkpoints by name), so a killed run resumes whe
 without losing or duplicating data. ``iterations.json`` records, per iteration, what the paper's
 Fig. 8 shows (frames added to D_h and to each D_g, interventions, expert-labelled frames) and the
 wall time of collection and training. Training gives the method's own samples at least
-``interactive_share`` of the loss weight (see :func:`_balanced`).
+``interactive_share`` of the loss weight (see :func:`_balanced`), and its action targets at least
+``action_share`` of each head's action loss (:func:`_action_weighted`).
 """
 
 from __future__ import annotations
@@ -90,6 +91,9 @@ class DaggerConfig:
     label_budget: tuple[int, ...] = ()  # bc: expert-labelled frames to add in iteration 1, 2, ...
     inference: str = "onnx"  # the learner's runtime while collecting (crowdpilot.policy.runtime)
     interactive_share: float = 0.0  # least share of the training weight for the method's own data (0: plain merge)
+    # least share of each sub-task head's action loss carried by the method's own action targets (the
+    # D_g its iterations relabelled; the meta-controller's loss unchanged); 0: plain merge
+    action_share: float = 0.0
     scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     regions: tuple[str, ...] = ("train",)
     seed: int = 0
@@ -108,6 +112,7 @@ class DaggerConfig:
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
                 "within 0..1 (1 excluded)")
+        require(0.0 <= self.action_share < 1.0, "dagger.action_share", self.action_share, "within 0..1 (1 excluded)")
         require(self.inference in INFERENCE, "dagger.inference", self.inference, f"one of {', '.join(INFERENCE)}")
         require(self.sirius_steps >= 1, "dagger.sirius_steps", self.sirius_steps, "at least 1")
         require(0.0 <= self.sirius_weight <= 1.0, "dagger.sirius_weight", self.sirius_weight, "within 0..1")
@@ -374,6 +379,35 @@ def _balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSa
     return dataclasses.replace(samples, weight=weight)
 
 
+def _action_weighted(samples: CachedSamples, own: list[bool], share: float) -> CachedSamples:
+    """Raise the action loss of the method's own action targets (its D_g) to at least ``share`` of
+    each sub-task head's action loss (never lower it); the meta-controller's loss stays as it was.
+
+    A head's loss is the weighted sum over the samples of its sub-task that carry a target, so for
+    each sub-task g the own targets' weight is scaled by ``share / (1 - share) * W_rest / W_own``;
+    their ``meta_weight`` is divided by the same factor, which leaves their meta-controller term
+    (``weight * meta_weight * CE``) unchanged (the training log's meta accuracy, which counts
+    samples by ``meta_weight``, then counts these at 1 / factor). This is Intervention Weighted
+    Regression's balance (Mandlekar et al. 2020) applied per head: at the demo's size an iteration
+    relabels ~40 frames of confronting beside the demonstrations' ~900, and merged plainly they
+    barely move the head.
+    """
+    mask = torch.tensor(own, dtype=torch.bool) & ~torch.isnan(samples.steer_deg)
+    if share <= 0 or not mask.any():
+        return samples
+    weight, meta_weight = samples.weight.clone(), samples.meta_weight.clone()
+    for g in torch.unique(samples.subtask[mask]):
+        head = (samples.subtask == g) & ~torch.isnan(samples.steer_deg)
+        mine, rest = head & mask, head & ~mask
+        w_own, w_rest = float(weight[mine].sum()), float(weight[rest].sum())
+        if w_own <= 0 or w_own / (w_own + w_rest) >= share:
+            continue
+        factor = share / (1 - share) * w_rest / w_own
+        weight[mine] *= factor
+        meta_weight[mine] /= factor
+    return dataclasses.replace(samples, weight=weight, meta_weight=meta_weight)
+
+
 def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path, cfg: DaggerConfig = DaggerConfig(),
                world: WorldConfig = WorldConfig(), augment: AugmentConfig = AugmentConfig(),
                log: Callable[[str], None] = print, cache: dict[str, CachedSamples] | None = None,
@@ -411,8 +445,9 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
             model, _ = load_checkpoint(first)
         samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache)
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
-        samples = _balanced(samples, [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))],
-                            cfg.interactive_share)
+        own_samples = [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))]
+        samples = _action_weighted(_balanced(samples, own_samples, cfg.interactive_share), own_samples,
+                                   cfg.action_share)
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))
         t2 = time.perf_counter()
         last = rows[-1]
