@@ -25,7 +25,7 @@ from typing import Any
 
 from crowdpilot.errors import RunError
 from crowdpilot.evaluation import figures
-from crowdpilot.evaluation.stats import CONFIDENCE, paired_change, wilson_interval
+from crowdpilot.evaluation.stats import CONFIDENCE, PairedChange, paired_change, wilson_interval
 from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS, SubTask
 
 SUBTASKS = tuple(s.slug for s in SubTask)
@@ -538,7 +538,7 @@ def _outcomes(ev: _Evaluation, policy: str) -> dict[tuple[str, str, int], bool]:
     return {(a.road, a.scenario, a.attempt): a.success for a in ev.attempts if a.policy == policy}
 
 
-def _trend(ev: _Evaluation, labels: list[str]) -> list[tuple[str, int, int, object]]:
+def _trend(ev: _Evaluation, labels: list[str]) -> list[tuple[str, int, int, PairedChange | None]]:
     """(label, successes, attempts, change against the first policy or None) per policy, all scenarios."""
     first = _outcomes(ev, ev.policies[0]) if ev.policies else {}
     out = []
