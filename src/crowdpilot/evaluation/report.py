@@ -32,6 +32,7 @@ SUBTASKS = tuple(s.slug for s in SubTask)
 SUCCESS_SCENARIOS, TWI_SCENARIOS = SUCCESS_TASKS, TWI_TASKS
 FORMAT_VERSION = 1
 NONE = "–"
+_TrendRow = tuple[str, int, int, PairedChange | None]  # policy label, successes, attempts, change against the first
 
 SOCIAL_METRICS = (  # (metrics key, column header, digits)
     ("min_surface_distance_m", "mean min surface distance (m)", 2),
@@ -453,7 +454,7 @@ def _n(k: int, stem: str, one: str = "", many: str = "s") -> str:
     return f"{k} {stem}{one if k == 1 else many}"
 
 
-def _summary(ev: _Evaluation, labels: list[str]) -> str:
+def _summary(ev: _Evaluation, labels: list[str], trend: list[_TrendRow]) -> str:
     label = dict(zip(ev.policies, labels, strict=True))
     scenarios = sorted({a.scenario for a in ev.attempts})
     text = (f"{_n(len(ev.attempts), 'evaluation attempt')} of {_n(len(ev.policies), 'polic', 'y', 'ies')} on "
@@ -489,7 +490,6 @@ def _summary(ev: _Evaluation, labels: list[str]) -> str:
         total = sum(len(v) for v in twi.values())
         text += (f"; {censored} of {total} of these attempts ended with no takeover (censored, so their time is a "
                  f"lower bound); the routes' mean walking time is {_fmt(walks)} s.")
-    trend = _trend(ev, labels)
     if len(trend) >= 2:
         label, _, _, change = trend[-1]
         text += (f" Successful attempts over all scenarios per policy: {', '.join(_pct(s, n) for _, s, n, _ in trend)};"
@@ -538,7 +538,7 @@ def _outcomes(ev: _Evaluation, policy: str) -> dict[tuple[str, str, int], bool]:
     return {(a.road, a.scenario, a.attempt): a.success for a in ev.attempts if a.policy == policy}
 
 
-def _trend(ev: _Evaluation, labels: list[str]) -> list[tuple[str, int, int, PairedChange | None]]:
+def _trend(ev: _Evaluation, labels: list[str]) -> list[_TrendRow]:
     """(label, successes, attempts, change against the first policy or None) per policy, all scenarios."""
     first = _outcomes(ev, ev.policies[0]) if ev.policies else {}
     out = []
@@ -548,7 +548,8 @@ def _trend(ev: _Evaluation, labels: list[str]) -> list[tuple[str, int, int, Pair
     return out
 
 
-def _trend_section(ev: _Evaluation, labels: list[str]) -> tuple[_Section, _Image]:
+def _trend_section(ev: _Evaluation, labels: list[str],
+                   trend: list[_TrendRow]) -> tuple[_Section, _Image]:
     scenarios = _ordered_scenarios(a.scenario for a in ev.attempts)
     cells = _group(ev.attempts, "scenario", "policy")
     rates: dict[str, list[tuple[int, int]]] = {}
@@ -563,7 +564,6 @@ def _trend_section(ev: _Evaluation, labels: list[str]) -> tuple[_Section, _Image
     image = _Image("trend", "success rate over the iterations",
                    f"Success rate per policy over all roads, per scenario and for all scenarios together, with "
                    f"{pct} Wilson intervals (success: the episode ended at its goal with no takeover).", png)
-    trend = _trend(ev, labels)
     rows = []
     for j, (label, s, n, change) in enumerate(trend):
         vs = [NONE, NONE] if change is None else [f"+{change.gained} / -{change.lost} of {change.paired}",
@@ -775,21 +775,21 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Repo
     growth, methods, clips = _load_growth(run_dir), _load_baselines(run_dir), _load_clips(run_dir)
     labels = _policy_labels(ev)
 
-    trend, trend_image = _trend_section(ev, labels)
+    trend = _trend(ev, labels)  # per policy: all scenarios, and the paired test against the first
+    trend_section, trend_image = _trend_section(ev, labels, trend)
     success, success_image = _success_section(ev, labels)
     twi, twi_image = _twi_section(ev, labels)
     dataset, dataset_image = _growth_section(growth)
     baselines, baselines_image = _baselines_section(methods, run_dir)
     images = [im for im in (trend_image, success_image, twi_image, dataset_image, baselines_image) if im is not None]
-    sections = [trend, success, twi, dataset, baselines, _social_section(ev, labels), _takeover_section(ev, labels),
-                _clips_section(clips, run_dir),
-                _run_section(run)]
+    sections = [trend_section, success, twi, dataset, baselines, _social_section(ev, labels),
+                _takeover_section(ev, labels), _clips_section(clips, run_dir), _run_section(run)]
     found = [n for n in ("run.json", "evaluation.json", "growth.json", "baselines.json", "clips.json")
              if (run_dir / n).is_file()]
     absent = [n for n in ("growth.json", "baselines.json", "clips.json") if n not in found]
     sources = f"Run `{run_dir.resolve()}`, generated from {', '.join(f'`{n}`' for n in found)}"
     sources += f" (absent: {', '.join(f'`{n}`' for n in absent)})." if absent else "."
-    intro = [_Text(sources), _Text(_summary(ev, labels))]
+    intro = [_Text(sources), _Text(_summary(ev, labels, trend))]
     title = "crowdpilot run report"
 
     try:

@@ -363,6 +363,14 @@ def cache_episodes(store: EpisodeStore, episodes: list[str], model: Hierarchical
     return CachedSamples.concat([cache[e] for e in episodes])
 
 
+def _share_factor(w_own: float, w_rest: float, share: float) -> float:
+    """What to multiply the own weight ``w_own`` by so it is ``share`` of ``w_own + w_rest``; 1.0
+    when it already is at least that (weights are raised, never lowered) or there is none."""
+    if share <= 0 or w_own <= 0 or w_own / (w_own + w_rest) >= share:
+        return 1.0
+    return share / (1 - share) * w_rest / w_own
+
+
 def _balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSamples:
     """Raise the weight of the method's own samples to at least ``share`` of the total (never lower it).
 
@@ -371,11 +379,11 @@ def _balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSa
     applies to every method, so comparisons stay fair.
     """
     mask = torch.tensor(own, dtype=torch.bool)
-    w_own, w_rest = float(samples.weight[mask].sum()), float(samples.weight[~mask].sum())
-    if share <= 0 or w_own <= 0 or w_own / (w_own + w_rest) >= share:
+    factor = _share_factor(float(samples.weight[mask].sum()), float(samples.weight[~mask].sum()), share)
+    if factor == 1.0:
         return samples
     weight = samples.weight.clone()
-    weight[mask] *= share / (1 - share) * w_rest / w_own
+    weight[mask] *= factor
     return dataclasses.replace(samples, weight=weight)
 
 
@@ -384,7 +392,8 @@ def _action_weighted(samples: CachedSamples, own: list[bool], share: float) -> C
     each sub-task head's action loss (never lower it); the meta-controller's loss stays as it was.
 
     A head's loss is the weighted sum over the samples of its sub-task that carry a target, so for
-    each sub-task g the own targets' weight is scaled by ``share / (1 - share) * W_rest / W_own``;
+    each sub-task g the own targets' weight is scaled by :func:`_share_factor` (``share / (1 - share)
+    * W_rest / W_own``);
     their ``meta_weight`` is divided by the same factor, which leaves their meta-controller term
     (``weight * meta_weight * CE``) unchanged (the training log's meta accuracy, which counts
     samples by ``meta_weight``, then counts these at 1 / factor). This is Intervention Weighted
@@ -399,10 +408,7 @@ def _action_weighted(samples: CachedSamples, own: list[bool], share: float) -> C
     for g in torch.unique(samples.subtask[mask]):
         head = (samples.subtask == g) & ~torch.isnan(samples.steer_deg)
         mine, rest = head & mask, head & ~mask
-        w_own, w_rest = float(weight[mine].sum()), float(weight[rest].sum())
-        if w_own <= 0 or w_own / (w_own + w_rest) >= share:
-            continue
-        factor = share / (1 - share) * w_rest / w_own
+        factor = _share_factor(float(weight[mine].sum()), float(weight[rest].sum()), share)
         weight[mine] *= factor
         meta_weight[mine] /= factor
     return dataclasses.replace(samples, weight=weight, meta_weight=meta_weight)
