@@ -1,6 +1,10 @@
+from collections import Counter
+
+import numpy as np
 import pytest
 
 from crowdpilot.errors import ConfigError
+from crowdpilot.sim.campus import generate_campus
 from crowdpilot.sim.regions import all_regions, get_region, load_region_file, region_names
 
 
@@ -28,6 +32,7 @@ def test_a_user_region_is_a_toml_file(tmp_path, monkeypatch):
     ('split = "train"\n[appearance]\npath_rgb = [1.0, 2.0, 0.0]\n', "appearance.path_rgb"),
     ('split = "train"\n[lighting]\ndiffuse = "bright"\n', "lighting.diffuse='bright': expected a number"),
     ('split = "train"\nname = [\n', "not valid TOML"),
+    ('split = "train"\n[layout]\ncrossing_fraction = 1.5\n', "layout.crossing_fraction=1.5: within 0..1"),
 ])
 def test_bad_region_files_name_file_field_and_value(tmp_path, body, message):
     path = tmp_path / "bad.toml"
@@ -35,3 +40,27 @@ def test_bad_region_files_name_file_field_and_value(tmp_path, body, message):
     with pytest.raises(ConfigError, match=message) as info:
         load_region_file(path)
     assert str(path) in str(info.value)
+
+
+def _crossings(campus) -> tuple[int, int]:
+    """(side paths through both sides, side paths on one side) of a layout."""
+    per_s = Counter(round(p.s_m, 9) for p in campus.side_paths)
+    return sum(n == 2 for n in per_s.values()), sum(n == 1 for n in per_s.values())
+
+
+def test_training_roads_cross_paths_where_nobody_crosses():
+    # without them the only crossing paths are the crossing walkers' corridors, and the
+    # meta-controller can name "crossing" from the paving alone
+    for name in region_names("train"):
+        both = sum(_crossings(generate_campus(get_region(name), np.random.default_rng(s), 60.0))[0] for s in range(3))
+        assert both >= 2, name
+    for name in region_names("test"):  # crossing_fraction 0: branches on one side only
+        assert _crossings(generate_campus(get_region(name), np.random.default_rng(0), 60.0))[0] == 0
+
+
+def test_test_road_layouts_are_pinned():
+    # a test road's layout depends on its seed alone, so evaluations stay comparable across versions
+    c = generate_campus(get_region("test-3"), np.random.default_rng(7))
+    assert [(round(p.s_m, 3), p.side, round(p.width_m, 3)) for p in c.side_paths] == [
+        (8.978, 1, 1.876), (18.637, -1, 1.529), (25.802, 1, 1.768), (32.34, -1, 1.709)]
+    assert len(c.obstacles) == 15 and len(c.walls) == 0

@@ -102,7 +102,10 @@ def generate_campus(
         s = float(rng.uniform(4.0, lay.side_path_spacing_m))
         while s < length + 8:
             if free(s, 3.0):
-                side_paths.append(SidePath(s, int(rng.choice([-1, 1])), float(rng.uniform(1.4, 2.0)), 12.0))
+                side, branch_w = int(rng.choice([-1, 1])), float(rng.uniform(1.4, 2.0))
+                # drawn only where crossings are asked for, so other regions keep their layouts
+                both = lay.crossing_fraction > 0 and rng.random() < lay.crossing_fraction
+                side_paths.extend(SidePath(s, d, branch_w, 12.0) for d in ((-1, 1) if both else (side,)))
             s += float(rng.uniform(0.7, 1.3) * lay.side_path_spacing_m)
     # crossing corridors are drawn as side paths through both sides
     for sc in clear:

@@ -49,6 +49,10 @@ class Layout:
     post_spacing_m: float = 0.0
     wall_fraction: float = 0.3
     side_path_spacing_m: float = 0.0
+    # share of those side paths that cross the route (drawn on both sides, as the corridor of a
+    # crossing walker is): without them every crossing path has a walker on it, and a policy can
+    # learn to name "crossing" from the paving instead of from the person
+    crossing_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.surface in SURFACES, "layout.surface", self.surface, f"one of {', '.join(SURFACES)}")
@@ -65,6 +69,8 @@ class Layout:
             v = getattr(self, name)
             require(v == 0.0 or v >= 1.0, f"layout.{name}", v, "0 (none) or at least 1.0")
         require(0.0 <= self.wall_fraction <= 1.0, "layout.wall_fraction", self.wall_fraction, "within 0..1")
+        require(0.0 <= self.crossing_fraction <= 1.0, "layout.crossing_fraction", self.crossing_fraction,
+                "within 0..1")
 
 
 @dataclass(frozen=True)
