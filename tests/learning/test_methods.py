@@ -225,7 +225,7 @@ def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_batches(warm_s
     assert runs[1] == runs[6] and len(runs[1]) >= 2
 
 
-@pytest.mark.parametrize("start", ["previous", "warm_start"])
+@pytest.mark.parametrize("start", ["previous", "warm_start", "scratch"])
 def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, tmp_path, monkeypatch):
     import torch
 
@@ -252,13 +252,18 @@ def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, t
     def same(a, b):
         return all(torch.equal(a[k], b[k]) for k in a)
 
-    assert len(starts) == 2 and same(starts[0], policies[0])  # iteration 1 starts from the warm start
-    assert not same(policies[0], policies[1])
+    assert len(starts) == 2 and not same(policies[0], policies[1])
+    if start == "scratch":  # the same fresh layers both times, on the warm start's frozen stem
+        stem = [k for k in policies[0] if k.startswith("stem.")]
+        assert stem and all(torch.equal(starts[i][k], policies[0][k]) for k in stem for i in (0, 1))
+        assert same(starts[0], starts[1]) and not same(starts[0], policies[0])
+        return
+    assert same(starts[0], policies[0])  # iteration 1 starts from the warm start
     assert same(starts[1], policies[0 if start == "warm_start" else 1])
     from crowdpilot.errors import ConfigError
 
     with pytest.raises(ConfigError, match="dagger.fine_tune_from"):
-        DaggerConfig(fine_tune_from="scratch")
+        DaggerConfig(fine_tune_from="cold")
 
 
 def test_own_action_targets_get_their_share_of_each_head_and_the_meta_term_is_unchanged():

@@ -12,9 +12,10 @@ its method's source ("lfi" for Algorithm 2) and iteration i:
   joins D_g of the frames' sub-task (their ``target_*`` columns);
 - all other frames are kept in the store (who drove, what each side did) but teach nothing.
 
-Then the last policy (or, with ``fine_tune_from="warm_start"``, the behaviour-cloning one) is
-fine-tuned on everything its method has gathered so far (the demonstrations and its own
-iterations) and written as ``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning start.
+Then the last policy (or, with ``fine_tune_from="warm_start"``, the behaviour-cloning one; with
+``"scratch"``, fresh trainable layers on the warm start's frozen stem) is trained on everything its
+method has gathered so far (the demonstrations and its own iterations) and written as
+``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning start.
 An iteration drives ``episodes_per_iteration`` episodes, or ``seconds_per_iteration`` of
 driving. The baselines (:mod:`crowdpilot.learning.methods`) change only who drives and what is
 labelled; behaviour cloning adds demonstrations up to ``label_budget`` frames per iteration (cut at
@@ -50,7 +51,7 @@ from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.backtrack import WEIGHTS
-from crowdpilot.learning.bc import TrainConfig, train_bc
+from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
 from crowdpilot.learning.dataset import CachedSamples, cache_samples
 from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_method, meta_mask
 from crowdpilot.policy.checkpoint import load_checkpoint, read_checkpoint
@@ -62,7 +63,7 @@ from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
-FINE_TUNE_FROM = ("previous", "warm_start")
+FINE_TUNE_FROM = ("previous", "warm_start", "scratch")
 
 
 @dataclass(frozen=True)
@@ -77,8 +78,10 @@ class DaggerConfig:
     # policy that drives longer before a takeover is not given more frames to make mistakes on;
     # episodes_per_iteration is then the size of the first batch sent to the workers
     seconds_per_iteration: float = 0.0
-    # what each iteration fine-tunes: "previous" (the last policy) or "warm_start" (the behaviour-
+    # what each iteration fine-tunes: "previous" (the last policy), "warm_start" (the behaviour-
     # cloning policy, on everything gathered so far, as DAgger trains each policy on the aggregate)
+    # or "scratch" (the trainable layers drawn afresh from train.seed, the frozen stem kept: each
+    # policy trained the way behaviour cloning was, on the aggregate, when train is bc's)
     fine_tune_from: str = "previous"
     backtrack_length: int = 10  # L, steps (1 s at 10 Hz)
     weight: str = "linear"
@@ -414,6 +417,15 @@ def _action_weighted(samples: CachedSamples, own: list[bool], share: float) -> C
     return dataclasses.replace(samples, weight=weight, meta_weight=meta_weight)
 
 
+def fresh_layers(checkpoint: str | Path, seed: int) -> HierarchicalPolicy:
+    """The policy of ``checkpoint`` with everything above its frozen stem drawn afresh from ``seed``
+    (the stem kept, so the cached features still hold)."""
+    warm, _ = load_checkpoint(checkpoint)
+    fresh = new_policy(warm.cfg, seed)
+    fresh.stem.load_state_dict(warm.stem.state_dict())
+    return fresh
+
+
 def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path, cfg: DaggerConfig = DaggerConfig(),
                world: WorldConfig = WorldConfig(), augment: AugmentConfig = AugmentConfig(),
                log: Callable[[str], None] = print, cache: dict[str, CachedSamples] | None = None,
@@ -449,6 +461,8 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         episodes = training_episodes(store, cfg.source, i)
         if cfg.fine_tune_from == "warm_start":
             model, _ = load_checkpoint(first)
+        elif cfg.fine_tune_from == "scratch":
+            model = fresh_layers(first, cfg.train.seed)
         samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache)
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
         own_samples = [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))]
