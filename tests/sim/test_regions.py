@@ -33,6 +33,8 @@ def test_a_user_region_is_a_toml_file(tmp_path, monkeypatch):
     ('split = "train"\n[lighting]\ndiffuse = "bright"\n', "lighting.diffuse='bright': expected a number"),
     ('split = "train"\nname = [\n', "not valid TOML"),
     ('split = "train"\n[layout]\ncrossing_fraction = 1.5\n', "layout.crossing_fraction=1.5: within 0..1"),
+    ('split = "train"\n[randomize]\ncolour = 1.5\n', "randomize.colour=1.5: within 0..0.9"),
+    ('split = "train"\n[randomize]\nsun = "yes"\n', "randomize.sun"),
 ])
 def test_bad_region_files_name_file_field_and_value(tmp_path, body, message):
     path = tmp_path / "bad.toml"
@@ -64,3 +66,30 @@ def test_test_road_layouts_are_pinned():
     assert [(round(p.s_m, 3), p.side, round(p.width_m, 3)) for p in c.side_paths] == [
         (8.978, 1, 1.876), (18.637, -1, 1.529), (25.802, 1, 1.768), (32.34, -1, 1.709)]
     assert len(c.obstacles) == 15 and len(c.walls) == 0
+
+
+def test_training_looks_are_drawn_per_episode_and_test_looks_are_fixed():
+    from dataclasses import replace
+
+    from crowdpilot.sim.regions import Randomization
+    from crowdpilot.sim.scenarios import Scenario
+    from crowdpilot.sim.world import World
+
+    assert all(get_region(n).randomize.active for n in region_names("train"))
+    assert not any(get_region(n).randomize.active for n in region_names("test"))
+    region = get_region("train-1")
+    looks = [World(Scenario.CROSSING, region, seed).region for seed in (0, 1, 0)]
+    assert looks[0] == looks[2] and looks[0] != looks[1]  # one look per episode seed
+    a, base = looks[0].appearance, region.appearance
+    assert a.path_rgb != base.path_rgb and looks[0].lighting != region.lighting
+    for k in range(3):  # one gain per channel for a pair: the paving keeps its contrast
+        assert a.path_rgb2[k] / a.path_rgb[k] == pytest.approx(base.path_rgb2[k] / base.path_rgb[k])
+        assert 0.7 - 1e-9 <= a.grass_rgb[k] / base.grass_rgb[k] <= 1.3 + 1e-9
+    assert 15 <= looks[0].lighting.elevation_deg <= 85
+    # the look has its own random stream: the layout and the people are those of the fixed look
+    fixed = World(Scenario.CROSSING, replace(region, randomize=Randomization()), 0)
+    drawn = World(Scenario.CROSSING, region, 0)
+    assert np.array_equal(fixed.campus.route.xy, drawn.campus.route.xy)
+    assert fixed.campus.obstacles == drawn.campus.obstacles and fixed.campus.side_paths == drawn.campus.side_paths
+    assert np.array_equal(fixed.crowd.positions, drawn.crowd.positions)
+    assert fixed.region.appearance == region.appearance

@@ -56,7 +56,13 @@ def test_torchvision_imports_after_rendering():
 
 def test_a_person_shows_a_face_in_front_and_hair_and_a_backpack_behind():
     """One frame tells an oncoming walker from one walking away (a symmetric body would not)."""
-    w = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 0, standing=((3.0, 0.0),))
+    from dataclasses import replace
+
+    from crowdpilot.sim.regions import Randomization
+
+    # the region's own look (its sun and colours, not an episode's draw): the shading the test reads
+    region = replace(get_region("train-1"), randomize=Randomization())
+    w = World(Scenario.PATH_FOLLOWING, region, 0, standing=((3.0, 0.0),))
     r = CameraRenderer(CameraRig(width=96, height=72))
     r.load(w.campus, w.specs, w.crowd.positions)
     person = int(np.argmin(np.hypot(*(w.crowd.positions - [w.car.x + 3.0, w.car.y]).T)))  # the one standing ahead

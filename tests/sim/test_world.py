@@ -112,7 +112,9 @@ def test_a_crosser_is_the_sub_task_only_from_when_it_sets_off():
     from crowdpilot.sim.scenarios import Crossing
 
     ex = ScriptedExpert()
-    w = World(Scenario.CROSSING, get_region("train-1"), 2, EMPTY)
+    # the label wherever the crosser is (the view rule is the next test's)
+    anywhere = WorldConfig(scenario=ScenarioConfig(n_background=0, label_view_deg=360.0))
+    w = World(Scenario.CROSSING, get_region("train-1"), 2, anywhere)
     enc = next(e for e in w.encounters if isinstance(e, Crossing))
     rows = []  # (label, crosser walking, metres to the crossing, expert speed m/s)
     while w.outcome is None:
@@ -127,3 +129,44 @@ def test_a_crosser_is_the_sub_task_only_from_when_it_sets_off():
     first = rows.index(labelled[0])
     assert not rows[first - 1][1] and labelled[0][2] > 0  # from the step it set off, before the crossing
     assert min(r[3] for r in labelled) < 0.1  # and under the label, the expert yielded
+
+
+def _walker_in_view(w: World, ped: int, view_deg: float) -> bool:
+    """Some part of the walker's body (a disc) within view_deg of the car's heading."""
+    dx, dy = w.crowd.positions[ped] - (w.car.x, w.car.y)
+    dist, r = float(np.hypot(dx, dy)), float(w.crowd.radius[ped])
+    bearing = np.degrees(abs(np.angle(np.exp(1j * (np.arctan2(dy, dx) - w.car.yaw)))))
+    return dist <= r or bearing - np.degrees(np.arcsin(r / dist)) <= view_deg / 2
+
+
+@pytest.mark.parametrize("scenario, kind", [(Scenario.CONFRONTING, SubTask.CONFRONTING),
+                                            (Scenario.CROSSING, SubTask.CROSSING)])
+def test_the_label_names_an_encounter_only_while_its_walker_is_in_view(scenario, kind):
+    from crowdpilot.expert import ScriptedExpert
+
+    runs = {}
+    for view in (75.0, 360.0):  # the same episode, the expert driving, labelled both ways
+        w = World(scenario, get_region("train-1"), 2, WorldConfig(scenario=ScenarioConfig(n_background=0,
+                                                                                           label_view_deg=view)))
+        ex, rows = ScriptedExpert(), []
+        ped = w.encounters[0].ped
+        while w.outcome is None:
+            action = ex.act(w.privileged())
+            rows.append((w.subtask, _walker_in_view(w, ped, 75.0), action))
+            w.step(*action)
+        runs[view] = (w.outcome, rows)
+    (out75, in_view), (out360, anywhere) = runs[75.0], runs[360.0]
+    assert out75 is out360 is Outcome.SUCCESS
+    assert [r[2] for r in in_view] == [r[2] for r in anywhere]  # the label does not steer the expert
+    assert all(r[1] for r in in_view if r[0] is kind)
+    changed = [(a, b) for a, b in zip(in_view, anywhere, strict=True) if a[0] != b[0]]
+    # the labels differ exactly where the walker was out of the image: there, path following
+    assert len(changed) >= 5
+    assert all(a[0] is SubTask.PATH_FOLLOWING and b[0] is kind and not a[1] for a, b in changed)
+
+
+def test_a_view_angle_out_of_range_is_refused():
+    from crowdpilot.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="label_view_deg"):
+        ScenarioConfig(label_view_deg=0.0)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -116,6 +116,44 @@ class Lighting:
         require(0.0 <= self.ambient <= 1.0, "lighting.ambient", self.ambient, "within 0..1")
 
 
+# colours drawn with one gain per channel for the pair, so a pattern keeps its contrast
+_COLOUR_PAIRS = (("path_rgb", "path_rgb2"), ("grass_rgb", "grass_rgb2"), ("centre_line_rgb",), ("kerb_rgb",),
+                 ("wall_rgb",), ("window_rgb",), ("trunk_rgb",), ("crown_rgb",), ("post_rgb",),
+                 ("sky_rgb", "horizon_rgb"))
+
+
+@dataclass(frozen=True)
+class Randomization:
+    """Per-episode changes of a region's look (domain randomisation), drawn from the episode's seed;
+    the layout's draw is not touched. Off unless a region file asks for it."""
+
+    colour: float = 0.0  # each colour (or pair) times a gain per channel from U(1 - colour, 1 + colour)
+    # the sun anywhere: azimuth 0..360, elevation 15..85 degrees, diffuse 0.45..0.9, ambient 0.25..0.55
+    sun: bool = False
+
+    def __post_init__(self) -> None:
+        require(0.0 <= self.colour <= 0.9, "randomize.colour", self.colour, "within 0..0.9")
+
+    @property
+    def active(self) -> bool:
+        return self.colour > 0 or self.sun
+
+    def draw(self, appearance: Appearance, lighting: Lighting, rng) -> tuple[Appearance, Lighting]:
+        """One episode's appearance and lighting."""
+        changes = {}
+        if self.colour > 0:
+            for group in _COLOUR_PAIRS:
+                gain = rng.uniform(1 - self.colour, 1 + self.colour, 3)
+                for name in group:
+                    rgb = getattr(appearance, name)
+                    if rgb is not None:
+                        changes[name] = tuple(float(min(max(c * g, 0.0), 1.0)) for c, g in zip(rgb, gain, strict=True))
+        if self.sun:
+            lighting = Lighting(azimuth_deg=float(rng.uniform(0, 360)), elevation_deg=float(rng.uniform(15, 85)),
+                                diffuse=float(rng.uniform(0.45, 0.9)), ambient=float(rng.uniform(0.25, 0.55)))
+        return replace(appearance, **changes), lighting
+
+
 @dataclass(frozen=True)
 class RegionConfig:
     """One named region of the campus."""
@@ -126,6 +164,14 @@ class RegionConfig:
     layout: Layout = field(default_factory=Layout)
     appearance: Appearance = field(default_factory=Appearance)
     lighting: Lighting = field(default_factory=Lighting)
+    randomize: Randomization = field(default_factory=Randomization)
+
+    def episode_look(self, rng) -> RegionConfig:
+        """This region with one episode's randomised appearance and lighting (itself when none)."""
+        if not self.randomize.active:
+            return self
+        appearance, lighting = self.randomize.draw(self.appearance, self.lighting, rng)
+        return replace(self, appearance=appearance, lighting=lighting)
 
     def __post_init__(self) -> None:
         require(self.split in SPLITS, "split", self.split, f"one of {', '.join(SPLITS)}")

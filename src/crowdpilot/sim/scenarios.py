@@ -3,9 +3,10 @@
 Each encounter owns one scripted pedestrian and three things about it:
 
 - its *intent*, a preferred velocity each step (ORCA, or the person's own line when unaware);
-- when it is the *active sub-task* (the label ``mu*``): the walker is within ``ACTIVE_AHEAD_M``
-  ahead and not yet passed, cleared or gone; a crosser only from when it sets off (standing
-  beside the path it looks like any bystander, and the expert drives on as on an empty path);
+- when it is the *active sub-task*: the walker is within ``ACTIVE_AHEAD_M`` ahead and not yet
+  passed, cleared or gone; a crosser only from when it sets off (standing beside the path it looks
+  like any bystander, and the expert drives on as on an empty path). The label ``mu*`` names an
+  active encounter only while its walker is in view (``ScenarioConfig.label_view_deg``);
 - its *rule*, checked every step, whose breach ends the episode as a violation.
 
 Success, per type (the episode must also reach the route end with no collision and stay on the path):
@@ -68,8 +69,16 @@ class ScenarioConfig:
     crossing_cruise_mps: float = 1.2
     mixed_encounters: tuple[int, int] = (2, 3)
     min_speed_for_time_limit_mps: float = 0.4
+    # mu* names an encounter only while some part of its walker lies within this horizontal angle
+    # (degrees, centred on the car's heading; the default centre camera's 75 degrees), so the label
+    # is one the policy's image can show: with it at 360, 46% of the crossing frames had the crosser
+    # outside the image (setting off beside the path) and 17% of the confronting ones the walker
+    # (being passed); the warm start recalled crossing on 3% of those frames
+    label_view_deg: float = 75.0
 
     def __post_init__(self) -> None:
+        require(0.0 < self.label_view_deg <= 360.0, "scenario.label_view_deg", self.label_view_deg,
+                "within 0..360 (0 excluded; 360: wherever the walker is)")
         require(0 <= self.n_background <= 20, "scenario.n_background", self.n_background, "within 0..20")
         for name in ("background_aware_fraction", "confront_aware_probability"):
             require(0.0 <= getattr(self, name) <= 1.0, f"scenario.{name}", getattr(self, name), "within 0..1")

@@ -114,11 +114,13 @@ class World:
     def __init__(self, scenario: Scenario, region: RegionConfig, seed: int, cfg: WorldConfig = WorldConfig(),
                  standing: tuple[tuple[float, float], ...] = (), layout_seed: int | None = None):
         self.scenario = scenario
-        self.region = region
         self.seed = seed
         self.cfg = cfg
-        plan_rng, layout_rng, crowd_rng, enc_rng = (np.random.default_rng(s)
-                                                    for s in np.random.SeedSequence(seed).spawn(4))
+        # a fifth stream for the look: the first four (and so every layout and crowd) are as before
+        plan_rng, layout_rng, crowd_rng, enc_rng, look_rng = (np.random.default_rng(s)
+                                                              for s in np.random.SeedSequence(seed).spawn(5))
+        region = region.episode_look(look_rng)  # the region's randomisation, if any: this episode's look
+        self.region = region
         if layout_seed is not None:
             layout_rng = np.random.default_rng(np.random.SeedSequence(layout_seed).spawn(4)[1])
         plan = plan_scenario(scenario, region.layout.route_length_m, plan_rng, cfg.scenario)
@@ -196,11 +198,25 @@ class World:
             s, d, self._enc_hints[k] = self.route.track(positions[ped, 0], positions[ped, 1], self._enc_hints[k])
             self._views.append(EncounterView(self.t_s, self.car_s, self.car_d, s, d, float(self._surface[ped])))
 
+    def _in_view(self, ped: int) -> bool:
+        """Whether some part of walker ``ped`` lies within ``scenario.label_view_deg`` of the heading."""
+        half = math.radians(self.cfg.scenario.label_view_deg) / 2
+        if half >= math.pi:
+            return True
+        dx, dy = self.crowd.positions[ped, 0] - self.car.x, self.crowd.positions[ped, 1] - self.car.y
+        dist = math.hypot(dx, dy)
+        r = float(self.crowd.radius[ped])
+        if dist <= r:
+            return True
+        bearing = abs((math.atan2(dy, dx) - self.car.yaw + math.pi) % (2 * math.pi) - math.pi)
+        return bearing - math.asin(r / dist) <= half
+
     def _label(self) -> SubTask:
-        """The true sub-task: the nearest active encounter ahead, else path following."""
+        """The true sub-task: the nearest active encounter ahead whose walker is in view, else path
+        following."""
         best, best_gap = SubTask.PATH_FOLLOWING, math.inf
         for enc, v in zip(self.encounters, self._views, strict=True):
-            if enc.active(v):
+            if enc.active(v) and self._in_view(enc.ped):
                 anchor = enc.cross_s if isinstance(enc, Crossing) else v.ped_s
                 if anchor - self.car_s < best_gap:
                     best, best_gap = enc.kind, anchor - self.car_s
