@@ -142,6 +142,14 @@ def build_route(
                  length_m=length_m, ds_m=ds_m)
 
 
+def range_and_bearing(points: np.ndarray, x: float, y: float, heading: float) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (metres) of (M, 2) world points from (x, y) and their absolute bearings off
+    ``heading`` (radians, 0..pi)."""
+    dx, dy = points[..., 0] - x, points[..., 1] - y
+    bearing = np.arctan2(dy, dx) - heading
+    return np.hypot(dx, dy), np.abs((bearing + np.pi) % (2 * np.pi) - np.pi)
+
+
 def to_car_frame(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
     """(M, 2) world points expressed in the car frame (x forward, y left), metres."""
     c, s = math.cos(yaw), math.sin(yaw)

@@ -24,6 +24,7 @@ import numpy as np
 
 from crowdpilot.errors import RenderBackendError
 from crowdpilot.sim.car import CarConfig
+from crowdpilot.sim.geometry import range_and_bearing
 from crowdpilot.sim.scene import CAMERAS, CameraRig, build_scene, camera_subset
 
 _PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
@@ -174,10 +175,7 @@ class CameraRenderer:
         (fx, fy, _), yaw_deg = pose
         c, s = math.cos(car.yaw), math.sin(car.yaw)
         cx, cy = car.x + c * fx - s * fy, car.y + s * fx + c * fy
-        dx, dy = ped_xy[:, 0] - cx, ped_xy[:, 1] - cy
-        dist = np.hypot(dx, dy)
-        bearing = np.arctan2(dy, dx) - (car.yaw + math.radians(yaw_deg))
-        bearing = np.abs((bearing + np.pi) % (2 * np.pi) - np.pi)
+        dist, bearing = range_and_bearing(ped_xy, cx, cy, car.yaw + math.radians(yaw_deg))
         margin = np.arcsin(np.minimum(1.0, 0.6 / np.maximum(dist, 1e-6)))
         visible = (dist < 1.0) | ((bearing < self._cull_half_angle + margin) & (dist < 60.0))
         self._model.geom_rgba[self._ped_geom_ids, 3] = np.where(visible[self._geom_owner], self._ped_alpha, 0.0)

@@ -16,7 +16,7 @@ from crowdpilot.labels import Outcome, SubTask
 from crowdpilot.sim.campus import Campus, generate_campus
 from crowdpilot.sim.car import CarConfig, CarState, step_car, velocity_xy
 from crowdpilot.sim.crowd import BackgroundWalkers, Crowd, PedestrianSpec, random_pedestrian, square_obstacle
-from crowdpilot.sim.geometry import Route, box_distance, box_segment_distance, to_car_frame
+from crowdpilot.sim.geometry import Route, box_distance, box_segment_distance, range_and_bearing, to_car_frame
 from crowdpilot.sim.metrics import EpisodeMetrics
 from crowdpilot.sim.regions import RegionConfig
 from crowdpilot.sim.scenarios import (
@@ -203,13 +203,10 @@ class World:
         half = math.radians(self.cfg.scenario.label_view_deg) / 2
         if half >= math.pi:
             return True
-        dx, dy = self.crowd.positions[ped, 0] - self.car.x, self.crowd.positions[ped, 1] - self.car.y
-        dist = math.hypot(dx, dy)
+        dist, bearing = (float(v) for v in range_and_bearing(self.crowd.positions[ped], self.car.x, self.car.y,
+                                                               self.car.yaw))
         r = float(self.crowd.radius[ped])
-        if dist <= r:
-            return True
-        bearing = abs((math.atan2(dy, dx) - self.car.yaw + math.pi) % (2 * math.pi) - math.pi)
-        return bearing - math.asin(r / dist) <= half
+        return dist <= r or bearing - math.asin(r / dist) <= half
 
     def _label(self) -> SubTask:
         """The true sub-task: the nearest active encounter ahead whose walker is in view, else path
