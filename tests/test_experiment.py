@@ -134,6 +134,44 @@ def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, 
     _one_line_error(_cli("demo", str(copy), "--config", str(root / "tiny.toml")), "bc.pt")
 
 
+def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp_path, capsys, monkeypatch):
+    root, _ = tiny_run
+    world = json.loads((root / "run" / "run.json").read_text())["world"]
+    assert world["config"]["scenario"]["n_background"] == 2 and world["config"]["scenario"]["label_view_deg"] == 75.0
+    assert sorted(world["regions"]) == ["test-1", "test-2", "train-1", "train-2", "train-3", "train-4"]
+    assert world["regions"]["train-1"]["randomize"]["colour"] == 0.3 and world["regions"]["test-1"]["split"] == "test"
+
+    def resume(run):
+        return _main(capsys, monkeypatch, "demo", str(run), "--config", str(root / "tiny.toml"))
+
+    def copy_with(name, edit):
+        copy = tmp_path / name
+        shutil.copytree(root / "run", copy, ignore=shutil.ignore_patterns("data", "report", "clips"))
+        info = json.loads((copy / "run.json").read_text())
+        edit(info)
+        (copy / "run.json").write_text(json.dumps(info))
+        return copy
+
+    # scenario rules of another library version (the label's view angle before it existed)
+    old_rule = copy_with("rule", lambda info: info["world"]["config"]["scenario"].update(label_view_deg=360.0))
+    _one_line_error(resume(old_rule), "run.json", "another world", "world.config.scenario.label_view_deg: 360.0")
+    # a run made before run.json kept its world
+    no_world = copy_with("old", lambda info: info.pop("world"))
+    _one_line_error(resume(no_world), "run.json", "no 'world' entry")
+    # an edited region file (a user folder overriding a packaged region) changes the world too
+    from crowdpilot.sim.regions import PACKAGED_DIR
+
+    folder = tmp_path / "regions"
+    folder.mkdir()
+    text = (PACKAGED_DIR / "test-2.toml").read_text()
+    assert "[randomize]" not in text  # the test roads keep one look
+    (folder / "test-2.toml").write_text(text + "\n[randomize]\ncolour = 0.1\n")
+    monkeypatch.setenv("CROWDPILOT_REGIONS", str(folder))
+    same = copy_with("same", lambda info: None)
+    _one_line_error(resume(same), "run.json", "world.regions.test-2.randomize.colour: 0.0 there, 0.1 now")
+    assert json.loads((same / "run.json").read_text())["world"] == world  # nothing was rewritten
+
+
 @pytest.mark.parametrize("toml, fragments", [
     ("[bc]\nepoch = 3\n", ("x.toml", "bc", "unknown field 'epoch'")),
     ("[dagger]\niterations = 0\n", ("x.toml", "dagger.iterations=0")),

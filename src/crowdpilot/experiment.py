@@ -16,7 +16,8 @@ stages and an interrupted one resumes from its own keyed steps):
 
 Layout of a run directory::
 
-    RUN/run.json          format_version, the config, library versions, stage timings
+    RUN/run.json          format_version, the config, the world (simulator settings and regions as
+                          loaded), library versions, stage timings
     RUN/data/             the episode store (demonstrations and every method's episodes)
     RUN/bc.pt  RUN/dagger/  RUN/baselines/  RUN/evaluation.json  RUN/growth.json  RUN/report/
 
@@ -118,6 +119,17 @@ class ExperimentConfig:
     def world(self) -> WorldConfig:
         return WorldConfig(scenario=ScenarioConfig(n_background=self.pedestrians))
 
+    def world_record(self) -> dict:
+        """The simulator a run's episodes come from, as ``run.json`` keeps it: the world's settings
+        (car, scenario rules, episode limits) and every region the run uses as loaded from its file
+        (so an edited region file, or a library whose scenario rules changed, shows on resume)."""
+        from crowdpilot.sim.env import resolve_regions
+        from crowdpilot.sim.regions import get_region
+
+        names = sorted({r for regions in (self.demo_regions, self.dagger.regions, self.evaluation.roads)
+                        for r in resolve_regions(list(regions))})
+        return _jsonable({"config": asdict(self.world), "regions": {n: asdict(get_region(n)) for n in names}})
+
 
 def load_config(path: str | Path | None) -> ExperimentConfig:
     """The demo's defaults (``None``), the packaged ``full`` config, or a TOML file of overrides of
@@ -168,6 +180,7 @@ class Run:
         self.cfg = cfg
         self.path = self.root / "run.json"
         config = _jsonable(asdict(cfg))
+        world = cfg.world_record()
         if self.path.exists():
             try:
                 info = json.loads(self.path.read_text())
@@ -180,13 +193,21 @@ class Run:
                 key = _first_difference(info.get("config"), config)
                 raise RunError(f"{self.path}: made with another configuration ({key}); "
                                f"pass the same --config or choose another run directory")
+            if "world" not in info:
+                raise RunError(f"{self.path}: has no 'world' entry (made by a crowdpilot that did not record its "
+                               f"scenario rules and regions), so its episodes may come from another world; "
+                               f"choose another run directory")
+            if info["world"] != world:
+                key = _first_difference(info["world"], world, "world")
+                raise RunError(f"{self.path}: made in another world ({key}); a region file or the scenario "
+                               f"rules changed since: restore them or choose another run directory")
             self.info = info
         else:
             if self.root.exists() and any(self.root.iterdir()):
                 raise RunError(f"{self.root}: exists and is not a crowdpilot run (no run.json)")
             self.root.mkdir(parents=True, exist_ok=True)
             self.info = {"format_version": FORMAT_VERSION, "kind": "crowdpilot-run", "config": config,
-                         "versions": _versions(), "stages": {}}
+                         "world": world, "versions": _versions(), "stages": {}}
             self._save()
 
     def done(self, stage: str) -> bool:
@@ -234,7 +255,12 @@ def _first_difference(a: Any, b: Any, where: str = "config") -> str:
         for k in sorted(set(a) | set(b)):
             if a.get(k) != b.get(k):
                 return _first_difference(a.get(k), b.get(k), f"{where}.{k}")
-    return f"{where}: {a!r} there, {b!r} now"
+    return f"{where}: {_short(a)} there, {_short(b)} now"
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 Log = Callable[[str], None]
