@@ -128,7 +128,51 @@ def test_a_crosser_is_the_sub_task_only_from_when_it_sets_off():
     assert len(waiting) >= 30 and all(r[0] is SubTask.PATH_FOLLOWING and r[3] > 1.1 for r in waiting)
     first = rows.index(labelled[0])
     assert not rows[first - 1][1] and labelled[0][2] > 0  # from the step it set off, before the crossing
-    assert min(r[3] for r in labelled) < 0.1  # and under the label, the expert yielded
+    assert min(r[3] for r in labelled) < 0.3  # and under the label, the expert yielded (cruise 1.2 m/s)
+
+
+def _crossing_at_cruise(lead_m: tuple[float, float], region: str, seed: int) -> tuple[float | None, float | None]:
+    """A car that keeps 1.2 m/s (the expert's steering) towards a crosser: (seconds from the crosser
+    setting off until it is first within the centre camera's 75 degrees, until the gate first sees
+    danger); None where it never happens."""
+    from crowdpilot.expert import ScriptedExpert
+    from crowdpilot.sim.scenarios import Crossing
+
+    w = World(Scenario.CROSSING, get_region(region), seed,
+              WorldConfig(scenario=ScenarioConfig(n_background=0, crossing_lead_m=lead_m)), layout_seed=7)
+    ex = ScriptedExpert(scenario=w.cfg.scenario)
+    enc = next(e for e in w.encounters if isinstance(e, Crossing))
+    set_off = seen = None
+    while w.outcome is None:
+        state = w.privileged()
+        steer, _ = ex.act(state)
+        if enc.started:
+            set_off = w.t_s if set_off is None else set_off
+            if seen is None and _walker_in_view(w, enc.ped, 75.0):
+                seen = w.t_s - set_off
+            if ex.takeover(state, (steer, 1.2)).danger:
+                return seen, w.t_s - set_off
+        w.step(steer, 1.2)
+    return seen, None
+
+
+def test_a_crosser_is_in_view_before_a_car_that_does_not_yield_is_in_danger():
+    cases = [(region, seed) for region in ("test-1", "train-2") for seed in range(3)]
+    now = [_crossing_at_cruise(ScenarioConfig().crossing_lead_m, r, s) for r, s in cases]
+    # every crossing is a conflict (a car at cruise meets the gate), and the crosser is seen first:
+    # each at least the gate's reaction delay (0.3 s) before its danger, half of them over a second
+    assert all(gate is not None and seen is not None and gate - seen >= 0.3 for seen, gate in now), now
+    assert np.median([gate - seen for seen, gate in now]) >= 1.0, now
+    # timed to arrive with the car, the crosser walked a collision course outside the image
+    before = [_crossing_at_cruise((-1.0, 1.0), r, s) for r, s in cases]
+    assert sum(seen is None or seen >= gate for seen, gate in before) >= 5, before
+
+
+def test_a_crossing_lead_that_is_not_a_range_is_refused():
+    from crowdpilot.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="crossing_lead_m"):
+        ScenarioConfig(crossing_lead_m=(2.0, 1.0))
 
 
 def _walker_in_view(w: World, ped: int, view_deg: float) -> bool:
@@ -145,9 +189,11 @@ def test_the_label_names_an_encounter_only_while_its_walker_is_in_view(scenario,
     from crowdpilot.expert import ScriptedExpert
 
     runs = {}
+    # the crosser timed to arrive with the car, so it walks outside the image (as before crossing_lead_m)
+    lead = (-1.0, 1.0) if scenario is Scenario.CROSSING else ScenarioConfig().crossing_lead_m
     for view in (75.0, 360.0):  # the same episode, the expert driving, labelled both ways
-        w = World(scenario, get_region("train-1"), 2, WorldConfig(scenario=ScenarioConfig(n_background=0,
-                                                                                           label_view_deg=view)))
+        w = World(scenario, get_region("train-1"), 2, WorldConfig(scenario=ScenarioConfig(
+            n_background=0, label_view_deg=view, crossing_lead_m=lead)))
         ex, rows = ScriptedExpert(), []
         ped = w.encounters[0].ped
         while w.outcome is None:

@@ -67,6 +67,14 @@ class ScenarioConfig:
     follow_max_gap_m: float = 6.0
     follow_lost_s: float = 5.0
     crossing_cruise_mps: float = 1.2
+    # how far (m) a car at crossing_cruise_mps is still short of the crossing when the crosser reaches
+    # its lane, drawn per crosser from this range (negative: the crosser arrives after the car would).
+    # Timed to arrive with the car ((-1, 1), the rule before), a crosser walks a collision course at
+    # the constant bearing atan(v_walker / v_car), 34-49 degrees, outside the centre camera's 37.5:
+    # on 29 of 30 crossings (6 roads, 5 seeds) a car at cruise met the gate's danger before the
+    # crosser was ever in view. Arriving 1-1.5 m ahead of the car, the crosser is in view first on
+    # all 30 (median 1.45 s before the gate) and a car that does not yield still meets the gate on all
+    crossing_lead_m: tuple[float, float] = (1.0, 1.5)
     mixed_encounters: tuple[int, int] = (2, 3)
     min_speed_for_time_limit_mps: float = 0.4
     # mu* names an encounter only while some part of its walker lies within this horizontal angle
@@ -86,6 +94,8 @@ class ScenarioConfig:
                                             "follow_lost_s", "crossing_cruise_mps", "min_speed_for_time_limit_mps"))
         require(self.follow_max_gap_m > self.follow_min_gap_m, "scenario.follow_max_gap_m", self.follow_max_gap_m,
                 "above follow_min_gap_m")
+        require(self.crossing_lead_m[0] <= self.crossing_lead_m[1], "scenario.crossing_lead_m", self.crossing_lead_m,
+                "a range (low, high)")
         lo, hi = self.mixed_encounters
         require(1 <= lo <= hi <= 4, "scenario.mixed_encounters", self.mixed_encounters, "a range within 1..4")
 
@@ -320,7 +330,7 @@ def build_encounters(plan: ScenarioPlan, route: Route, first_ped: int, rng: np.r
             end_d = -side * (hw + float(rng.uniform(3.0, 5.0)))
             # trigger so the crosser reaches the car's lane when a car at cruise speed would arrive there
             t_meet = abs(start_d) / spec.speed_mps
-            trigger = cfg.crossing_cruise_mps * t_meet + float(rng.uniform(-1.0, 1.0))
+            trigger = cfg.crossing_cruise_mps * t_meet + float(rng.uniform(*cfg.crossing_lead_m))
             enc = Crossing(ped, p["cross_s"], start_d, end_d, spec.speed_mps, trigger, spec.radius_m,
                            cfg.cross_clearance_m)
             starts.append(route.to_world(p["cross_s"], start_d))
