@@ -71,7 +71,7 @@ def main() -> None:
     from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
     from crowdpilot.learning.dataset import CachedSamples
     from crowdpilot.policy.export import export_onnx, onnx_session
-    from crowdpilot.policy.runtime import TorchPolicy, prepacked_stem
+    from crowdpilot.policy.runtime import TorchPolicy, cpu_has_bf16, prepacked_stem
 
     cfg = ExperimentConfig().policy  # the demo's policy
     if args.freeze_until:
@@ -86,9 +86,14 @@ def main() -> None:
     fp32, bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
 
     prepacked = prepacked_stem(model)
+    native = cpu_has_bf16()
+    if not native:
+        print("this CPU has no bfloat16 units: training and caching run in float32 (bf16 rows not run)")
     with torch.no_grad():
         for name, enabled, stem in (("bf16 prepacked (what training uses)", True, prepacked),
                                     ("bf16 autocast", True, None), ("fp32", False, None)):
+            if enabled and not native:
+                continue
             if name.startswith("bf16 prepacked") and stem is None:
                 print("caching: no prepacked bf16 stem on this CPU")
                 continue
@@ -112,6 +117,8 @@ def main() -> None:
         weight=torch.ones(n), meta_weight=torch.ones(n))
     for name, enabled, matmul_grad in (("bf16", True, True), ("bf16, oneDNN weight grads", True, False),
                                        ("fp32", False, False)):
+        if enabled and not native:
+            continue
         with tempfile.TemporaryDirectory() as tmp:
             rows = train_bc(new_policy(cfg), samples, f"{tmp}/p.pt",
                             TrainConfig(epochs=1, bf16=enabled, matmul_weight_grad=matmul_grad))
@@ -122,7 +129,7 @@ def main() -> None:
     model.eval()
     frame = frames[0].numpy()
     latency = {}
-    for runtime in ("torch", "torch-bf16", "torch-compile"):
+    for runtime in ("torch", *(("torch-bf16",) if native else ()), "torch-compile"):
         policy = TorchPolicy(model, runtime)
         x = torch.from_numpy(frame)[None]
         t = time.perf_counter()

@@ -181,3 +181,20 @@ def test_balanced_meta_classes_raise_a_rare_sub_tasks_recall(store, tmp_path):
             named = m.heads(full.features[rare].float())[0].argmax(-1)
         recall[mode] = float((named == int(SubTask.CONFRONTING)).float().mean())
     assert recall["none"] < 0.1 and recall["balanced"] > 0.3, recall  # 0.0 and 0.38 when written
+
+
+def test_bf16_runs_only_where_the_cpu_has_bfloat16_units(store, tmp_path):
+    from crowdpilot.policy.checkpoint import read_checkpoint
+    from crowdpilot.policy.runtime import cpu_has_bf16
+
+    model = new_policy(CFG, seed=3)
+    asked = _samples(store, model)  # cache_samples asks for bf16 by default
+    exact = cache_samples(store, store.episode_ids(), model, AugmentConfig(side_cameras=False, flip=True), bf16=False)
+    if not cpu_has_bf16():  # emulated bfloat16 is 18x slower: the float32 stem ran, to the bit
+        assert torch.equal(asked.features, exact.features)
+    else:
+        assert not torch.equal(asked.features, exact.features)
+        torch.testing.assert_close(asked.features.float(), exact.features.float(), rtol=5e-2, atol=5e-2)
+    train_bc(model, asked, tmp_path / "p.pt", TrainConfig(epochs=1, bf16=True))
+    # the checkpoint says which precision trained it
+    assert read_checkpoint(tmp_path / "p.pt")["training"]["config"]["bf16"] is cpu_has_bf16()

@@ -6,7 +6,7 @@ from crowdpilot.errors import ConfigError
 from crowdpilot.learning.dagger import DaggerConfig
 from crowdpilot.policy.checkpoint import save_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, act
-from crowdpilot.policy.runtime import TorchPolicy, load_driver, prepacked_stem
+from crowdpilot.policy.runtime import TorchPolicy, cpu_has_bf16, load_driver, prepacked_stem
 
 SMALL = PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32)
 
@@ -32,6 +32,10 @@ def _reference(m, frames):
 def test_bf16_runtime_folds_batchnorm_and_stays_close_to_float32():
     m = _model_with_batchnorm_statistics()
     frames = torch.randint(0, 256, (6, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    if not cpu_has_bf16():  # this CPU emulates bfloat16: the runtime says so instead of running 18x slower
+        with pytest.raises(ValueError, match="needs a CPU with bfloat16 support"):
+            TorchPolicy(m, "torch-bf16")
+        return
     fast = TorchPolicy(m, "torch-bf16")
     assert not any(isinstance(mod, torch.nn.BatchNorm2d) for mod in fast.graph.modules())
     convs = [mod for mod in fast.graph.convs.modules() if hasattr(mod, "weight")]
@@ -51,7 +55,9 @@ def test_prepacked_stem_gives_the_stems_features_and_leaves_the_model_as_it_was(
     before = {k: v.clone() for k, v in m.state_dict().items()}
     frames = torch.randint(0, 256, (5, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(3))
     stem = prepacked_stem(m)
-    assert stem is not None  # this CPU has bfloat16 units (the runtime test above needs them too)
+    if not cpu_has_bf16():  # no bfloat16 units: no prepacked stem, callers run the float32 one
+        assert stem is None
+        return
     convs = [mod for mod in stem.modules() if hasattr(mod, "weight")]
     assert len(convs) == 15 and {c.weight.dtype for c in convs} == {torch.bfloat16}  # conv1, layer1..layer3
     with torch.no_grad():
@@ -72,7 +78,7 @@ def test_load_driver_runs_every_runtime_but_the_compiled_one(tmp_path):
     save_checkpoint(tmp_path / "p.pt", m)
     frame = np.random.default_rng(4).integers(0, 256, (48, 64, 3), dtype=np.uint8)
     ref = act(m, frame)
-    for runtime in ("torch", "torch-bf16", "onnx"):
+    for runtime in ("torch", "onnx", *(("torch-bf16",) if cpu_has_bf16() else ())):
         learner, cfg = load_driver(tmp_path / "p.pt", runtime)
         out = learner(frame, None)
         assert cfg == SMALL

@@ -33,6 +33,7 @@ from crowdpilot.learning.dataset import CachedSamples
 from crowdpilot.policy.actions import ActionBins
 from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+from crowdpilot.policy.runtime import cpu_has_bf16
 
 BALANCE = ("none", "subtask")
 META_CLASSES = {"none": 0.0, "sqrt": 0.5, "balanced": 1.0}  # exponent of 1 / (the class's share)
@@ -48,7 +49,7 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     seed: int = 0
-    bf16: bool = True
+    bf16: bool = True  # bfloat16 autocast where the CPU has bfloat16 units, else float32 (policy.runtime.cpu_has_bf16)
     matmul_weight_grad: bool = True  # bf16 only: convolution weight gradients as matmuls (learning.conv_grad)
     one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
     samples_per_epoch: int = 0  # 0: every sample; else a fresh random subset of this many per epoch
@@ -187,9 +188,12 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
              on_batch: Callable[[int, int], None] | None = None) -> list[dict]:
     """Train ``model`` on ``samples``; writes ``out`` (checkpoint) and ``out``.csv (per-epoch log).
 
-    Returns the per-epoch log rows (those of earlier, resumed epochs included).
+    Returns the per-epoch log rows (those of earlier, resumed epochs included). ``cfg.bf16`` on a CPU
+    without bfloat16 units trains in float32 (the checkpoint's training config says which ran).
     """
     out = Path(out)
+    if cfg.bf16 and not cpu_has_bf16():
+        cfg = dataclasses.replace(cfg, bf16=False)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     start, rows = 0, []

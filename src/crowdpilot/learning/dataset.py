@@ -30,7 +30,7 @@ from crowdpilot.learning.augment import (
 )
 from crowdpilot.learning.methods import meta_mask
 from crowdpilot.policy.model import HierarchicalPolicy
-from crowdpilot.policy.runtime import PrepackedStem, prepacked_stem
+from crowdpilot.policy.runtime import PrepackedStem, cpu_has_bf16, prepacked_stem
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.scene import CameraRig
 
@@ -105,7 +105,9 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
                   on_episode: Callable[[], None] | None = None, stem: PrepackedStem | None = None,
                   ) -> CachedSamples:
     """Decode, augment and run the frozen stem over every sample of ``episode_ids`` (in bf16 through
-    ``stem``, or one built here from ``model``)."""
+    ``stem``, or one built here from ``model``; ``bf16`` only where the CPU has bfloat16 units, else
+    float32)."""
+    bf16 = bf16 and cpu_has_bf16()
     rig = rig or CameraRig(width=store.info["width"], height=store.info["height"])
     correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
     rng = np.random.default_rng(seed)

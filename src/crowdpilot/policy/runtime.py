@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from crowdpilot.errors import ConfigError
 from crowdpilot.policy.model import HierarchicalPolicy, decide
 
 INFERENCE = ("onnx", "torch", "torch-bf16", "torch-compile")
@@ -56,10 +57,17 @@ class PrepackedStem(nn.Module):
         return self.stem(self.preprocess(frames).to_mkldnn(torch.bfloat16)).to_dense().float()
 
 
+def cpu_has_bf16() -> bool:
+    """Whether oneDNN runs bfloat16 natively on this CPU (AVX512 with BF16 or AMX). Elsewhere bfloat16
+    is emulated: ResNet-18's forward under bf16 autocast took 18x as long as in float32 on an AVX2
+    CPU, so training and caching fall back to float32 there."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 def prepacked_stem(model: HierarchicalPolicy) -> PrepackedStem | None:
     """:class:`PrepackedStem` of ``model``, or None on a CPU without bfloat16 units or for a stem
-    these modules cannot run (the caller then uses bf16 autocast)."""
-    if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+    these modules cannot run (the caller then uses bf16 autocast, or float32 without bfloat16 units)."""
+    if not cpu_has_bf16():
         return None
     try:
         stem = PrepackedStem(model)
@@ -76,9 +84,9 @@ class _Bf16Graph(nn.Module):
 
     def __init__(self, model: HierarchicalPolicy):
         super().__init__()
-        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            raise ValueError("runtime torch-bf16 needs a CPU with bfloat16 support (AVX512-BF16 or AMX); "
-                             "use torch or onnx")
+        if not cpu_has_bf16():
+            raise ConfigError("runtime torch-bf16 needs a CPU with bfloat16 support (AVX512-BF16 or AMX), "
+                              "which this one lacks; use torch or onnx")
         model = copy.deepcopy(model).eval()
         self.model = model
         body = nn.Sequential(*(m for m in model.trunk if not isinstance(m, nn.AdaptiveAvgPool2d | nn.Flatten)))

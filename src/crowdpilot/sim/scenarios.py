@@ -18,7 +18,9 @@ Success, per type (the episode must also reach the route end with no collision a
   ``follow_min_gap_m`` (0.3 m surface distance) and never farther than ``follow_max_gap_m`` (6 m)
   for more than ``follow_lost_s`` (5 s) while the leader is on the path;
 - crossing: the crosser crosses with at least ``cross_clearance_m`` (0.5 m) surface clearance at
-  every step; as the crosser is timed to conflict and does not look, this forces a yield.
+  every step; as the crosser is timed to conflict (reaching the car's lane ``crossing_lead_m``
+  ahead of a car at cruise, so it walks within the centre camera's view) and does not look, this
+  forces a yield.
 """
 
 from __future__ import annotations
