@@ -11,8 +11,9 @@ Four runtimes, named in configs as ``inference``:
   the input normalisation, pooling and heads stay float32; probabilities stay within ~1e-2 of
   ``"torch"``. Refused with a clear message on a CPU without bfloat16 support;
 - ``"torch-compile"``: the float32 model through ``torch.compile`` (TorchInductor, weights frozen)
-  under bfloat16 autocast; the first call compiles (about half a minute here), so it suits a
-  long-running process (the robot), not short rollout workers.
+  under bfloat16 autocast where the CPU has bfloat16 units (else float32); the first call
+  compiles (about half a minute here), so it suits a long-running process (the robot), not short
+  rollout workers.
 """
 
 from __future__ import annotations
@@ -115,6 +116,7 @@ class TorchPolicy:
             raise ValueError(f"unknown PyTorch runtime {runtime!r} (known: {', '.join(INFERENCE[1:])})")
         model = model.eval()
         self.bins, self.decode, self.runtime = model.cfg.bins, decode, runtime
+        self.autocast = runtime == "torch-compile" and cpu_has_bf16()
         if runtime == "torch-bf16":
             self.graph: nn.Module = _Bf16Graph(model)
         elif runtime == "torch-compile":
@@ -129,7 +131,7 @@ class TorchPolicy:
 
     @torch.inference_mode()
     def probabilities(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.runtime == "torch-compile"):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.autocast):
             meta, steer, speed = self.graph(frames)
         return meta.float().softmax(-1), steer.float().softmax(-1), speed.float().softmax(-1)
 
