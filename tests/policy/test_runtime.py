@@ -33,7 +33,7 @@ def test_bf16_runtime_folds_batchnorm_and_stays_close_to_float32():
     m = _model_with_batchnorm_statistics()
     frames = torch.randint(0, 256, (6, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
     if not cpu_has_bf16():  # this CPU emulates bfloat16: the runtime says so instead of running 18x slower
-        with pytest.raises(ValueError, match="needs a CPU with bfloat16 support"):
+        with pytest.raises(ConfigError, match="needs a CPU with bfloat16 support"):
             TorchPolicy(m, "torch-bf16")
         return
     fast = TorchPolicy(m, "torch-bf16")
