@@ -115,8 +115,8 @@ def main() -> None:
         steer_deg=torch.from_numpy(rng.uniform(-30, 30, n).astype(np.float32)),
         speed_mps=torch.from_numpy(rng.uniform(0, 1.5, n).astype(np.float32)),
         weight=torch.ones(n), meta_weight=torch.ones(n))
-    for name, enabled, matmul_grad in (("bf16", True, True), ("bf16, oneDNN weight grads", True, False),
-                                       ("fp32", False, False)):
+    for name, enabled, matmul_grad in (("bf16", True, True), ("bf16, oneDNN convolutions", True, False),
+                                       ("fp32", False, True), ("fp32, oneDNN convolutions", False, False)):
         if enabled and not native:
             continue
         with tempfile.TemporaryDirectory() as tmp:

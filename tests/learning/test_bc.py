@@ -198,3 +198,27 @@ def test_bf16_runs_only_where_the_cpu_has_bfloat16_units(store, tmp_path):
     train_bc(model, asked, tmp_path / "p.pt", TrainConfig(epochs=1, bf16=True))
     # the checkpoint says which precision trained it
     assert read_checkpoint(tmp_path / "p.pt")["training"]["config"]["bf16"] is cpu_has_bf16()
+
+
+def test_float32_training_with_matmul_convolutions_follows_onednns(store, tmp_path):
+    """The trunk's convolutions as matmuls (learning.conv_grad) in float32: the same training up to
+    rounding (Adam amplifies it, so the two runs differ by little against what training moved), and
+    the checkpoint, written outside the context, holds plain convolutions."""
+    initial = new_policy(CFG, seed=5).state_dict()
+    weights, logs = [], []
+    for matmul in (False, True):
+        model = new_policy(CFG, seed=5)
+        logs.append(train_bc(model, _samples(store, model), tmp_path / f"{matmul}.pt",
+                             TrainConfig(epochs=2, seed=5, bf16=False, matmul_weight_grad=matmul)))
+        loaded = load_checkpoint(tmp_path / f"{matmul}.pt")[0]
+        assert all("forward" not in vars(m) for m in loaded.modules())
+        weights.append(loaded.state_dict())
+    convs = [k for k in initial if k.startswith("trunk") and k.endswith("conv1.weight")]
+    assert convs
+    for k in convs:
+        moved = float((weights[0][k] - initial[k]).norm())
+        assert moved > 0
+        assert float((weights[1][k] - weights[0][k]).norm()) < 0.05 * moved, k
+    for a, b in zip(*logs, strict=True):
+        assert a["meta_ce"] == pytest.approx(b["meta_ce"], rel=1e-3)
+        assert a["action_ce"] == pytest.approx(b["action_ce"], rel=1e-3)

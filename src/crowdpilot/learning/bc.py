@@ -50,7 +50,9 @@ class TrainConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     bf16: bool = True  # bfloat16 autocast where the CPU has bfloat16 units, else float32 (policy.runtime.cpu_has_bf16)
-    matmul_weight_grad: bool = True  # bf16 only: convolution weight gradients as matmuls (learning.conv_grad)
+    # the trainable convolutions as matmuls (learning.conv_grad), in bf16 and float32: on the small
+    # maps of the trunk oneDNN runs below the matmul rate (float32, AVX2, 64x48: 113 -> 161 samples/s)
+    matmul_weight_grad: bool = True
     one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
     samples_per_epoch: int = 0  # 0: every sample; else a fresh random subset of this many per epoch
     balance: str = "none"  # "subtask": every epoch draws the sub-tasks (mu*) equally often
@@ -207,7 +209,7 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
             return training.get("log", [])
         opt.load_state_dict(payload["optimizer"])
         start, rows = int(training.get("epoch", 0)), list(training.get("log", []))
-    with matmul_weight_grads(model) if cfg.bf16 and cfg.matmul_weight_grad else contextlib.nullcontext():
+    with matmul_weight_grads(model) if cfg.matmul_weight_grad else contextlib.nullcontext():
         _train_epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch)
     return rows
 

@@ -1,10 +1,12 @@
-"""The trainable convolutions as matrix multiplies, for bfloat16 training on small feature maps.
+"""The trainable convolutions as matrix multiplies, for training on small feature maps (bfloat16 or float32).
 
 The trainable trunk runs on cached stem features, so its maps are small (5x8 in layer3, 3x4 in
 layer4 at the default 128x96 input). On such maps oneDNN's bfloat16 kernels run far below this
 CPU's matmul rate: its weight gradient (``brgconv_bwd_w``) for the 512-channel 3x3 convolution of
 layer4 at batch 128 took 34.8 ms against 10.5 ms for its own forward pass, and that forward pass
 and the input gradient ran at about half the matmul rate on the 3x4 map (``ONEDNN_VERBOSE``).
+In float32 on an AVX2 CPU the same holds on the 3x4 and 2x2 maps of a 64x48 input: the trunk
+trained at 113 samples/s with oneDNN's convolutions, 161 as matmuls (2 threads, batch 128).
 Within :func:`matmul_weight_grads`, the trainable convolutions of a model
 
 - take their input and weight in channels-last bfloat16 (given NCHW, oneDNN copies both on every
