@@ -60,21 +60,29 @@ class ExperimentConfig:
 
     # 48, not 20: with 20 the meta-controller memorised the episodes (on new expert-driven episodes
     # in the training regions it named confronting on 1% of its frames, pedestrian following on 8%);
-    # with 60, 50% and 88%, and closed-loop successes on the training roads 9 -> 17 of 32; 48 keeps
-    # the demo within 20 minutes once the policies drive long enough to meet the walkers
+    # with 60, 50% and 88%, and closed-loop successes on the training roads 9 -> 17 of 32 (48: the
+    # most that kept the demo within 20 minutes on an AMX machine)
     demo_episodes: int = 48
     demo_regions: tuple[str, ...] = ("train",)
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     pedestrians: int = 12  # background walkers per episode, 0..20
     seed: int = 0
     # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
-    # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained
-    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(freeze_until="layer2"))
+    # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained.
+    # 64x48 images (128x96 in --config full): on a 2-core CPU without bfloat16 units the 128x96 demo
+    # took 1 h 43 min; at 64x48 and the same sizes 37 min (successes 40, 38, 38, 35 of 80 against 38,
+    # 36, 31, 36 at 128x96), training 165 samples/s against 60, ONNX inference 9 ms a frame
+    policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(
+        freeze_until="layer2", image_height=48, image_width=64, crop_top=8))
     # per-sample lighting (off in the library): the warm start trained without it named pedestrian
     # following or crossing on the unseen roads' empty starts and crept; see README for both runs
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
-    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=28_672))
-    # each iteration the learner drives 7 minutes (episodes end at a takeover: with a number of
+    # the sizes below fit the demo in 20 minutes on that CPU (18 min 21 s): behaviour cloning draws
+    # 2 x 12,288 of the ~99,000 cached samples, each iteration drives 5 minutes and fine-tunes on
+    # 10,240 samples, 3 attempts per road and sub-task (48 per policy); on an AMX machine (bfloat16)
+    # the 128x96 demo of 2 x 28,672, 7 minutes, 24,576 and 5 attempts took 17.5 min (README)
+    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288))
+    # each iteration the learner drives 5 minutes (episodes end at a takeover: with a number of
     # episodes instead, a better policy drove more frames and D_h grew with it). Then the warm start
     # is fine-tuned on everything so far: fine-tuning the last policy on what it got wrong swung its
     # meta-controller from one kind of mistake to the other (crossing recalled on 4, 19, 5, 31, 4%
@@ -83,12 +91,12 @@ class ExperimentConfig:
     # 1,007, 1,189, 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise.
     # The iterations' samples carry half the loss (Intervention Weighted Regression's balance): merged
     # plainly, an iteration's ~1,100 frames beside 16,624 demonstrations barely moved the policy
-    # (successes 32, 26, 37, 33 of 80; with half the loss 32, 43, 37, 34), and each fine-tuning draws
-    # 24,576 samples, a fifth of the aggregate (32, 39, 44, 33)
+    # (successes 32, 26, 37, 33 of 80; with half the loss 32, 43, 37, 34), and a fine-tuning of
+    # 24,576 samples, a fifth of the aggregate, gave 32, 39, 44, 33 (these at 128x96, on AMX)
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=20, seconds_per_iteration=420.0, fine_tune_from="warm_start",
-        interactive_share=0.5, train=TrainConfig(epochs=1, samples_per_epoch=24_576, lr=3e-4, warmup_frac=0.1)))
-    evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=5))
+        iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="warm_start",
+        interactive_share=0.5, train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1)))
+    evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=3))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
     def __post_init__(self) -> None:
