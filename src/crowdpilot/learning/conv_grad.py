@@ -9,8 +9,9 @@ In float32 on an AVX2 CPU the same holds on the 3x4 and 2x2 maps of a 64x48 inpu
 trained at 113 samples/s with oneDNN's convolutions, 161 as matmuls (2 threads, batch 128).
 Within :func:`matmul_weight_grads`, the trainable convolutions of a model
 
-- take their input and weight in channels-last bfloat16 (given NCHW, oneDNN copies both on every
-  call) and hand back the weight gradient in the weight's own dtype and layout in one copy;
+- take their input and weight in channels-last layout, in bfloat16 under autocast, else in the
+  input's dtype (given NCHW, oneDNN copies both on every call), and hand back the weight gradient
+  in the weight's own dtype and layout in one copy;
 - compute the weight gradient as one matmul of the output gradient with the input's columns
   (im2col, :func:`conv_columns`): ``dW = dY^T cols``;
 - on maps of at most ``SMALL_MAP`` output positions per image, compute the forward pass and the
