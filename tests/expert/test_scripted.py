@@ -6,6 +6,7 @@ import pytest
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.labels import Outcome, SubTask
+from crowdpilot.sim.car import step_car
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.regions import get_region
 from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
@@ -91,3 +92,30 @@ def test_expert_labels_and_actions_per_sub_task():
         w.step(steer, speed)
     assert w.outcome is Outcome.SUCCESS
     assert min(speeds[SubTask.CROSSING]) < 0.3 < np.mean(speeds[SubTask.PATH_FOLLOWING])  # it yielded
+
+
+def test_gate_names_the_first_step_of_the_horizon_that_leaves_the_path():
+    ex = ScriptedExpert()
+    w = _world_with_gate_state(20.0)
+    for _ in range(20):  # up to speed, 2 s along the centre line, then 0.8 s turning left
+        w.step(0.0, 1.2)
+    for _ in range(8):
+        w.step(15.0, 1.2)
+    state = w.privileged()
+    firsts = []
+    for steer in (-15.0, 0.0, 5.0, 20.0):
+        # the reference: the held action stepped one period at a time, each pose projected alone
+        car, first = state.car, None
+        for k in range(int(round(ex.cfg.gate_horizon_s / ex.car.dt_s))):
+            car = step_car(car, steer, 1.2, ex.car)
+            _, d, _ = state.route.project(np.array([car.x, car.y]))
+            if abs(d) > state.route.half_width_m - ex.cfg.gate_path_margin_m:
+                first = k
+                break
+        firsts.append(first)
+        verdict = ex.takeover(state, (steer, 1.2))
+        if first is None:
+            assert not verdict.danger, (steer, verdict.reason)
+        else:
+            assert verdict.reason == f"about to leave the path in {(first + 1) * ex.car.dt_s:.1f} s"
+    assert firsts[0] is None and firsts[1] is None and None not in firsts[2:], firsts

@@ -53,3 +53,20 @@ def test_swept_distance_matches_dense_sampling():
     # a segment straight through the box touches it although both ends are outside
     through = box_segment_distance(np.array([[-1.0, 0.0]]), np.array([[1.0, 0.0]]), 0.275, 0.15)
     assert through[0] == 0.0
+
+
+def test_project_many_matches_project_point_by_point_with_the_hint_carried():
+    route = build_route([(4.0, 0.0), (12.0, 0.09), (10.0, -0.12)], half_width_m=1.0, length_m=24.0)
+    rng = np.random.default_rng(3)
+    for start in (0.5, 6.0, 13.0):
+        # a chain of 15 points 0.15 m apart (45 samples of 0.05 m: beyond one search window)
+        s_chain = start + 0.15 * np.arange(15) + rng.uniform(-0.02, 0.02, 15)
+        xy = route.to_world(s_chain, rng.uniform(-1.2, 1.2, 15))
+        hint = int(route.index(s_chain[0] - 0.1))
+        expected, h = [], hint
+        for p in xy:
+            s, d, h = route.project(p, h)
+            expected.append((s, d))
+        s_many, d_many = route.project_many(xy, hint)
+        assert np.column_stack([s_many, d_many]) == pytest.approx(np.array(expected), abs=1e-12)
+        assert s_many == pytest.approx(s_chain, abs=0.01)  # nearest-sample projection on a curve

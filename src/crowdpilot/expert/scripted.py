@@ -24,7 +24,7 @@ import numpy as np
 from crowdpilot.config import require, require_positive
 from crowdpilot.labels import SubTask
 from crowdpilot.sim.car import CarConfig, CarState, step_car
-from crowdpilot.sim.geometry import box_distance, to_car_frame
+from crowdpilot.sim.geometry import box_distance
 from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.world import EncounterInfo, PrivilegedState
 
@@ -214,19 +214,20 @@ class ScriptedExpert:
         return Takeover(fire, True, reason)
 
     def _predict_danger(self, state: PrivilegedState, action: tuple[float, float]) -> str | None:
+        """Why holding ``action`` for the gate's horizon is a mistake (leaving the path, or coming
+        within a person's threshold: an encounter's clearance, else ``gate_margin_m``), or None."""
         cfg, c = self.cfg, self.car
         steps = int(round(cfg.gate_horizon_s / c.dt_s))
         car: CarState = state.car
-        poses = []
-        for _ in range(steps):
+        poses = np.empty((steps, 3))
+        for k in range(steps):
             car = step_car(car, action[0], action[1], c)
-            poses.append((car.x, car.y, car.yaw))
+            poses[k] = car.x, car.y, car.yaw
         route = state.route
-        hint = int(route.index(state.car_s))
-        for k, (x, y, _) in enumerate(poses):
-            s, d, hint = route.project(np.array([x, y]), hint)
-            if abs(d) > route.half_width_m - cfg.gate_path_margin_m:
-                return f"about to leave the path in {(k + 1) * c.dt_s:.1f} s"
+        _, d = route.project_many(poses[:, :2], int(route.index(state.car_s)))
+        off = np.flatnonzero(np.abs(d) > route.half_width_m - cfg.gate_path_margin_m)
+        if len(off):
+            return f"about to leave the path in {(off[0] + 1) * c.dt_s:.1f} s"
         if len(state.ped_xy) == 0:
             return None
         threshold = np.full(len(state.ped_xy), cfg.gate_margin_m)
@@ -236,11 +237,18 @@ class ScriptedExpert:
             threshold[enc.ped] = {SubTask.CONFRONTING: self.rules.confront_clearance_m,
                                   SubTask.CROSSING: self.rules.cross_clearance_m,
                                   SubTask.PEDESTRIAN_FOLLOWING: self.rules.follow_min_gap_m}[enc.kind]
-        for k, (x, y, yaw) in enumerate(poses):
-            peds = state.ped_xy + (k + 1) * c.dt_s * state.ped_velocity
-            gap = box_distance(to_car_frame(peds, x, y, yaw), c.half_length_m, c.half_width_m) - state.ped_radius
-            if np.any(gap < threshold):
-                i = int(np.argmin(gap - threshold))
-                return (f"predicted to come within {max(gap[i], 0.0):.2f} m of pedestrian {i} "
-                        f"in {(k + 1) * c.dt_s:.1f} s")
-        return None
+        # every step of the horizon at once: people (K, N, 2) moved on at their velocity, in the
+        # frame of the car's pose at that step
+        ahead_s = (np.arange(steps) + 1) * c.dt_s
+        peds = state.ped_xy[None] + ahead_s[:, None, None] * state.ped_velocity[None]
+        cos, sin = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+        dx, dy = peds[..., 0] - poses[:, 0, None], peds[..., 1] - poses[:, 1, None]
+        local = np.stack([cos * dx + sin * dy, cos * dy - sin * dx], axis=-1)
+        gap = box_distance(local, c.half_length_m, c.half_width_m) - state.ped_radius
+        near = np.flatnonzero((gap < threshold).any(axis=1))
+        if not len(near):
+            return None
+        k = int(near[0])
+        i = int(np.argmin(gap[k] - threshold))
+        return (f"predicted to come within {max(gap[k, i], 0.0):.2f} m of pedestrian {i} "
+                f"in {(k + 1) * c.dt_s:.1f} s")

@@ -83,6 +83,19 @@ class Route:
         c, sn = np.cos(h), np.sin(h)
         return float(self.s[j] + c * dx + sn * dy), float(-sn * dx + c * dy), j
 
+    def project_many(self, xy: np.ndarray, hint: int, window: int = 40) -> tuple[np.ndarray, np.ndarray]:
+        """Route coordinates (s, d) of a chain of (K, 2) points that starts near sample ``hint``, as
+        :meth:`project` would give them point by point with its hint carried along: one search
+        over the samples from ``window`` behind ``hint`` to ``window`` beyond the chain's length."""
+        steps = np.sqrt(np.einsum("ij,ij->i", np.diff(xy, axis=0), np.diff(xy, axis=0))).sum() if len(xy) > 1 else 0.0
+        reach = window + int(math.ceil(float(steps) / self.ds_m))
+        lo, hi = max(0, hint - window), min(len(self.s), hint + reach + 1)
+        diff = self.xy[lo:hi][None, :, :] - xy[:, None, :]
+        j = np.argmin(np.einsum("kij,kij->ki", diff, diff), axis=1) + lo
+        dx, dy = xy[:, 0] - self.xy[j, 0], xy[:, 1] - self.xy[j, 1]
+        c, sn = self._cos[j], self._sin[j]
+        return self.s[j] + c * dx + sn * dy, -sn * dx + c * dy
+
     def track(self, x: float, y: float, hint: int) -> tuple[float, float, int]:
         """:meth:`project` for a point near its previous sample ``hint``: two Newton steps along
         the tangent instead of a search (exact on straights, valid closer than the turn radius)."""
