@@ -44,14 +44,22 @@ def _env(render: bool, pedestrians: int, width: int, height: int):
 
 
 def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: int) -> dict:
-    """The expert drives; ``env.step`` and ``expert.act`` are timed apart, step by step."""
+    """The expert drives; ``env.step``, ``expert.act`` and the takeover gate's check of the
+    executed action (what a learner's every step costs in collection and evaluation) are timed
+    apart, step by step."""
+    from crowdpilot.expert import ScriptedExpert
+
     env, expert = _env(render, pedestrians, width, height)
-    step_times, act_times = [], []
+    gate = ScriptedExpert(car=expert.car)
+    step_times, act_times, gate_times = [], [], []
     seed = 0
     _, info = env.reset(seed=seed)
     while len(step_times) < steps:
         t0 = time.perf_counter()
         action = expert.act(info["state"])
+        t1 = time.perf_counter()
+        gate.takeover(info["state"], action, action)
+        gate_times.append(time.perf_counter() - t1)
         t1 = time.perf_counter()
         _, _, term, trunc, info = env.step(action)
         t2 = time.perf_counter()
@@ -60,12 +68,14 @@ def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: in
         if term or trunc:
             seed += 1
             expert.reset()
+            gate.reset()
             _, info = env.reset(seed=seed)
     env.close()
     step_times = step_times[20:]
     chunk = max(1, len(step_times) // 10)
     means = [statistics.fmean(step_times[i:i + chunk]) for i in range(0, len(step_times) - chunk + 1, chunk)]
-    return {"step_s": statistics.median(means), "act_s": statistics.median(act_times)}
+    return {"step_s": statistics.median(means), "act_s": statistics.median(act_times),
+            "gate_s": statistics.median(gate_times)}
 
 
 def bench_state_replay(episodes: int, pedestrians: int) -> float:
@@ -160,6 +170,7 @@ def main() -> None:
         (f"bare mujoco.Renderer, {cams}", bare["bare_s"], "stock API, same scene"),
         (f"our renderer alone, {cams}", bare["ours_render_s"], "one buffer, three viewports"),
         ("expert act (not in env.step)", state["act_s"], ""),
+        ("takeover gate's check of an action", state["gate_s"], "every learner step"),
     ]
     print(f"{'what':44s} {'ms':>8s} {'per s':>9s}")
     for name, sec, note in rows:

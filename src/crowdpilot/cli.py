@@ -328,6 +328,36 @@ def evaluate_cmd(
     console.print(table)
 
 
+@app.command()
+def confusion(
+    checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
+    store: Path = typer.Argument(..., help="episode store folder (a run's data/)"),
+    threads: int = typer.Option(2, help="torch threads"),
+) -> None:
+    """The meta-controller on recorded frames: per sub-task mu*, how often it names it, by source,
+    iteration and driver."""
+    import torch
+
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.evaluation.offline import confusion_rows, meta_confusion
+    from crowdpilot.labels import SubTask
+    from crowdpilot.policy.checkpoint import load_checkpoint
+
+    torch.set_num_threads(max(threads, 1))
+    model, _ = load_checkpoint(checkpoint)
+    episodes = EpisodeStore.open(store)
+    with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=err,
+                  transient=True) as progress:
+        task = progress.add_task(f"{checkpoint.name} on {store}", total=len(episodes.episode_ids()))
+        rows = confusion_rows(meta_confusion(model, episodes, on_episode=lambda: progress.advance(task)))
+    table = Table("source", "iteration", "driver", "frames", *(g.slug for g in SubTask),
+                  caption="k/n (m): named on k of the n frames where it was mu*, and on m frames in all")
+    for r in rows:
+        cells = [f"{r[g.slug]['recalled']}/{r[g.slug]['frames']} ({r[g.slug]['named']})" for g in SubTask]
+        table.add_row(r["source"], str(r["iteration"]), r["driver"], str(r["frames"]), *cells)
+    console.print(table)
+
+
 @app.command("export")
 def export_cmd(checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
                out: Path = typer.Option(..., help="ONNX file to write")) -> None:

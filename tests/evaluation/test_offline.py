@@ -1,0 +1,87 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from crowdpilot.data.store import EpisodeStore, Frame
+from crowdpilot.errors import CheckpointError
+from crowdpilot.evaluation.offline import confusion_rows, meta_confusion
+from crowdpilot.labels import Driver, SubTask
+from crowdpilot.learning.bc import new_policy
+from crowdpilot.policy.checkpoint import save_checkpoint
+from crowdpilot.policy.model import PolicyConfig
+
+W, H = 64, 48
+
+
+def _images(k: int) -> dict[str, np.ndarray]:
+    img = np.full((H, W, 3), 60 + 3 * k, np.uint8)
+    return {c: img for c in ("left", "center", "right")}
+
+
+def _store(tmp_path) -> EpisodeStore:
+    store = EpisodeStore.create(tmp_path / "data", W, H)
+    # demonstrations: mu* cycles path following, crossing, crossing, unlabelled (-1)
+    with store.writer(source="expert", scenario="crossing", seed=0, iteration=0) as w:
+        for k in range(12):
+            mu = (int(SubTask.PATH_FOLLOWING), int(SubTask.CROSSING), int(SubTask.CROSSING), -1)[k % 4]
+            w.add(Frame(timestamp_s=0.1 * k, speed_mps=1.0, expert_steer_deg=0.0, expert_speed_mps=1.0,
+                        subtask_expert=mu), _images(k))
+        w.commit(outcome="success")
+    # an iteration: the learner drives 7 frames of confronting, the expert the last 3
+    with store.writer(source="lfi", scenario="confronting", seed=1, iteration=2) as w:
+        for k in range(10):
+            driver = Driver.LEARNER if k < 7 else Driver.EXPERT
+            w.add(Frame(timestamp_s=0.1 * k, speed_mps=1.0, driver=int(driver),
+                        subtask_expert=int(SubTask.CONFRONTING), subtask_learner=int(SubTask.CROSSING)), _images(k))
+        w.commit(outcome="intervention")
+    return store
+
+
+def _always_naming(g: SubTask):
+    """A policy whose meta-controller names ``g`` on every image."""
+    model = new_policy(PolicyConfig(image_height=H, image_width=W, crop_top=8, freeze_until="layer2"), seed=0)
+    with torch.no_grad():
+        last = model.meta[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([5.0 if k == g else 0.0 for k in range(4)]))
+    return model.eval()
+
+
+def test_counts_rows_mu_star_columns_named_per_source_iteration_and_driver(tmp_path):
+    store = _store(tmp_path)
+    conf = meta_confusion(_always_naming(SubTask.CROSSING), store)
+    assert list(conf) == [("expert", 0, "expert"), ("lfi", 2, "expert"), ("lfi", 2, "learner")]
+    demo = conf[("expert", 0, "expert")]
+    assert demo[SubTask.PATH_FOLLOWING, SubTask.CROSSING] == 3 and demo[SubTask.CROSSING, SubTask.CROSSING] == 6
+    assert demo.sum() == 9  # the three unlabelled frames are left out
+    assert conf[("lfi", 2, "learner")][SubTask.CONFRONTING, SubTask.CROSSING] == 7
+    assert conf[("lfi", 2, "expert")].sum() == 3
+    rows = {(r["source"], r["driver"]): r for r in confusion_rows(conf)}
+    assert rows[("expert", "expert")]["crossing"] == {"frames": 6, "recalled": 6, "recall": 1.0, "named": 9}
+    assert rows[("expert", "expert")]["path_following"]["recall"] == 0.0
+    assert rows[("expert", "expert")]["confronting"]["recall"] is None
+    assert rows[("lfi", "learner")]["confronting"] == {"frames": 7, "recalled": 0, "recall": 0.0, "named": 0}
+
+
+def test_a_policy_for_other_images_is_refused(tmp_path):
+    store = EpisodeStore.create(tmp_path / "small", 32, 24)
+    model = _always_naming(SubTask.CROSSING)
+    with pytest.raises(CheckpointError, match="trained on 64x48 images, given 32x24"):
+        meta_confusion(model, store)
+
+
+def test_cli_prints_the_table(tmp_path):
+    store = _store(tmp_path)
+    ckpt = tmp_path / "p.pt"
+    save_checkpoint(ckpt, _always_naming(SubTask.CONFRONTING))
+    res = subprocess.run([sys.executable, "-m", "crowdpilot.cli", "confusion", str(ckpt), str(store.root),
+                          "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    learner = next(line for line in res.stdout.splitlines() if "learner" in line)
+    assert "7/7 (7)" in learner  # confronting named on all 7 of the learner's confronting frames
+    bad = subprocess.run([sys.executable, "-m", "crowdpilot.cli", "confusion", str(ckpt), str(tmp_path / "nowhere")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
