@@ -84,11 +84,14 @@ class Route:
         return float(self.s[j] + c * dx + sn * dy), float(-sn * dx + c * dy), j
 
     def project_many(self, xy: np.ndarray, hint: int, window: int = 40) -> tuple[np.ndarray, np.ndarray]:
-        """Route coordinates (s, d) of a chain of (K, 2) points that starts near sample ``hint``, as
-        :meth:`project` would give them point by point with its hint carried along: one search
-        over the samples from ``window`` behind ``hint`` to ``window`` beyond the chain's length."""
-        steps = np.sqrt(np.einsum("ij,ij->i", np.diff(xy, axis=0), np.diff(xy, axis=0))).sum() if len(xy) > 1 else 0.0
-        reach = window + int(math.ceil(float(steps) / self.ds_m))
+        """Route coordinates (s, d) of a chain of (K, 2) points that starts near sample ``hint``
+        (a predicted trajectory): the nearest sample of each within one window, from ``window``
+        samples behind ``hint`` to ``window`` beyond the chain's length. That is what :meth:`project`
+        gives point by point with its hint carried along, unless the route comes back within the
+        window's reach of itself."""
+        step = np.diff(xy, axis=0)
+        length = float(np.sqrt(np.einsum("ij,ij->i", step, step)).sum())
+        reach = window + int(math.ceil(length / self.ds_m))
         lo, hi = max(0, hint - window), min(len(self.s), hint + reach + 1)
         diff = self.xy[lo:hi][None, :, :] - xy[:, None, :]
         j = np.argmin(np.einsum("kij,kij->ki", diff, diff), axis=1) + lo
