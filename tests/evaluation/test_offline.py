@@ -66,6 +66,30 @@ def test_counts_rows_mu_star_columns_named_per_source_iteration_and_driver(tmp_p
     assert rows[("lfi", "learner")]["confronting"] == {"frames": 7, "recalled": 0, "recall": 0.0, "named": 0}
 
 
+class _ByFrameIndex(torch.nn.Module):
+    """Names path following on the even frames of an episode and crossing on the odd ones (it reads
+    the index back from the image's brightness, 60 + 3k)."""
+
+    cfg = PolicyConfig(image_height=H, image_width=W)
+
+    def forward(self, frames):
+        k = torch.round((frames.float().mean(dim=(1, 2, 3)) - 60) / 3).long()
+        return torch.nn.functional.one_hot(torch.where(k % 2 == 1, 3, 0), 4).float(), None, None
+
+
+def test_each_frame_is_judged_on_its_own_image_across_batches(tmp_path):
+    store = _store(tmp_path)
+    conf = meta_confusion(_ByFrameIndex(), store, batch=5)
+    demo = conf[("expert", 0, "expert")]
+    # mu* of frame k: path following where k % 4 == 0 (even: named path following), crossing where
+    # k % 4 is 1 or 2 (named crossing on 1, 5, 9; path following on 2, 6, 10)
+    assert demo[SubTask.PATH_FOLLOWING].tolist() == [3, 0, 0, 0]
+    assert demo[SubTask.CROSSING].tolist() == [3, 0, 0, 3]
+    # the learner drove frames 0-6 (named crossing on 1, 3, 5), the expert 7-9 (on 7, 9)
+    assert conf[("lfi", 2, "learner")][SubTask.CONFRONTING].tolist() == [4, 0, 0, 3]
+    assert conf[("lfi", 2, "expert")][SubTask.CONFRONTING].tolist() == [1, 0, 0, 2]
+
+
 def test_a_policy_for_other_images_is_refused(tmp_path):
     store = EpisodeStore.create(tmp_path / "small", 32, 24)
     model = _always_naming(SubTask.CROSSING)
