@@ -70,3 +70,12 @@ def test_project_many_matches_project_point_by_point_with_the_hint_carried():
         s_many, d_many = route.project_many(xy, hint)
         assert np.column_stack([s_many, d_many]) == pytest.approx(np.array(expected), abs=1e-12)
         assert s_many == pytest.approx(s_chain, abs=0.01)  # nearest-sample projection on a curve
+
+
+def test_car_frame_of_many_poses_equals_one_pose_at_a_time():
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-5, 5, (6, 9, 2))  # 9 points seen from each of 6 poses
+    poses = rng.uniform(-math.pi, math.pi, (6, 3))
+    many = to_car_frame(points, poses[:, 0, None], poses[:, 1, None], poses[:, 2, None])
+    for k, (x, y, yaw) in enumerate(poses):
+        assert many[k] == pytest.approx(to_car_frame(points[k], x, y, yaw), abs=1e-12)

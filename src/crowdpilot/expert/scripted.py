@@ -24,7 +24,7 @@ import numpy as np
 from crowdpilot.config import require, require_positive
 from crowdpilot.labels import SubTask
 from crowdpilot.sim.car import CarConfig, CarState, step_car
-from crowdpilot.sim.geometry import box_distance
+from crowdpilot.sim.geometry import box_distance, to_car_frame
 from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.world import EncounterInfo, PrivilegedState
 
@@ -241,9 +241,7 @@ class ScriptedExpert:
         # frame of the car's pose at that step
         ahead_s = (np.arange(steps) + 1) * c.dt_s
         peds = state.ped_xy[None] + ahead_s[:, None, None] * state.ped_velocity[None]
-        cos, sin = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-        dx, dy = peds[..., 0] - poses[:, 0, None], peds[..., 1] - poses[:, 1, None]
-        local = np.stack([cos * dx + sin * dy, cos * dy - sin * dx], axis=-1)
+        local = to_car_frame(peds, poses[:, 0, None], poses[:, 1, None], poses[:, 2, None])
         gap = box_distance(local, c.half_length_m, c.half_width_m) - state.ped_radius
         near = np.flatnonzero((gap < threshold).any(axis=1))
         if not len(near):

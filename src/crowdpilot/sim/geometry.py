@@ -166,9 +166,11 @@ def range_and_bearing(points: np.ndarray, x: float, y: float, heading: float) ->
     return np.hypot(dx, dy), np.abs((bearing + np.pi) % (2 * np.pi) - np.pi)
 
 
-def to_car_frame(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
-    """(M, 2) world points expressed in the car frame (x forward, y left), metres."""
-    c, s = math.cos(yaw), math.sin(yaw)
+def to_car_frame(points: np.ndarray, x: float | np.ndarray, y: float | np.ndarray,
+                 yaw: float | np.ndarray) -> np.ndarray:
+    """(..., 2) world points expressed in the car frame (x forward, y left), metres. The pose is
+    one (x, y, yaw), or arrays of poses that broadcast to ``points[..., 0]``'s shape."""
+    c, s = (np.cos(yaw), np.sin(yaw)) if np.ndim(yaw) else (math.cos(yaw), math.sin(yaw))
     dx = points[..., 0] - x
     dy = points[..., 1] - y
     out = np.empty(points.shape)
