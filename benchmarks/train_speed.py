@@ -4,8 +4,8 @@ Prints, in one run:
 - the measured matrix-multiply rate (fp32 and bf16, GFLOP/s) of this CPU with torch;
 - the FLOPs per sample of the trainable part (trunk and heads; training ~ 3x forward) and of the
   frozen stem (run once per sample, when features are cached), counted by torch's FlopCounterMode;
-- measured samples/s for caching and for training, and their ratio to the limit the matmul rate
-  sets (the goal is at least half);
+- measured samples/s for caching, for training and for pretraining the stem (``crowdpilot
+  pretrain``), and their ratio to the limit the matmul rate sets (the goal is at least half);
 - batch-1 inference latency on one centre frame (p50, p99, and the first call, which compiles for
   torch-compile) for each runtime of :mod:`crowdpilot.policy.runtime`: eager float32, eager
   bfloat16 (folded batch norm, prepacked oneDNN convolutions), TorchInductor, ONNX Runtime;
@@ -61,6 +61,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=4096, help="cached samples to train one epoch on")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--pretrain-steps", type=int, default=40, help="steps of batch 64 of the stem's pretraining")
     ap.add_argument("--freeze-until", default=None,
                     help="last frozen stage (default: the demo's, from crowdpilot.experiment)")
     args = ap.parse_args()
@@ -125,6 +126,19 @@ def main() -> None:
         rate = rows[0]["samples_per_s"]
         limit = (bf16 if enabled else fp32) * 1e9 / (3 * head_flops)
         print(f"training (trunk + heads), {name}: {rate:7.0f} samples/s, limit {limit:7.0f}, ratio {rate / limit:.2f}")
+
+    # pretraining the stem on part labels (crowdpilot pretrain; float32, NCHW), random frames and labels
+    from crowdpilot.learning.pretrain import PretrainConfig, pretrain_stem
+    from crowdpilot.sim.scene import PARTS
+
+    parts = rng.integers(0, len(PARTS), frames.shape[:3]).astype(np.uint8)
+    with tempfile.TemporaryDirectory() as tmp:
+        record = pretrain_stem(cfg, [(frames.numpy(), parts)], PretrainConfig(episodes=1, held_out=0,
+                                                                               steps=args.pretrain_steps),
+                               f"{tmp}/stem.pth")
+    limit = fp32 * 1e9 / (3 * stem_flops)
+    print(f"pretraining (stem + parts head), fp32: {record['samples_per_s']:7.0f} samples/s, limit {limit:7.0f} "
+          f"(the stem's FLOPs alone), ratio {record['samples_per_s'] / limit:.2f}")
 
     model.eval()
     frame = frames[0].numpy()

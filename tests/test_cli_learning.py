@@ -44,3 +44,17 @@ def test_training_refuses_an_empty_store_and_a_foreign_checkpoint(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"junk")
     res = _cli("eval", str(tmp_path / "junk.pt"))
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "not a crowdpilot checkpoint" in res.stderr
+
+
+def test_pretrain_writes_a_stem_that_train_loads(tmp_path):
+    import json
+
+    out = tmp_path / "stem.pth"
+    res = _cli("pretrain", str(out), "--episodes", "2", "--every", "40", "--steps", "3", "--width", "32",
+               "--height", "24", "--crop-top", "4", "--freeze-until", "layer1", "--pedestrians", "2", "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    assert f"weights written to {out}" in res.stdout and "none held out" in res.stdout
+    record = json.loads((tmp_path / "stem.pth.json").read_text())
+    assert record["stages"] == "layer1" and record["image"] == [24, 32] and record["config"]["steps"] == 3
+    res = _cli("pretrain", str(out), "--episodes", "0")
+    assert res.returncode != 0 and "pretrain.episodes" in res.stderr and "Traceback" not in res.stderr

@@ -358,6 +358,49 @@ def confusion(
     console.print(table)
 
 
+@app.command()
+def pretrain(
+    out: Path = typer.Argument(..., help="weights file to write (.pth; its record goes to OUT.json)"),
+    episodes: int = typer.Option(80, help="expert episodes in the training regions"),
+    every: int = typer.Option(3, help="keep every n-th frame of an episode (its three cameras)"),
+    steps: int = typer.Option(3000, help="optimiser steps of batch 64"),
+    width: int = typer.Option(64, help="camera image width, pixels"),
+    height: int = typer.Option(48, help="camera image height, pixels"),
+    crop_top: int = typer.Option(8, help="rows cropped off the top, as the policy does"),
+    backbone: str = typer.Option("resnet18", help="any torchvision classification model by name"),
+    freeze_until: str = typer.Option("layer2", help="the last stage to pretrain (the policy's frozen stem)"),
+    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
+    seed: int = typer.Option(70000, help="seed of the first episode; episode k uses seed + k"),
+    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
+    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+) -> None:
+    """Pretrain the policy's frozen stem on the campus's part segmentation (the stand-in for
+    ImageNet weights); use the file as [policy] weights."""
+    from crowdpilot.learning.pretrain import PretrainConfig, collect_parts, pretrain_stem
+    from crowdpilot.policy.model import PolicyConfig
+    from crowdpilot.sim.scenarios import ScenarioConfig
+    from crowdpilot.sim.scene import CameraRig
+    from crowdpilot.sim.world import WorldConfig
+
+    cfg = PretrainConfig(episodes=episodes, every=every, steps=steps, seed=seed, held_out=min(4, episodes // 10))
+    policy = PolicyConfig(backbone=backbone, freeze_until=freeze_until, image_height=height, image_width=width,
+                          crop_top=crop_top)
+    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
+               TimeElapsedColumn())
+    with Progress(*columns, console=err, transient=True) as progress:
+        task = progress.add_task("expert episodes with part labels", total=episodes)
+        data = collect_parts(cfg, CameraRig(width=width, height=height), world, _backend(workers, ray),
+                             on_episode=lambda: progress.advance(task))
+        task = progress.add_task("pretraining the stem", total=steps)
+        record = pretrain_stem(policy, data, cfg, out, on_step=lambda k, loss: progress.update(task, completed=k + 1),
+                               world=world)
+    iou = ", ".join(f"{k} {v:.2f}" for k, v in record["held_out_iou"].items() if v is not None) or "none held out"
+    console.print(f"{record['train_frames']} frames, {steps} steps in {record['seconds']:.0f} s; loss "
+                  f"{record['loss_first']:.3f} -> {record['loss_last']:.3f}; held-out IoU: {iou}")
+    console.print(f"weights written to {out} (record in {out}.json); use them as \\[policy] weights = \"{out}\"")
+
+
 @app.command("export")
 def export_cmd(checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
                out: Path = typer.Option(..., help="ONNX file to write")) -> None:

@@ -72,8 +72,13 @@ class ExperimentConfig:
     # 64x48 images (128x96 in --config full): on a 2-core CPU without bfloat16 units the 128x96 demo
     # took 1 h 43 min; at 64x48 and the same sizes 37 min (successes 40, 38, 38, 35 of 80 against 38,
     # 36, 31, 36 at 128x96), training 165 samples/s against 60, ONNX inference 9 ms a frame
+    # The frozen stem is the one pretrained on the campus's part segmentation that ships with
+    # crowdpilot (learning.pretrain; the simulator's stand-in for the paper's ImageNet weights): with
+    # a random one the warm start named confronting and crossing on 0 of 761 and 0 of 726 of its own
+    # demonstration frames, with it on 541 and 182, and on 173 and 16 of 401 and 407 frames of new
+    # expert episodes on the test roads (0 and 0 before)
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(
-        freeze_until="layer2", image_height=48, image_width=64, crop_top=8))
+        weights="campus", freeze_until="layer2", image_height=48, image_width=64, crop_top=8))
     # per-sample lighting (off in the library): the warm start trained without it named pedestrian
     # following or crossing on the unseen roads' empty starts and crept; see README for both runs
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))

@@ -44,6 +44,34 @@ def test_local_weights_file_is_loaded(tmp_path):
                                         crop_top=8))
     assert torch.equal(m.stem[0][0].weight, reference.conv1.weight)
     assert torch.equal(m.trunk[-3][0].conv1.weight, reference.layer4[0].conv1.weight)
+    # batch norm's running statistics are the file's too: building the policy runs a blank image
+    # through it, which in training mode moved them 10% of the way to the blank's
+    reference.layer1[0].bn1.running_var.fill_(4.0)
+    torch.save(reference.state_dict(), tmp_path / "resnet18.pth")
+    m = HierarchicalPolicy(PolicyConfig(weights=str(tmp_path / "resnet18.pth"), image_height=48, image_width=64,
+                                        crop_top=8))
+    assert torch.equal(m.stem[1][0].bn1.running_var, torch.full((64,), 4.0))
+    assert torch.equal(m.stem[0][1].running_mean, reference.bn1.running_mean)
+
+
+def test_campus_weights_are_the_shipped_stem_or_a_clear_error():
+    import json
+
+    from crowdpilot.policy.model import CAMPUS_WEIGHTS, stem_names
+
+    cfg = PolicyConfig(weights="campus", freeze_until="layer2", image_height=48, image_width=64, crop_top=8)
+    path = CAMPUS_WEIGHTS / "campus-resnet18-layer2.pth"
+    state = torch.load(path, weights_only=True)
+    m = HierarchicalPolicy(cfg)
+    ours = m.state_dict()
+    for key, tv in stem_names(cfg).items():  # every stem tensor comes from the file
+        assert torch.equal(ours[key], state[tv].to(ours[key].dtype))
+    record = json.loads(path.with_suffix(".pth.json").read_text())
+    assert record["backbone"] == "resnet18" and record["stages"] == "layer2" and record["image"] == [48, 64]
+    assert record["config"]["regions"] == ["train"]  # never the test roads
+    with pytest.raises(ConfigError, match="policy.weights='campus': none shipped for mobilenet_v3_small up to "
+                                          "features.3 \\(shipped: resnet18-layer2\\)"):
+        HierarchicalPolicy(PolicyConfig(backbone="mobilenet_v3_small", freeze_until="features.3", weights="campus"))
 
 
 def test_crop_removes_the_top_rows():

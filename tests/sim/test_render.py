@@ -98,3 +98,38 @@ def test_the_centre_camera_alone_renders_the_same_view():
     assert diff.max() <= 2 and (diff > 0).any(-1).mean() < 1e-3
     with pytest.raises(ValueError, match="cameras=\\('middle',\\): distinct names among left, center, right"):
         CameraRenderer(cameras=("middle",))
+
+
+def test_the_parts_render_labels_a_person_by_its_front_or_back_and_matches_the_image():
+    """The pretraining labels: the walker's pixels are its parts, its face from the front, its
+    backpack from behind; the sky is 0; and the labelled person is where the image shows one."""
+    from crowdpilot.sim.scene import PARTS
+
+    w = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 0, standing=((3.0, 0.0),))
+    empty = World(Scenario.PATH_FOLLOWING, get_region("train-1"), 0)
+    r = CameraRenderer(CameraRig(width=96, height=72))
+    r.load(w.campus, w.specs, w.crowd.positions)
+    person = int(np.argmin(np.hypot(*(w.crowd.positions - [w.car.x + 3.0, w.car.y]).T)))
+    parts, images = {}, {}
+    for name, vx in (("front", -1.0), ("back", 1.0)):
+        vel = np.zeros_like(w.crowd.velocities)
+        vel[person] = (vx * np.cos(w.car.yaw), vx * np.sin(w.car.yaw))
+        images[name] = r.render(w.car, w.crowd.positions, vel, 0.1)
+        parts[name] = r.render_parts(w.car, w.crowd.positions)
+    r.load(empty.campus, empty.specs, empty.crowd.positions)
+    bare = r.render(empty.car, empty.crowd.positions, empty.crowd.velocities, 0.1)["center"].astype(int)
+    r.close()
+    idx = {p: PARTS.index(p) for p in PARTS}
+    for name in ("front", "back"):
+        assert set(parts[name]) == {"left", "center", "right"}
+        c = parts[name]["center"]
+        assert c.shape == (72, 96) and c.dtype == np.uint8 and c.max() < len(PARTS)
+        assert (c[0] == idx["sky"]).mean() > 0.5 and (c[-1] == idx["path"]).mean() > 0.5  # sky on top, path below
+    count = {n: np.bincount(parts[n]["center"].ravel(), minlength=len(PARTS)) for n in parts}
+    assert count["front"][idx["skin"]] > count["back"][idx["skin"]]
+    assert count["back"][idx["backpack"]] > 3 * count["front"][idx["backpack"]]  # 67 against 12 (its top edge)
+    # the pixels labelled as the person are the pixels the person changes in the image
+    person_px = parts["front"]["center"] >= idx["shirt"]
+    changed = np.abs(images["front"]["center"].astype(int) - bare).sum(-1) > 30
+    assert person_px.sum() > 30 and (person_px & changed).sum() > 0.8 * person_px.sum()
+    assert (changed & ~person_px).sum() < 0.2 * changed.sum()

@@ -13,6 +13,7 @@ exactly as a camera gives them.
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,9 @@ from crowdpilot.labels import SubTask
 from crowdpilot.policy.actions import ActionBins
 
 log = logging.getLogger(__name__)
+# stems pretrained on the campus's part segmentation (learning.pretrain), shipped with the package
+CAMPUS_WEIGHTS = Path(__file__).parent / "weights"
+_WARNED: set = set()  # the scale warnings given in this process (once each)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 N_TASKS = len(SubTask)
@@ -37,7 +41,9 @@ class PolicyConfig:
     """Network and input settings; stored in every checkpoint."""
 
     backbone: str = "resnet18"
-    weights: str | None = None  # None (from scratch), "imagenet" (torchvision's default weights) or a .pth path
+    # None (from scratch), "imagenet" (torchvision's default weights), "campus" (the stem pretrained on
+    # the simulated campus that ships with crowdpilot, see campus_weights) or a .pth path
+    weights: str | None = None
     freeze_until: str = "layer3"  # last frozen stage, or "none"
     image_height: int = 96
     image_width: int = 128
@@ -67,6 +73,25 @@ def _stages(model: nn.Module) -> list[tuple[str, nn.Module]]:
                       "(use a ResNet, MobileNet, EfficientNet or similar torchvision model)")
 
 
+def campus_weights(cfg: PolicyConfig) -> Path:
+    """The shipped stem for ``cfg``'s backbone and frozen stages (``crowdpilot pretrain`` wrote it)."""
+    path = CAMPUS_WEIGHTS / f"campus-{cfg.backbone}-{cfg.freeze_until}.pth"
+    if not path.is_file():
+        shipped = sorted(p.stem.removeprefix("campus-") for p in CAMPUS_WEIGHTS.glob("campus-*.pth"))
+        raise ConfigError(f"policy.weights='campus': none shipped for {cfg.backbone} up to {cfg.freeze_until} "
+                          f"(shipped: {', '.join(shipped) or 'none'}); write them with `crowdpilot pretrain` "
+                          "and give the file")
+    record = path.with_suffix(".pth.json")
+    if record.is_file():
+        image = json.loads(record.read_text()).get("image")
+        if image != [cfg.image_height, cfg.image_width] and (tuple(image or ()), cfg.image_height) not in _WARNED:
+            _WARNED.add((tuple(image or ()), cfg.image_height))
+            log.warning("the shipped stem was pretrained on %s images, this policy sees %dx%d: people and paths "
+                        "appear at another scale (`crowdpilot pretrain --width W --height H` makes a matching one)",
+                        "x".join(map(str, reversed(image or []))), cfg.image_width, cfg.image_height)
+    return path
+
+
 def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
     """(stem, trunk): the frozen stages and the trainable ones (with global average pooling)."""
     import torchvision
@@ -78,7 +103,7 @@ def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
         weights = torchvision.models.get_model_weights(cfg.backbone).DEFAULT
     model = torchvision.models.get_model(cfg.backbone, weights=weights)
     if cfg.weights not in (None, "imagenet"):
-        path = Path(cfg.weights)
+        path = campus_weights(cfg) if cfg.weights == "campus" else Path(cfg.weights)
         if not path.is_file():
             raise ConfigError(f"policy.weights={cfg.weights!r}: no such file")
         state = torch.load(path, map_location="cpu", weights_only=True)
@@ -98,6 +123,23 @@ def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
     return stem, trunk
 
 
+def stem_names(cfg: PolicyConfig) -> dict[str, str]:
+    """The state-dict keys of the policy's stem (``stem.0.0.weight``) mapped to the torchvision
+    model's own (``conv1.weight``), so pretrained stem weights load where ``cfg.weights`` points."""
+    import torchvision
+
+    model = torchvision.models.get_model(cfg.backbone, weights=None)
+    names = [n for n, _ in _stages(model)]
+    cut = 0 if cfg.freeze_until == "none" else names.index(cfg.freeze_until) + 1
+    stem = nn.Sequential(*(m for _, m in _stages(model)[:cut]))
+    owner = {id(m): name for name, m in model.named_modules()}
+    out = {}
+    for path, module in stem.named_modules():
+        for key in (*dict(module.named_parameters(recurse=False)), *dict(module.named_buffers(recurse=False))):
+            out[f"stem.{path}.{key}" if path else f"stem.{key}"] = f"{owner[id(module)]}.{key}"
+    return out
+
+
 class HierarchicalPolicy(nn.Module):
     """mu(s) and pi_g(s) for all g from one backbone. ``forward`` returns three logit tensors:
     meta (B, 4), steer (B, 4, n_steer) and speed (B, 4, n_speed)."""
@@ -108,8 +150,13 @@ class HierarchicalPolicy(nn.Module):
         self.stem, self.trunk = build_backbone(cfg)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
+        # the feature size from one blank image, in eval mode: in training mode batch norm would
+        # move its running statistics (pretrained ones included) 10% of the way to the blank's
+        self.stem.eval()
+        self.trunk.eval()
         with torch.no_grad():
             dim = self.trunk(self.stem(torch.zeros(1, 3, cfg.image_height - cfg.crop_top, cfg.image_width))).shape[1]
+        self.trunk.train()
         self.feature_dim = int(dim)
         bins = cfg.bins
         self.meta = nn.Sequential(nn.Dropout(cfg.dropout), nn.Linear(dim, cfg.hidden), nn.ReLU(),

@@ -115,6 +115,13 @@ class CampusEnv(gym.Env):
             self._composer = FrameComposer()
         return self._composer.compose(self.world, self._views or None)
 
+    def parts(self) -> dict[str, np.ndarray]:
+        """What each pixel of the current views shows: ``{camera: uint8 (H, W)}`` indices into
+        :data:`~crowdpilot.sim.scene.PARTS` (privileged, like ``info["state"]``: for pretraining)."""
+        if self._renderer is None or self.world is None:
+            raise RuntimeError("parts() needs render_cameras=True and a reset()")
+        return self._renderer.render_parts(self.world.car, self.world.crowd.positions)
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()

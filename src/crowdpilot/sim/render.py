@@ -25,7 +25,7 @@ import numpy as np
 from crowdpilot.errors import RenderBackendError
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.geometry import range_and_bearing
-from crowdpilot.sim.scene import CAMERAS, CameraRig, build_scene, camera_subset
+from crowdpilot.sim.scene import CAMERAS, PARTS, CameraRig, build_scene, camera_subset
 
 _PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
 _INSTALL = {"egl": "libegl1 and libgl1-mesa-dri", "osmesa": "libosmesa6"}
@@ -149,6 +149,9 @@ class CameraRenderer:
         k = len(self.cameras)
         self._rects = [mj.MjrRect(i * self.rig.width, 0, self.rig.width, self.rig.height) for i in range(k)]
         self._full = mj.MjrRect(0, 0, k * self.rig.width, self.rig.height)
+        # each geom's index in PARTS, from its name (``<part>`` or ``<body>:<part>``, see sim.scene)
+        names = [self._model.geom(g).name for g in range(self._model.ngeom)]
+        self._geom_part = np.array([PARTS.index(n.rsplit(":", 1)[-1]) for n in names], dtype=np.uint8)
 
     def _pose(self, car, ped_xy: np.ndarray, ped_velocity: np.ndarray, dt_s: float) -> None:
         d = self._data
@@ -194,6 +197,39 @@ class CameraRenderer:
         frame = self._buffer[::-1]
         w = self.rig.width
         return {name: np.ascontiguousarray(frame[:, i * w:(i + 1) * w]) for i, name in enumerate(self.cameras)}
+
+    def render_parts(self, car, ped_xy: np.ndarray) -> dict[str, np.ndarray]:
+        """What every pixel of the views shows, as ``{camera name: uint8 (H, W)}`` indices into
+        :data:`~crowdpilot.sim.scene.PARTS` (0 where no geometry: the sky), for the pose of the last
+        :meth:`render` (MuJoCo's segmentation rendering: flat colours that encode each drawn geom)."""
+        mj, scene = self._mj, self._scene
+        flags = (mj.mjtRndFlag.mjRND_SEGMENT, mj.mjtRndFlag.mjRND_IDCOLOR)
+        self._gl.make_current()
+        for f in flags:
+            scene.flags[f] = 1
+        luts = []
+        try:
+            for rect, cam, pose in zip(self._rects, self._cams, self._cam_poses, strict=True):
+                self._cull(car, ped_xy, pose)
+                mj.mjv_updateScene(self._model, self._data, self._opt, self._pert, cam, mj.mjtCatBit.mjCAT_ALL,
+                                   scene)
+                # a pixel holds (segid + 1) in its 24 bits; segid indexes this scene's geoms
+                lut = np.zeros(scene.ngeom + 2, dtype=np.uint8)
+                for i in range(scene.ngeom):
+                    g = scene.geoms[i]
+                    if g.segid >= 0 and g.objtype == mj.mjtObj.mjOBJ_GEOM:
+                        lut[g.segid + 1] = self._geom_part[g.objid]
+                luts.append(lut)
+                mj.mjr_render(rect, scene, self._con)
+            mj.mjr_readPixels(self._buffer, None, self._full, self._con)
+        finally:
+            for f in flags:
+                scene.flags[f] = 0
+        px = self._buffer[::-1].astype(np.int64)
+        ids = px[..., 0] | (px[..., 1] << 8) | (px[..., 2] << 16)
+        w = self.rig.width
+        return {name: lut[np.minimum(ids[:, i * w:(i + 1) * w], len(lut) - 1)]
+                for i, (name, lut) in enumerate(zip(self.cameras, luts, strict=True))}
 
     def close(self) -> None:
         if self._con is not None:

@@ -20,6 +20,12 @@ from crowdpilot.sim.crowd import PedestrianSpec
 from crowdpilot.sim.textures import region_textures
 
 CAMERAS = ("left", "center", "right")
+# what a pixel shows, as :meth:`~crowdpilot.sim.render.CameraRenderer.render_parts` labels it: index 0
+# is the sky (no geometry); a person's parts are told apart, so a face shows a walker's front and
+# hair and a backpack its back. Every geom of the scene is named ``<part>`` or ``<body>:<part>``.
+PARTS = ("sky", "grass", "path", "kerb", "tree", "post", "wall", "car",
+         "shirt", "skin", "hair", "backpack", "trousers")
+MESH_PARTS = {"path": "path", "kerb": "kerb", "trunk": "tree", "crown": "tree", "post": "post", "wall": "wall"}
 
 
 def camera_subset(cameras) -> tuple[str, ...]:
@@ -219,18 +225,21 @@ def _pedestrian_xml(i: int, p: PedestrianSpec, xy: np.ndarray) -> str:
     torso_rz = (shoulder - hip) / 2 + 0.04
     legs = "".join(
         f'<body name="p{i}_{side}" pos="0 {y:.3f} {hip:.3f}"><joint name="p{i}_{side}" type="hinge" axis="0 1 0"/>'
-        f'<geom type="capsule" fromto="0 0 0 0 0 {-(hip - 0.06):.3f}" size="{0.055 * h / 1.7:.3f}" '
-        f'rgba="{_rgba(p.trousers_rgb)}"/></body>'
+        f'<geom name="p{i}_{side}:trousers" type="capsule" fromto="0 0 0 0 0 {-(hip - 0.06):.3f}" '
+        f'size="{0.055 * h / 1.7:.3f}" rgba="{_rgba(p.trousers_rgb)}"/></body>'
         for side, y in (("l", 0.085 * h / 1.7), ("r", -0.085 * h / 1.7)))
     return (
         f'<body name="p{i}" mocap="true" pos="{xy[0]:.3f} {xy[1]:.3f} 0">'
-        f'<geom type="ellipsoid" size="{0.11 * h / 1.7:.3f} {0.8 * p.radius_m:.3f} {torso_rz:.3f}" '
+        f'<geom name="p{i}:shirt" type="ellipsoid" '
+        f'size="{0.11 * h / 1.7:.3f} {0.8 * p.radius_m:.3f} {torso_rz:.3f}" '
         f'pos="0 0 {hip + torso_rz - 0.04:.3f}" rgba="{_rgba(p.shirt_rgb)}"/>'
-        f'<geom type="sphere" size="{head_r:.3f}" pos="0 0 {h - head_r:.3f}" rgba="{_rgba(p.skin_rgb)}"/>'
+        f'<geom name="p{i}:skin" type="sphere" size="{head_r:.3f}" pos="0 0 {h - head_r:.3f}" '
+        f'rgba="{_rgba(p.skin_rgb)}"/>'
         # the body faces +x (its walking direction): hair and a backpack show its back, a face its front
-        f'<geom type="sphere" size="{1.04 * head_r:.3f}" pos="{-0.3 * head_r:.3f} 0 {h - 0.85 * head_r:.3f}" '
-        f'rgba="{_rgba(p.hair_rgb)}"/>'
-        f'<geom type="box" size="{0.05 * h / 1.7:.3f} {0.6 * p.radius_m:.3f} {0.75 * torso_rz:.3f}" '
+        f'<geom name="p{i}:hair" type="sphere" size="{1.04 * head_r:.3f}" '
+        f'pos="{-0.3 * head_r:.3f} 0 {h - 0.85 * head_r:.3f}" rgba="{_rgba(p.hair_rgb)}"/>'
+        f'<geom name="p{i}:backpack" type="box" '
+        f'size="{0.05 * h / 1.7:.3f} {0.6 * p.radius_m:.3f} {0.75 * torso_rz:.3f}" '
         f'pos="{-0.14 * h / 1.7:.3f} 0 {hip + 1.15 * torso_rz:.3f}" rgba="{_rgba(p.backpack_rgb)}"/>'
         f"{legs}</body>"
     )
@@ -259,7 +268,7 @@ def build_scene(campus: Campus, specs: list[PedestrianSpec], ped_xy: np.ndarray,
     geoms = []
     for name in meshes:
         look = f'material="{name}"' if name in ("path", "wall") else f'rgba="{_rgba(colours[name])}"'
-        geoms.append(f'<geom type="mesh" mesh="{name}" {look}/>')
+        geoms.append(f'<geom name="{name}:{MESH_PARTS[name]}" type="mesh" mesh="{name}" {look}/>')
     d = light.diffuse
     xml = f"""<mujoco model="campus">
   <compiler angle="radian"/>
@@ -284,10 +293,11 @@ def build_scene(campus: Campus, specs: list[PedestrianSpec], ped_xy: np.ndarray,
   </asset>
   <worldbody>
     <light directional="true" castshadow="false" dir="{_fmt(sun)}" diffuse="{d} {d} {d}" specular="0 0 0"/>
-    <geom type="plane" size="{half[0]:.1f} {half[1]:.1f} 10" pos="{centre[0]:.2f} {centre[1]:.2f} 0" material="grass"/>
+    <geom name="grass" type="plane" size="{half[0]:.1f} {half[1]:.1f} 10" pos="{centre[0]:.2f} {centre[1]:.2f} 0"
+          material="grass"/>
     {"".join(geoms)}
     <body name="car" mocap="true">
-      <geom type="box" size="{car.half_length_m * 0.95:.3f} {car.half_width_m * 0.9:.3f} 0.045" pos="0 0 0.1"
+      <geom name="car" type="box" size="{car.half_length_m * 0.95:.3f} {car.half_width_m * 0.9:.3f} 0.045" pos="0 0 0.1"
             rgba="0.12 0.13 0.15 1"/>
       {"".join(_camera_xml(rig, n) for n in CAMERAS)}
     </body>
