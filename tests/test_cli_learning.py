@@ -58,3 +58,9 @@ def test_pretrain_writes_a_stem_that_train_loads(tmp_path):
     assert record["stages"] == "layer1" and record["image"] == [24, 32] and record["config"]["steps"] == 3
     res = _cli("pretrain", str(out), "--episodes", "0")
     assert res.returncode != 0 and "pretrain.episodes" in res.stderr and "Traceback" not in res.stderr
+    for flag, value, culprit in (("--freeze-until", "none", "policy.freeze_until"),
+                                 ("--freeze-until", "layer9", "policy.freeze_until='layer9'"),
+                                 ("--backbone", "resnet9000", "policy.backbone='resnet9000'")):
+        res = _cli("pretrain", str(tmp_path / "bad.pth"), flag, value)
+        assert res.returncode == 2 and culprit in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1

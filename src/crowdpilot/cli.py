@@ -376,7 +376,7 @@ def pretrain(
 ) -> None:
     """Pretrain the policy's frozen stem on the campus's part segmentation (the stand-in for
     ImageNet weights); use the file as [policy] weights."""
-    from crowdpilot.learning.pretrain import PretrainConfig, collect_parts, pretrain_stem
+    from crowdpilot.learning.pretrain import PretrainConfig, check_pretrainable, collect_parts, pretrain_stem
     from crowdpilot.policy.model import PolicyConfig
     from crowdpilot.sim.scenarios import ScenarioConfig
     from crowdpilot.sim.scene import CameraRig
@@ -385,6 +385,7 @@ def pretrain(
     cfg = PretrainConfig(episodes=episodes, every=every, steps=steps, seed=seed, held_out=min(4, episodes // 10))
     policy = PolicyConfig(backbone=backbone, freeze_until=freeze_until, image_height=height, image_width=width,
                           crop_top=crop_top)
+    check_pretrainable(policy)  # before minutes of driving
     world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
                TimeElapsedColumn())

@@ -16,6 +16,7 @@ which ``[policy] weights`` loads.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -155,6 +156,13 @@ def _learning_rate(cfg: PretrainConfig, step: int) -> float:
     return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
+def check_pretrainable(policy: PolicyConfig) -> None:
+    """ConfigError (one line) unless ``policy`` names a backbone and a frozen stage to pretrain."""
+    require(policy.freeze_until != "none", "policy.freeze_until", policy.freeze_until,
+            "a frozen stage to pretrain (the stem is what pretraining is for)")
+    HierarchicalPolicy(dataclasses.replace(policy, weights=None))  # an unknown backbone or stage fails here
+
+
 def pretrain_stem(policy: PolicyConfig, episodes: Sequence[tuple[np.ndarray, np.ndarray]], cfg: PretrainConfig,
                   out: str | Path, on_step: Callable[[int, float], None] | None = None,
                   world: WorldConfig | None = None) -> dict:
@@ -167,8 +175,7 @@ def pretrain_stem(policy: PolicyConfig, episodes: Sequence[tuple[np.ndarray, np.
     given config and data (the batches, flips and lighting are drawn from ``cfg.train_seed``).
     ``world``, the simulator the episodes came from, is recorded with the library versions.
     """
-    require(policy.freeze_until != "none", "policy.freeze_until", policy.freeze_until,
-            "a frozen stage to pretrain (the stem is what pretraining is for)")
+    check_pretrainable(policy)
     out = Path(out)
     n_train = len(episodes) - cfg.held_out
     crop = policy.crop_top
