@@ -29,15 +29,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import platform
 import time
 import tomllib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from importlib import metadata, resources
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from crowdpilot import library_versions
 from crowdpilot.config import from_mapping, require
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
@@ -171,16 +171,6 @@ def _merged(base: dict, overrides: dict) -> dict:
     return out
 
 
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for dist in ("crowdpilot", "torch", "torchvision", "mujoco", "onnxruntime", "pyrvo", "numpy"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "not installed"
-    return out
-
-
 def _jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
@@ -220,7 +210,7 @@ class Run:
                 raise RunError(f"{self.root}: exists and is not a crowdpilot run (no run.json)")
             self.root.mkdir(parents=True, exist_ok=True)
             self.info = {"format_version": FORMAT_VERSION, "kind": "crowdpilot-run", "config": config,
-                         "world": world, "versions": _versions(), "stages": {}}
+                         "world": world, "versions": library_versions(), "stages": {}}
             self._save()
 
     def done(self, stage: str) -> bool:

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from crowdpilot import library_versions
 from crowdpilot.config import require, require_positive
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.expert.rollout import expert_episode
@@ -235,22 +236,10 @@ def pretrain_stem(policy: PolicyConfig, episodes: Sequence[tuple[np.ndarray, np.
         "train_frames": int(len(train_x)), "held_out_frames": int(sum(len(x) for x, _ in episodes[n_train:])),
         "loss_first": float(np.mean(losses[:tenth])), "loss_last": float(np.mean(losses[-tenth:])),
         "held_out_iou": iou, "seconds": seconds, "samples_per_s": cfg.steps * cfg.batch_size / max(seconds, 1e-9),
-        "world": None if world is None else asdict(world), "versions": _versions(),
+        "world": None if world is None else asdict(world), "versions": library_versions(),
     }
     out.with_suffix(out.suffix + ".json").write_text(json.dumps(record, indent=1) + "\n")
     return record
-
-
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in ("crowdpilot", "torch", "torchvision", "mujoco", "numpy"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 @torch.no_grad()
