@@ -202,6 +202,28 @@ def test_own_samples_are_raised_to_their_share_and_never_lowered():
     assert (_balanced(samples, own, 0.0).weight == 1).all()
 
 
+def test_own_samples_drawn_at_their_share_keep_their_weights():
+    import torch
+
+    from crowdpilot.learning.bc import TrainConfig, epoch_order
+    from crowdpilot.learning.dagger import _draws
+    from crowdpilot.learning.dataset import CachedSamples
+
+    n = 1000
+    samples = CachedSamples(torch.zeros(n, 1, 1, 1), torch.zeros(n, dtype=torch.int64), torch.zeros(n),
+                            torch.zeros(n), torch.ones(n), torch.ones(n))
+    own = [False] * 980 + [True] * 20
+    rate = _draws(samples, own, 0.5)
+    assert rate[980:].sum() == pytest.approx(0.5) and rate[:980].sum() == pytest.approx(0.5)
+    assert torch.all(rate[980:] == rate[980]) and torch.all(rate[:980] == rate[0])  # even within each part
+    order = epoch_order(np.zeros(n, np.int64), TrainConfig(samples_per_epoch=4000), 0, rate.numpy()).numpy()
+    drawn_own = int((order >= 980).sum())
+    assert len(order) == 4000 and abs(drawn_own - 2000) < 120  # half the draws, where a permutation gives 2%
+    assert len(set(order[order >= 980])) == 20  # every own sample seen, ~100 times each
+    assert _draws(samples, own, 0.01) is None  # 2% is above 1% already: drawn as they come
+    assert _draws(samples, own, 0.0) is None and _draws(samples, [True] * n, 0.5) is None
+
+
 def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_batches(warm_start, tmp_path):
     from crowdpilot.learning.dagger import collect_iteration, frame_budget
 
@@ -264,6 +286,41 @@ def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, t
 
     with pytest.raises(ConfigError, match="dagger.fine_tune_from"):
         DaggerConfig(fine_tune_from="cold")
+
+
+@pytest.mark.parametrize("share_by", ["weight", "draw"])
+def test_the_iterations_share_is_given_by_weight_or_by_draws(share_by, warm_start, tmp_path, monkeypatch):
+    import torch
+
+    from crowdpilot.errors import ConfigError
+    from crowdpilot.learning import dagger
+    from crowdpilot.learning.bc import TrainConfig
+
+    root, world, augment = warm_start
+    shutil.copytree(root / "s", tmp_path / "s")
+    seen = []
+    real = dagger.train_bc
+
+    def recording(model, samples, out, *args, draw=None, **kwargs):
+        seen.append((samples.weight.clone(), draw))
+        return real(model, samples, out, *args, draw=draw, **kwargs)
+
+    monkeypatch.setattr(dagger, "train_bc", recording)
+    cfg = DaggerConfig(iterations=1, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
+                       interactive_share=0.5, share_by=share_by, train=TrainConfig(epochs=1, samples_per_epoch=256))
+    store, cache = EpisodeStore.open(tmp_path / "s"), {}
+    dagger.run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
+                      cache=cache, backend=Backend(kind="serial"))
+    (weight, draw), = seen
+    own = torch.tensor([store.meta(e)["iteration"] >= 1 for e in dagger.training_episodes(store, cfg.source, 1)
+                        for _ in range(len(cache[e]))])
+    assert 0 < int(own.sum()) < len(own) / 2  # the iteration's samples are the smaller part
+    if share_by == "weight":
+        assert draw is None and float(weight[own].sum()) == pytest.approx(float(weight[~own].sum()), rel=1e-4)
+    else:
+        assert (weight == 1).all() and float(draw[own].sum()) == pytest.approx(0.5)
+    with pytest.raises(ConfigError, match="dagger.share_by"):
+        DaggerConfig(share_by="vote")
 
 
 def test_own_action_targets_get_their_share_of_each_head_and_the_meta_term_is_unchanged():

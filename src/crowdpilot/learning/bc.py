@@ -117,21 +117,25 @@ def soft_targets(samples: CachedSamples, bins: ActionBins, one_hot: bool = False
     return s, v, torch.from_numpy(has_action)
 
 
-def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.Tensor:
-    """The sample indices of one epoch (``samples_per_epoch`` of them, or every sample once).
+def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int, draw: np.ndarray | None = None) -> torch.Tensor:
+    """The sample indices of one epoch (``samples_per_epoch`` of them, or as many as there are samples).
 
-    ``balance="none"``: a permutation (cut to ``samples_per_epoch``). ``"subtask"``: drawn with
-    replacement so that every sub-task present is drawn equally often, as conditional imitation
-    learning balances its command branches (Codevilla et al. 2018): a walker is in view for a few
-    seconds of an episode, so unbalanced, path following outweighs confronting about ten to one.
+    ``balance="none"`` and no ``draw``: a permutation (cut to ``samples_per_epoch``). ``"subtask"``:
+    drawn with replacement so that every sub-task present is drawn equally often, as conditional
+    imitation learning balances its command branches (Codevilla et al. 2018): a walker is in view
+    for a few seconds of an episode, so unbalanced, path following outweighs confronting about ten
+    to one. ``draw`` (N,), non-negative: drawn with replacement in proportion to it (times the
+    sub-task balance, when asked).
     """
     n = len(subtask)
     rng = np.random.default_rng(cfg.seed * 1000 + epoch)
-    if cfg.balance == "none":
+    if cfg.balance == "none" and draw is None:
         order = rng.permutation(n)
         return torch.from_numpy(order[:cfg.samples_per_epoch] if cfg.samples_per_epoch else order)
-    counts = np.bincount(subtask, minlength=int(subtask.max(initial=0)) + 1)
-    p = 1.0 / counts[subtask]
+    p = np.ones(n) if draw is None else np.asarray(draw, dtype=np.float64)
+    if cfg.balance == "subtask":
+        counts = np.bincount(subtask, minlength=int(subtask.max(initial=0)) + 1)
+        p = p / counts[subtask]
     return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p / p.sum()))
 
 
@@ -187,8 +191,11 @@ def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
 
 def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path, cfg: TrainConfig = TrainConfig(),
              dataset_fingerprint: str | None = None,
-             on_batch: Callable[[int, int], None] | None = None) -> list[dict]:
+             on_batch: Callable[[int, int], None] | None = None, draw: torch.Tensor | None = None) -> list[dict]:
     """Train ``model`` on ``samples``; writes ``out`` (checkpoint) and ``out``.csv (per-epoch log).
+
+    ``draw`` (N,): each epoch draws its samples with replacement in proportion to it (see
+    :func:`epoch_order`); None: every sample equally, without replacement.
 
     Returns the per-epoch log rows (those of earlier, resumed epochs included). ``cfg.bf16`` on a CPU
     without bfloat16 units trains in float32 (the checkpoint's training config says which ran).
@@ -210,24 +217,25 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         opt.load_state_dict(payload["optimizer"])
         start, rows = int(training.get("epoch", 0)), list(training.get("log", []))
     with matmul_weight_grads(model) if cfg.matmul_weight_grad else contextlib.nullcontext():
-        _train_epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch)
+        _train_epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw)
     return rows
 
 
 def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, cfg: TrainConfig,
                   dataset_fingerprint: str | None, opt: torch.optim.Optimizer, start: int, rows: list[dict],
-                  on_batch: Callable[[int, int], None] | None) -> None:
+                  on_batch: Callable[[int, int], None] | None, draw: torch.Tensor | None = None) -> None:
     n = len(samples)
     log_path = out.with_suffix(out.suffix + ".csv")
     steer_t, speed_t, has_action = soft_targets(samples, model.cfg.bins, cfg.one_hot)
     meta_w = samples.meta_weight * meta_class_weights(samples.subtask, samples.meta_weight, samples.weight,
                                                       cfg.meta_classes)
     per_epoch = cfg.samples_per_epoch or n
-    per_epoch = min(per_epoch, n) if cfg.balance == "none" else per_epoch  # as epoch_order draws them
+    draw_np = None if draw is None else draw.numpy()
+    per_epoch = min(per_epoch, n) if cfg.balance == "none" and draw is None else per_epoch  # as epoch_order draws them
     steps = (per_epoch + cfg.batch_size - 1) // cfg.batch_size
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
-        order = epoch_order(samples.subtask.numpy(), cfg, epoch)
+        order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)
         model.train()
         totals: dict[str, float] = {}
         t0 = time.perf_counter()

@@ -24,7 +24,8 @@ by source, iteration and seed, checkpoints by name), so a killed run resumes whe
 without losing or duplicating data. ``iterations.json`` records, per iteration, what the paper's
 Fig. 8 shows (frames added to D_h and to each D_g, interventions, expert-labelled frames) and the
 wall time of collection and training. Training gives the method's own samples at least
-``interactive_share`` of the loss weight (see :func:`_balanced`), and its action targets at least
+``interactive_share`` of the loss weight (see :func:`_balanced`) or of the draws
+(``share_by="draw"``, :func:`_draws`), and its action targets at least
 ``action_share`` of each head's action loss (:func:`_action_weighted`).
 """
 
@@ -64,6 +65,7 @@ from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
 FINE_TUNE_FROM = ("previous", "warm_start", "scratch")
+SHARE_BY = ("weight", "draw")
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,9 @@ class DaggerConfig:
     label_budget: tuple[int, ...] = ()  # bc: expert-labelled frames to add in iteration 1, 2, ...
     inference: str = "onnx"  # the learner's runtime while collecting (crowdpilot.policy.runtime)
     interactive_share: float = 0.0  # least share of the training weight for the method's own data (0: plain merge)
+    # how the own data get that share: "weight" (their loss weights raised, every sample drawn
+    # equally) or "draw" (drawn that often, with replacement, their weights unchanged; see _draws)
+    share_by: str = "weight"
     # least share of each sub-task head's action loss carried by the method's own action targets (the
     # D_g its iterations relabelled; the meta-controller's loss unchanged); 0: plain merge
     action_share: float = 0.0
@@ -115,6 +120,7 @@ class DaggerConfig:
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
                 "within 0..1 (1 excluded)")
+        require(self.share_by in SHARE_BY, "dagger.share_by", self.share_by, f"one of {', '.join(SHARE_BY)}")
         require(0.0 <= self.action_share < 1.0, "dagger.action_share", self.action_share, "within 0..1 (1 excluded)")
         require(self.inference in INFERENCE, "dagger.inference", self.inference, f"one of {', '.join(INFERENCE)}")
         require(self.sirius_steps >= 1, "dagger.sirius_steps", self.sirius_steps, "at least 1")
@@ -390,6 +396,25 @@ def _balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSa
     return dataclasses.replace(samples, weight=weight)
 
 
+def _draws(samples: CachedSamples, own: list[bool], share: float) -> torch.Tensor | None:
+    """Per-sample draw rates (N,) that give the method's own samples at least ``share`` of an
+    epoch's draws (never fewer than their number would), or None when they already have it.
+
+    The same expected loss as :func:`_balanced`'s, with far less variance at the demo's size: an
+    iteration's ~2,000 samples beside ~100,000 demonstration samples, raised to half the weight,
+    make each own sample weigh ~50 demonstration samples, and a fine-tuning of 10,240 draws sees
+    one in ten of them once; drawn at half the rate instead, each is seen about twice at its own
+    weight (the stratified sampling of Intervention Weighted Regression's balance).
+    """
+    mask = torch.tensor(own, dtype=torch.bool)
+    n_own = int(mask.sum())
+    if share <= 0 or n_own == 0 or n_own == len(own) or n_own / len(own) >= share:
+        return None
+    rate = torch.full((len(own),), (1 - share) / (len(own) - n_own), dtype=torch.float64)
+    rate[mask] = share / n_own
+    return rate
+
+
 def _action_weighted(samples: CachedSamples, own: list[bool], share: float) -> CachedSamples:
     """Raise the action loss of the method's own action targets (its D_g) to at least ``share`` of
     each sub-task head's action loss (never lower it); the meta-controller's loss stays as it was.
@@ -466,9 +491,12 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache)
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
         own_samples = [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))]
-        samples = _action_weighted(_balanced(samples, own_samples, cfg.interactive_share), own_samples,
-                                   cfg.action_share)
-        rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))
+        by_weight = cfg.share_by == "weight"
+        draw = None if by_weight else _draws(samples, own_samples, cfg.interactive_share)
+        if by_weight:
+            samples = _balanced(samples, own_samples, cfg.interactive_share)
+        samples = _action_weighted(samples, own_samples, cfg.action_share)
+        rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes), draw=draw)
         t2 = time.perf_counter()
         last = rows[-1]
         log(f"{cfg.method} iteration {i}: trained on {len(samples)} samples ({t2 - t1:.0f} s): meta accuracy "
