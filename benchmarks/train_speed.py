@@ -80,7 +80,8 @@ def main() -> None:
     print(f"policy: {cfg.backbone} frozen to {cfg.freeze_until}, {cfg.image_width}x{cfg.image_height} "
           f"cropped by {cfg.crop_top} rows")
     model = new_policy(cfg)
-    frames = torch.randint(0, 256, (256, cfg.image_height, cfg.image_width, 3), dtype=torch.uint8)
+    # one sample's input: with motion_gap the current image and an earlier one (6 channels)
+    frames = torch.randint(0, 256, (256, cfg.image_height, cfg.image_width, cfg.input_channels), dtype=torch.uint8)
     feats = model.stem_features(frames[:1])
     stem_flops = flops(model.stem_features, frames[:1])
     head_flops = flops(model.heads, feats)
@@ -133,7 +134,7 @@ def main() -> None:
 
     parts = rng.integers(0, len(PARTS), frames.shape[:3]).astype(np.uint8)
     with tempfile.TemporaryDirectory() as tmp:
-        record = pretrain_stem(cfg, [(frames.numpy(), parts)], PretrainConfig(episodes=1, held_out=0,
+        record = pretrain_stem(cfg, [(frames[..., :3].numpy(), parts)], PretrainConfig(episodes=1, held_out=0,
                                                                                steps=args.pretrain_steps),
                                f"{tmp}/stem.pth")
     limit = fp32 * 1e9 / (3 * stem_flops)

@@ -33,6 +33,18 @@ def test_behaviour_cloning_pipeline(tmp_path):
     assert diff < 1e-4
     meta, steer, speed = onnx_session(onnx).run(None, {"frames": np.zeros((1, 48, 64, 3), np.uint8)})
     assert meta.shape == (1, 4) and steer.shape[:2] == (1, 4)
+    # a policy that also sees the image 0.2 s earlier: trained, driven alone and exported the same way
+    motion = tmp_path / "motion.pt"
+    res = _cli("train", str(store), "--out", str(motion), "--epochs", "1", "--freeze-until", "layer3",
+               "--motion-gap", "2", "--no-side-cameras", "--no-flip")
+    assert res.returncode == 0, res.stderr
+    assert load_checkpoint(motion)[0].cfg.motion_gap == 2
+    res = _cli("eval", str(motion), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1")
+    assert res.returncode == 0 and "crossing" in res.stdout, res.stderr
+    res = _cli("export", str(motion), "--out", str(tmp_path / "motion.onnx"))
+    assert res.returncode == 0 and float(res.stdout.split("from PyTorch")[1].split()[0]) < 1e-4, res.stderr
+    meta, _, _ = onnx_session(tmp_path / "motion.onnx").run(None, {"frames": np.zeros((1, 48, 64, 6), np.uint8)})
+    assert meta.shape == (1, 4)
 
 
 def test_training_refuses_an_empty_store_and_a_foreign_checkpoint(tmp_path):

@@ -211,6 +211,7 @@ def train(
     backbone: str = typer.Option("resnet18", help="any torchvision classification model by name"),
     weights: str = typer.Option(None, help="'imagenet' (torchvision's weights API) or a .pth file; none: scratch"),
     freeze_until: str = typer.Option("layer3", help="last frozen stage (its outputs are cached), or 'none'"),
+    motion_gap: int = typer.Option(0, help="steps (0.1 s) back to an earlier image the policy also sees; 0: none"),
     side_cameras: bool = typer.Option(True, help="three-camera recovery samples"),
     flip: bool = typer.Option(True, help="mirrored samples"),
     one_hot: bool = typer.Option(False, help="one-hot action targets instead of the soft ones"),
@@ -230,7 +231,8 @@ def train(
     if not episodes:
         raise CrowdpilotError(f"{data}: holds no episodes; record some with `crowdpilot collect`")
     policy_cfg = PolicyConfig(backbone=backbone, weights=weights, freeze_until=freeze_until,
-                              image_height=store.info["height"], image_width=store.info["width"])
+                              image_height=store.info["height"], image_width=store.info["width"],
+                              motion_gap=motion_gap)
     train_cfg = TrainConfig(epochs=epochs, seed=seed, one_hot=one_hot)
     augment = AugmentConfig(side_cameras=side_cameras, flip=flip)
     model = new_policy(policy_cfg, seed)
@@ -415,7 +417,8 @@ def export_cmd(checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
     model, _ = load_checkpoint(checkpoint)
     export_onnx(model, out)
     cfg = model.cfg
-    frame = np.random.default_rng(0).integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8)
+    frame = np.random.default_rng(0).integers(0, 256, (cfg.image_height, cfg.image_width, cfg.input_channels),
+                                              dtype=np.uint8)
     with torch.no_grad():
         ref = [t.softmax(-1).numpy() for t in model(torch.from_numpy(frame)[None])]
     got = onnx_probabilities(onnx_session(out), frame)

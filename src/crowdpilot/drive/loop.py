@@ -64,6 +64,7 @@ class Tick:
     meta_disagrees: bool
 
 
+# learner(centre frame, mu* or None) -> PolicyOutput; one with a reset() has it called before each episode
 Learner = Callable[[Any, SubTask | None], PolicyOutput]
 
 
@@ -73,6 +74,8 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
     """Run one episode; returns the final info, with ``interventions``, ``ended_by_takeover`` and
     ``takeover_reasons`` (the gate's reason for each intervention, in order)."""
     expert.reset()
+    if hasattr(learner, "reset"):
+        learner.reset()  # a learner that keeps earlier frames (policy.runtime.FrameHistory) starts afresh
     obs, info = env.reset(seed=seed, options=options)
     driver = Driver.LEARNER if learner is not None else Driver.EXPERT
     expert_until = -1.0

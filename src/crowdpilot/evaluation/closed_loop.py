@@ -11,7 +11,8 @@ from __future__ import annotations
 import collections
 from collections.abc import Callable, Sequence
 
-from crowdpilot.policy.model import HierarchicalPolicy, act
+from crowdpilot.policy.model import HierarchicalPolicy
+from crowdpilot.policy.runtime import TorchPolicy
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
@@ -21,10 +22,11 @@ from crowdpilot.sim.world import WorldConfig
 def policy_episode(env: CampusEnv, model: HierarchicalPolicy, seed: int, options: dict | None = None) -> dict:
     """One episode driven by ``model``; returns the final info (outcome, metrics) plus how often the
     meta-controller agreed with ``mu*``."""
+    policy = TorchPolicy(model)  # act() on each frame, with the earlier frames a motion_gap policy sees
     obs, info = env.reset(seed=seed, options=options)
     agree = steps = 0
     while True:
-        out = act(model, obs["center"])
+        out = policy(obs["center"])
         agree += out.subtask == info["subtask"]
         steps += 1
         obs, _, terminated, truncated, info = env.step((out.steer_deg, out.speed_mps))

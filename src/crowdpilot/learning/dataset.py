@@ -56,8 +56,11 @@ class CachedSamples:
 
 
 def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfig, correction_deg: float,
-                     max_steer_deg: float, rng: np.random.Generator):
+                     max_steer_deg: float, rng: np.random.Generator, motion_gap: int = 0):
     """(images, steer, speed, subtask, weight, meta_weight) per camera (and mirror) of one episode.
+
+    With ``motion_gap`` each sample's images are (N, H, W, 6): frame t beside frame max(t - gap, 0)
+    of the same camera, as the runtime's ``FrameHistory`` gives them, mirrored and lit alike.
 
     Demonstrations (source "expert") teach both levels on every frame, with the expert's action as
     the target unless a relabelled one was stored. Episodes of the interactive methods teach pi_g
@@ -84,10 +87,18 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     cameras = ("left", "center", "right") if augment.side_cameras else ("center",)
 
     def lit(images: np.ndarray) -> np.ndarray:
-        return photometric(images, rng, augment.photometric) if augment.photometric > 0 else images
+        if augment.photometric <= 0:
+            return images
+        n, h, w, c = images.shape  # a pair side by side, so both images get the same lighting
+        return photometric(images.reshape(n, h, w * (c // 3), 3), rng, augment.photometric).reshape(images.shape)
 
+    kept = np.flatnonzero(keep)
     for cam in cameras:
-        images = store.images(episode_id, cam)[keep]
+        images = store.images(episode_id, cam)
+        if motion_gap:
+            images = np.concatenate([images[kept], images[np.maximum(kept - motion_gap, 0)]], axis=-1)
+        else:
+            images = images[keep]
         cam_steer = camera_steer_labels(steer, cam, correction_deg, max_steer_deg)
         yield lit(images), cam_steer, speed, task, weight, meta_weight
         if augment.flip:
@@ -117,7 +128,8 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
     feats, tasks, steers, speeds, weights, metas = [], [], [], [], [], []
     for ep in episode_ids:
         for images, steer, speed, task, weight, meta_w in _episode_samples(store, ep, augment, correction,
-                                                                           car.max_steer_deg, rng):
+                                                                           car.max_steer_deg, rng,
+                                                                           model.cfg.motion_gap):
             for i in range(0, len(images), batch):
                 if stem is not None:
                     f = stem(torch.from_numpy(images[i:i + batch]))
@@ -133,8 +145,8 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
         if on_episode:
             on_episode()
     if not feats:
-        shape = model.stem_features(torch.zeros(1, store.info["height"], store.info["width"], 3,
-                                                dtype=torch.uint8)).shape[1:]
+        shape = model.stem_features(torch.zeros(1, store.info["height"], store.info["width"],
+                                                model.cfg.input_channels, dtype=torch.uint8)).shape[1:]
         return CachedSamples(torch.zeros(0, *shape, dtype=torch.float16), torch.zeros(0, dtype=torch.int64),
                              *(torch.zeros(0) for _ in range(4)))
     return CachedSamples(

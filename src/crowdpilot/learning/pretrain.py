@@ -183,7 +183,8 @@ def pretrain_stem(policy: PolicyConfig, episodes: Sequence[tuple[np.ndarray, np.
     train_x = np.concatenate([x[:, crop:] for x, _ in episodes[:n_train]])
     train_y = np.concatenate([y[:, crop:] for _, y in episodes[:n_train]])
     torch.manual_seed(cfg.train_seed)
-    model = HierarchicalPolicy(policy)  # its stem: the stages to pretrain, as the policy will run them
+    # its stem: the stages to pretrain, as the policy will run them (on each image alone, motion_gap or not)
+    model = HierarchicalPolicy(dataclasses.replace(policy, motion_gap=0))
     stem = model.stem
     for p in stem.parameters():
         p.requires_grad_(True)

@@ -1,6 +1,7 @@
 """Deployment export: the policy as an ONNX model for ONNX Runtime (the robot's Jetson or a CPU).
 
-The exported graph takes one raw centre-camera frame, uint8 (1, H, W, 3), and returns the three
+The exported graph takes one raw centre-camera frame, uint8 (1, H, W, 3) (with ``motion_gap``,
+(1, H, W, 6): the current image and the earlier one, as ``runtime.FrameHistory`` joins them), and returns the three
 probability tensors: meta (1, 4), steer (1, 4, n_steer), speed (1, 4, n_speed); decoding (choose
 g, then the action) stays in Python, as in :func:`crowdpilot.policy.model.act`.
 """
@@ -33,7 +34,7 @@ def export_onnx(model: HierarchicalPolicy, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     model.eval()
     cfg = model.cfg
-    example = torch.zeros(1, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8)
+    example = torch.zeros(1, cfg.image_height, cfg.image_width, cfg.input_channels, dtype=torch.uint8)
     program = torch.onnx.export(_Probabilities(model).eval(), (example,), dynamo=True, input_names=["frames"],
                                 output_names=["meta", "steer", "speed"], verbose=False)
     program.save(str(path))
@@ -70,14 +71,22 @@ def onnx_for(checkpoint: str | Path) -> Path:
 
 class OnnxPolicy:
     """The exported policy under ONNX Runtime, called like the drive loop's learner:
-    ``policy(frame, subtask) -> PolicyOutput`` (the deployment path; ~2-3x faster than eager PyTorch)."""
+    ``policy(frame, subtask) -> PolicyOutput`` with one camera frame (H, W, 3) (the deployment path;
+    ~2-3x faster than eager PyTorch); a ``motion_gap`` policy keeps the earlier frames it needs
+    (:meth:`reset` between episodes)."""
 
-    def __init__(self, path: str | Path, bins, threads: int = 1, decode: str = "peak"):
+    def __init__(self, path: str | Path, bins, threads: int = 1, decode: str = "peak", motion_gap: int = 0):
+        from crowdpilot.policy.runtime import FrameHistory
+
         self.session = onnx_session(path, threads)
         self.bins, self.decode = bins, decode
+        self.history = FrameHistory(motion_gap)
+
+    def reset(self) -> None:
+        self.history.reset()
 
     def __call__(self, frame: np.ndarray, subtask=None):
         from crowdpilot.policy.model import decide
 
-        meta, steer, speed = onnx_probabilities(self.session, np.ascontiguousarray(frame))
+        meta, steer, speed = onnx_probabilities(self.session, np.ascontiguousarray(self.history(frame)))
         return decide(meta[0], steer[0], speed[0], self.bins, self.decode, subtask)

@@ -50,6 +50,10 @@ class PolicyConfig:
     crop_top: int = 16
     hidden: int = 128
     dropout: float = 0.1
+    # control steps (0.1 s each at 10 Hz) between the current image and an earlier one the policy
+    # sees beside it, so it can tell how people move (an oncoming walker grows, a crosser moves
+    # sideways); 0: the current image alone. Both pass the frozen stem, a 1x1 convolution joins them
+    motion_gap: int = 0
     bins: ActionBins = field(default_factory=ActionBins)
 
     def __post_init__(self) -> None:
@@ -59,6 +63,17 @@ class PolicyConfig:
                 "at least 0 and under half the image height")
         require(self.hidden > 0, "policy.hidden", self.hidden, "must be positive")
         require(0.0 <= self.dropout < 1.0, "policy.dropout", self.dropout, "within 0..1")
+        require(self.motion_gap >= 0, "policy.motion_gap", self.motion_gap, "at least 0 (0: the current image alone)")
+
+    @property
+    def n_images(self) -> int:
+        """Images per input: the current one, and the one ``motion_gap`` steps earlier when set."""
+        return 2 if self.motion_gap else 1
+
+    @property
+    def input_channels(self) -> int:
+        """Channels of the policy's uint8 (B, H, W, C) input: RGB per image, the current one first."""
+        return 3 * self.n_images
 
 
 def _stages(model: nn.Module) -> list[tuple[str, nn.Module]]:
@@ -141,8 +156,10 @@ def stem_names(cfg: PolicyConfig) -> dict[str, str]:
 
 
 class HierarchicalPolicy(nn.Module):
-    """mu(s) and pi_g(s) for all g from one backbone. ``forward`` returns three logit tensors:
-    meta (B, 4), steer (B, 4, n_steer) and speed (B, 4, n_speed)."""
+    """mu(s) and pi_g(s) for all g from one backbone. ``forward`` takes uint8 (B, H, W,
+    ``cfg.input_channels``) frames and returns three logit tensors: meta (B, 4), steer (B, 4,
+    n_steer) and speed (B, 4, n_speed). With ``cfg.motion_gap`` each image passes the stem on its
+    own and the trunk opens with a 1x1 convolution over both images' features."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
@@ -155,7 +172,12 @@ class HierarchicalPolicy(nn.Module):
         self.stem.eval()
         self.trunk.eval()
         with torch.no_grad():
-            dim = self.trunk(self.stem(torch.zeros(1, 3, cfg.image_height - cfg.crop_top, cfg.image_width))).shape[1]
+            blank = torch.zeros(1, 3, cfg.image_height - cfg.crop_top, cfg.image_width)
+            channels = self.stem(blank).shape[1]
+            if cfg.motion_gap:
+                # trunk.0: the current and the earlier image's features to as many channels as one has
+                self.trunk = nn.Sequential(nn.Conv2d(cfg.n_images * channels, channels, 1), *self.trunk)
+            dim = self.trunk(self.stem(blank).repeat(1, cfg.n_images, 1, 1)).shape[1]
         self.trunk.train()
         self.feature_dim = int(dim)
         bins = cfg.bins
@@ -166,13 +188,21 @@ class HierarchicalPolicy(nn.Module):
         self.task_out = nn.Conv1d(N_TASKS * cfg.hidden, N_TASKS * (bins.n_steer + bins.n_speed), 1, groups=N_TASKS)
 
     def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 (B, H, W, 3) frames to normalised float (B, 3, H - crop_top, W)."""
-        x = frames[:, self.cfg.crop_top:].permute(0, 3, 1, 2).float()
+        """uint8 (B, H, W, 3k) frames to normalised float (B k, 3, H - crop_top, W): the k images of
+        each frame in turn."""
+        x = frames[:, self.cfg.crop_top:]
+        b, h, w, c = x.shape
+        x = x.reshape(b, h, w, c // 3, 3).permute(0, 3, 4, 1, 2).reshape(b * (c // 3), 3, h, w).float()
         return (x - self.mean) / self.std
 
+    def join_images(self, features: torch.Tensor) -> torch.Tensor:
+        """Stem features of (B n_images) images, as :meth:`preprocess` orders them, to (B, n_images C, h, w)."""
+        n = self.cfg.n_images
+        return features.reshape(features.shape[0] // n, n * features.shape[1], *features.shape[2:])
+
     def stem_features(self, frames: torch.Tensor) -> torch.Tensor:
-        """The frozen part's output: what training caches per image."""
-        return self.stem(self.preprocess(frames))
+        """The frozen part's output: what training caches per sample, (B, n_images C, h, w)."""
+        return self.join_images(self.stem(self.preprocess(frames)))
 
     def heads(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Logits from stem features (B, C, h, w)."""
@@ -223,9 +253,11 @@ def decide(meta_probs: np.ndarray, steer_probs: np.ndarray, speed_probs: np.ndar
 
 @torch.no_grad()
 def act(model: HierarchicalPolicy, frame, decode: str = "peak", subtask: SubTask | None = None) -> PolicyOutput:
-    """Run the policy on one centre-camera frame (H, W, 3) uint8: mu picks g, pi_g gives the action
-    (decoded by ``decode``: "peak", "argmax" or "expected", see :mod:`crowdpilot.policy.actions`).
-    With ``subtask``, that sub-task's head acts whatever mu says (``subtask`` in the output stays mu's)."""
+    """Run the policy on one centre-camera frame (H, W, ``cfg.input_channels``) uint8 (with
+    ``motion_gap``, the current image and the earlier one; see ``runtime.FrameHistory``): mu picks
+    g, pi_g gives the action (decoded by ``decode``: "peak", "argmax" or "expected", see
+    :mod:`crowdpilot.policy.actions`). With ``subtask``, that sub-task's head acts whatever mu says
+    (``subtask`` in the output stays mu's)."""
     model.eval()
     meta, steer, speed = model(torch.as_tensor(frame).unsqueeze(0))
     return decide(meta[0].softmax(-1).numpy(), steer[0].softmax(-1).numpy(), speed[0].softmax(-1).numpy(),

@@ -18,6 +18,7 @@ Four runtimes, named in configs as ``inference``:
 
 from __future__ import annotations
 
+import collections
 import copy
 import warnings
 from pathlib import Path
@@ -45,17 +46,18 @@ def _prepacked(body: nn.Sequential) -> nn.Module:
 
 
 class PrepackedStem(nn.Module):
-    """The frozen stem alone, prepacked as in ``torch-bf16``: uint8 (B, H, W, 3) frames to float32
-    features, what caching runs over every training sample (1.7x the stem under bf16 autocast here).
-    Build it with :func:`prepacked_stem`; it reads the stem's weights once, when built."""
+    """The frozen stem alone, prepacked as in ``torch-bf16``: uint8 (B, H, W, C) frames to float32
+    features as ``model.stem_features`` gives them, what caching runs over every training sample
+    (1.7x the stem under bf16 autocast here). Build it with :func:`prepacked_stem`; it reads the
+    stem's weights once, when built."""
 
     def __init__(self, model: HierarchicalPolicy):
         super().__init__()
-        self.preprocess = model.preprocess
+        self.preprocess, self.join_images = model.preprocess, model.join_images
         self.stem = _prepacked(nn.Sequential(model.stem))
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.stem(self.preprocess(frames).to_mkldnn(torch.bfloat16)).to_dense().float()
+        return self.join_images(self.stem(self.preprocess(frames).to_mkldnn(torch.bfloat16)).to_dense().float())
 
 
 def cpu_has_bf16() -> bool:
@@ -73,7 +75,8 @@ def prepacked_stem(model: HierarchicalPolicy) -> PrepackedStem | None:
     try:
         stem = PrepackedStem(model)
         with torch.no_grad():
-            stem(torch.zeros(1, model.cfg.image_height, model.cfg.image_width, 3, dtype=torch.uint8))
+            stem(torch.zeros(1, model.cfg.image_height, model.cfg.image_width, model.cfg.input_channels,
+                             dtype=torch.uint8))
     except (RuntimeError, torch.fx.proxy.TraceError):
         return None
     return stem
@@ -91,31 +94,58 @@ class _Bf16Graph(nn.Module):
         model = copy.deepcopy(model).eval()
         self.model = model
         body = nn.Sequential(*(m for m in model.trunk if not isinstance(m, nn.AdaptiveAvgPool2d | nn.Flatten)))
-        self.convs = _prepacked(nn.Sequential(model.stem, body))
+        # with motion_gap the images' features are joined between the stem and the trunk
+        self.stem = _prepacked(nn.Sequential(model.stem)) if model.cfg.motion_gap else None
+        self.convs = _prepacked(nn.Sequential(body) if model.cfg.motion_gap else nn.Sequential(model.stem, body))
         model.stem, model.trunk = nn.Identity(), nn.Identity()  # kept: preprocess and the heads
         try:
             with torch.no_grad():
-                self(torch.zeros(1, model.cfg.image_height, model.cfg.image_width, 3, dtype=torch.uint8))
+                self(torch.zeros(1, model.cfg.image_height, model.cfg.image_width, model.cfg.input_channels,
+                                 dtype=torch.uint8))
         except RuntimeError as exc:
             raise ValueError(f"runtime torch-bf16 cannot run backbone {model.cfg.backbone!r} "
                              f"({str(exc).splitlines()[0]}); use torch or onnx") from None
 
     def forward(self, frames: torch.Tensor):
         x = self.model.preprocess(frames).to_mkldnn(torch.bfloat16)
+        if self.stem is not None:
+            x = self.model.join_images(self.stem(x).to_dense()).to_mkldnn(torch.bfloat16)
         z = self.convs(x).to_dense().float().mean((2, 3))  # the trunk's global average pool
         return self.model.head_logits(z)
 
 
+class FrameHistory:
+    """The input of a policy that also sees an earlier image (``PolicyConfig.motion_gap``): each
+    camera frame (H, W, 3) pushed in comes out beside the one pushed ``gap`` calls before, as
+    (H, W, 6); until there is one, beside the episode's first. ``gap`` 0 passes frames through.
+    :meth:`reset` at the start of every episode (the drive loop calls the learner's ``reset``)."""
+
+    def __init__(self, gap: int):
+        self.gap = gap
+        self.frames: collections.deque = collections.deque(maxlen=gap + 1)
+
+    def reset(self) -> None:
+        self.frames.clear()
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
+        if not self.gap:
+            return frame
+        self.frames.append(frame)
+        return np.concatenate([frame, self.frames[0]], axis=-1)
+
+
 class TorchPolicy:
     """A checkpoint's model under PyTorch, called like the drive loop's learner:
-    ``policy(frame, subtask) -> PolicyOutput``; ``probabilities(frames)`` gives the three
-    distributions for a uint8 (B, H, W, 3) batch."""
+    ``policy(frame, subtask) -> PolicyOutput`` with one camera frame (H, W, 3), keeping the earlier
+    ones a ``motion_gap`` policy needs (:meth:`reset` between episodes); ``probabilities(frames)``
+    gives the three distributions for a uint8 (B, H, W, ``input_channels``) batch."""
 
     def __init__(self, model: HierarchicalPolicy, runtime: str = "torch", decode: str = "peak"):
         if runtime not in INFERENCE[1:]:
             raise ValueError(f"unknown PyTorch runtime {runtime!r} (known: {', '.join(INFERENCE[1:])})")
         model = model.eval()
         self.bins, self.decode, self.runtime = model.cfg.bins, decode, runtime
+        self.history = FrameHistory(model.cfg.motion_gap)
         self.autocast = runtime == "torch-compile" and cpu_has_bf16()
         if runtime == "torch-bf16":
             self.graph: nn.Module = _Bf16Graph(model)
@@ -135,7 +165,11 @@ class TorchPolicy:
             meta, steer, speed = self.graph(frames)
         return meta.float().softmax(-1), steer.float().softmax(-1), speed.float().softmax(-1)
 
+    def reset(self) -> None:
+        self.history.reset()
+
     def __call__(self, frame: np.ndarray, subtask=None):
+        frame = self.history(frame)
         meta, steer, speed = self.probabilities(torch.as_tensor(np.ascontiguousarray(frame)).unsqueeze(0))
         return decide(meta[0].numpy(), steer[0].numpy(), speed[0].numpy(), self.bins, self.decode, subtask)
 
@@ -148,6 +182,6 @@ def load_driver(checkpoint: str | Path, inference: str = "onnx"):
 
     if inference == "onnx":
         cfg = policy_config(read_checkpoint(checkpoint), checkpoint)
-        return OnnxPolicy(onnx_for(checkpoint), cfg.bins), cfg
+        return OnnxPolicy(onnx_for(checkpoint), cfg.bins, motion_gap=cfg.motion_gap), cfg
     model = load_checkpoint(checkpoint)[0]
     return TorchPolicy(model, inference), model.cfg
