@@ -170,6 +170,17 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     same = copy_with("same", lambda info: None)
     _one_line_error(resume(same), "run.json", "world.regions.test-2.randomize.colour: 0.0 there, 0.1 now")
     assert json.loads((same / "run.json").read_text())["world"] == world  # nothing was rewritten
+    monkeypatch.delenv("CROWDPILOT_REGIONS")
+    # a run made before two config fields existed opens with them at their defaults (what it did)
+    from crowdpilot.experiment import open_run
+
+    older = copy_with("older", lambda info: (info["config"]["policy"].pop("motion_gap"),
+                                             info["config"]["dagger"].pop("share_by")))
+    run = open_run(older)
+    assert run.cfg.policy.motion_gap == 0 and run.cfg.dagger.share_by == "weight" and run.done("evaluate")
+    # but a recorded value other than the default still differs
+    changed = copy_with("changed", lambda info: info["config"]["dagger"].update(share_by="draw"))
+    _one_line_error(resume(changed), "run.json", "another configuration", "config.dagger.share_by: 'draw' there")
 
 
 @pytest.mark.parametrize("toml, fragments", [

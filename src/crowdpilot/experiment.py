@@ -192,8 +192,9 @@ class Run:
             if info.get("format_version") != FORMAT_VERSION:
                 raise RunError(f"{self.path}: format_version={info.get('format_version')!r}, "
                                f"this crowdpilot reads {FORMAT_VERSION}")
-            if info.get("config") != config:
-                key = _first_difference(info.get("config"), config)
+            recorded = _with_defaults(info.get("config"), self.path)
+            if recorded != config:
+                key = _first_difference(recorded, config)
                 raise RunError(f"{self.path}: made with another configuration ({key}); "
                                f"pass the same --config or choose another run directory")
             if "world" not in info:
@@ -239,6 +240,18 @@ class Run:
     @property
     def seconds(self) -> float:
         return sum(s.get("seconds", 0.0) for s in self.info["stages"].values())
+
+
+def _with_defaults(recorded: Any, path: Path) -> Any:
+    """A run's recorded config with the fields added to crowdpilot since at their defaults (a field
+    is added with the default that does what runs made before it did), so an upgrade alone does
+    not refuse a run; as recorded when it does not load (a field since removed: named as a difference)."""
+    if not isinstance(recorded, dict):
+        return recorded
+    try:
+        return _jsonable(asdict(from_mapping(ExperimentConfig, recorded, source=str(path))))
+    except ConfigError:
+        return recorded
 
 
 def open_run(root: str | Path) -> Run:

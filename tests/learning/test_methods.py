@@ -247,6 +247,31 @@ def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_batches(warm_s
     assert runs[1] == runs[6] and len(runs[1]) >= 2
 
 
+def test_same_situations_drive_iteration_ones_episodes_in_every_iteration(warm_start, tmp_path):
+    from crowdpilot.learning.dagger import collect_iteration
+
+    root, world, _ = warm_start
+    seeds, frames = {}, {}
+    for same, iterations in ((True, (1, 2)), (False, (2,))):
+        cfg = DaggerConfig(iterations=2, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
+                           same_situations=same)
+        shutil.copytree(root / "s", tmp_path / str(same))
+        store = EpisodeStore.open(tmp_path / str(same))
+        for it in iterations:
+            (new,) = collect_iteration(store, root / "bc.pt", it, cfg, world, Backend(kind="serial"))
+            seeds[same, it] = store.meta(new)["seed"]
+            table = store.frames(new)
+            frames[same, it] = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+
+    def same_frames(a, b):
+        return a.keys() == b.keys() and all(len(a[c]) == len(b[c]) and np.array_equal(
+            a[c], b[c], equal_nan=a[c].dtype.kind == "f") for c in a)
+
+    assert seeds == {(True, 1): 1_000_000, (True, 2): 1_000_000, (False, 2): 2_000_000}
+    assert same_frames(frames[True, 1], frames[True, 2])  # the same policy on the same situation: the same frames
+    assert not same_frames(frames[False, 2], frames[True, 2])
+
+
 @pytest.mark.parametrize("start", ["previous", "warm_start", "scratch"])
 def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, tmp_path, monkeypatch):
     import torch

@@ -80,6 +80,10 @@ class DaggerConfig:
     # policy that drives longer before a takeover is not given more frames to make mistakes on;
     # episodes_per_iteration is then the size of the first batch sent to the workers
     seconds_per_iteration: float = 0.0
+    # every iteration drives iteration 1's episodes (seeds: the same roads, people and scenarios), as
+    # the robot re-drove its training roads; then data added per iteration compares policies on the
+    # same situations (with fresh seeds it mostly measured the situations drawn, see README)
+    same_situations: bool = False
     # what each iteration fine-tunes: "previous" (the last policy), "warm_start" (the behaviour-
     # cloning policy, on everything gathered so far, as DAgger trains each policy on the aggregate)
     # or "scratch" (the trainable layers drawn afresh from train.seed, the frozen stem kept: each
@@ -211,7 +215,8 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
     """Drive this iteration's episodes of ``cfg.method`` with the policy in ``checkpoint`` and store
     them in episode order (whatever order the workers finish in); returns the new episode ids.
 
-    Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` and scenario ``scenarios[k % n]``.
+    Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` (iteration 1's for every iteration
+    with ``same_situations``) and scenario ``scenarios[k % n]``.
     With a frame budget (bc's ``label_budget``, or ``seconds_per_iteration`` of driving) batches of
     episodes are driven until the budget is met and the last episode is cut at it; which episodes
     and frames are kept depends on the seeds alone, not on the batches or the workers.
@@ -236,7 +241,8 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
             batch = workers * math.ceil(needed / workers)
         jobs = []
         for _ in range(batch):
-            seed, scenario = cfg.seed + 1_000_000 * iteration + k, scenarios[k % len(scenarios)].value
+            seed = cfg.seed + 1_000_000 * (1 if cfg.same_situations else iteration) + k
+            scenario = scenarios[k % len(scenarios)].value
             k += 1
             if (source, iteration, seed) in stored:
                 labelled += stored[(source, iteration, seed)]["n_frames"]
