@@ -7,6 +7,7 @@ from helpers import StraightLearner, person_ahead
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.drive.loop import DriveConfig, drive_episode
 from crowdpilot.drive.parallel import Backend
+from crowdpilot.errors import ConfigError
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.dagger import DaggerConfig, EpisodeRecorder, episode_counts
@@ -270,6 +271,33 @@ def test_same_situations_drive_iteration_ones_episodes_in_every_iteration(warm_s
     assert seeds == {(True, 1): 1_000_000, (True, 2): 1_000_000, (False, 2): 2_000_000}
     assert same_frames(frames[True, 1], frames[True, 2])  # the same policy on the same situation: the same frames
     assert not same_frames(frames[False, 2], frames[True, 2])
+
+
+def test_agreements_teach_the_meta_controller_at_their_weight_beside_the_disagreements(tmp_path):
+    from crowdpilot.data.store import Frame
+    from crowdpilot.learning.augment import AugmentConfig
+    from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+
+    store = EpisodeStore.create(tmp_path / "s", 64, 48)
+    mu = [0, 1, 1, 0, 2, 0]
+    learner = [0, 0, 1, 0, 2, 0]  # frame 1 disagrees, the others agree
+    with store.writer(source=Source.LFI.value, iteration=1, scenario="crossing", seed=1) as w:
+        for i, (e, g) in enumerate(zip(mu, learner, strict=True)):
+            target = 5.0 if i == 5 else float("nan")  # frame 5: a relabelled action (D_g)
+            w.add(Frame(timestamp_s=0.1 * i, speed_mps=1.0, subtask_expert=e, subtask_learner=g, driver=0,
+                        target_steer_deg=target, target_speed_mps=1.0 if i == 5 else float("nan")),
+                  {c: np.full((48, 64, 3), 10 * i, np.uint8) for c in ("left", "center", "right")})
+        ep = w.commit()
+    model = HierarchicalPolicy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=8))
+    augment = AugmentConfig(side_cameras=False, flip=False)
+    plain = cache_samples(store, [ep], model, augment, bf16=False)
+    assert plain.meta_weight.tolist() == [1.0, 0.0]  # D_h (frame 1) and D_g (frame 5): the paper's rule
+    more = cache_samples(store, [ep], model, augment, bf16=False, agreements=0.25)
+    assert more.meta_weight.tolist() == [0.25, 1.0, 0.25, 0.25, 0.25, 0.25]  # every frame now
+    assert more.subtask.tolist() == mu and more.steer_deg.isnan().tolist() == [True] * 5 + [False]
+    with pytest.raises(ConfigError, match="dagger.meta_agreements"):
+        DaggerConfig(meta_agreements=2.0)
 
 
 @pytest.mark.parametrize("start", ["previous", "warm_start", "scratch"])

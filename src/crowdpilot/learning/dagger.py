@@ -103,6 +103,11 @@ class DaggerConfig:
     # how the own data get that share: "weight" (their loss weights raised, every sample drawn
     # equally) or "draw" (drawn that often, with replacement, their weights unchanged; see _draws)
     share_by: str = "weight"
+    # weight with which the frames where the learner's meta-controller named mu* (the expert let it
+    # drive on) teach it too, beside the disagreements (D_h); 0: D_h alone, Algorithm 2's rule. Taught
+    # only its mistakes, at half the loss, the meta-controller got worse on the situations it was
+    # corrected on (README); the frames it got right keep it where it was right
+    meta_agreements: float = 0.0
     # least share of each sub-task head's action loss carried by the method's own action targets (the
     # D_g its iterations relabelled; the meta-controller's loss unchanged); 0: plain merge
     action_share: float = 0.0
@@ -124,6 +129,7 @@ class DaggerConfig:
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
                 "within 0..1 (1 excluded)")
+        require(0.0 <= self.meta_agreements <= 1.0, "dagger.meta_agreements", self.meta_agreements, "within 0..1")
         require(self.share_by in SHARE_BY, "dagger.share_by", self.share_by, f"one of {', '.join(SHARE_BY)}")
         require(0.0 <= self.action_share < 1.0, "dagger.action_share", self.action_share, "within 0..1 (1 excluded)")
         require(self.inference in INFERENCE, "dagger.inference", self.inference, f"one of {', '.join(INFERENCE)}")
@@ -366,13 +372,15 @@ def demonstration_stats(store: EpisodeStore) -> dict:
 
 def cache_episodes(store: EpisodeStore, episodes: list[str], model: HierarchicalPolicy, augment: AugmentConfig,
                    seed: int, cache: dict[str, CachedSamples], on_episode: Callable[[], None] | None = None,
-                   ) -> CachedSamples:
+                   agreements: float = 0.0) -> CachedSamples:
     """The samples of ``episodes``, cached per episode in ``cache`` (episode k's flip noise is drawn
-    from ``seed + k``, so every caller caches the same samples)."""
+    from ``seed + k``, so every caller caches the same samples; one ``cache`` serves one value of
+    ``agreements``, see :func:`~crowdpilot.learning.dataset.cache_samples`)."""
     stem = prepacked_stem(model) if any(ep not in cache for ep in episodes) else None  # once, not per episode
     for ep in episodes:
         if ep not in cache:
-            cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]), stem=stem)
+            cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]), stem=stem,
+                                      agreements=agreements)
         if on_episode:
             on_episode()
     return CachedSamples.concat([cache[e] for e in episodes])
@@ -494,7 +502,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
             model, _ = load_checkpoint(first)
         elif cfg.fine_tune_from == "scratch":
             model = fresh_layers(first, cfg.train.seed)
-        samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache)
+        samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache, agreements=cfg.meta_agreements)
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
         own_samples = [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))]
         by_weight = cfg.share_by == "weight"

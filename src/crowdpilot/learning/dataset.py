@@ -56,8 +56,12 @@ class CachedSamples:
 
 
 def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfig, correction_deg: float,
-                     max_steer_deg: float, rng: np.random.Generator, motion_gap: int = 0):
+                     max_steer_deg: float, rng: np.random.Generator, motion_gap: int = 0,
+                     agreements: float = 0.0):
     """(images, steer, speed, subtask, weight, meta_weight) per camera (and mirror) of one episode.
+
+    ``agreements`` > 0: in the interactive methods' episodes the frames where the learner's
+    meta-controller named ``mu*`` (and the expert let it drive on) teach it too, at that weight.
 
     With ``motion_gap`` each sample's images are (N, H, W, 6): frame t beside frame max(t - gap, 0)
     of the same camera, as the runtime's ``FrameHistory`` gives them, mirrored and lit alike.
@@ -79,6 +83,9 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     else:
         steer, speed = cols["target_steer_deg"], cols["target_speed_mps"]
     meta_weight = meta_mask(source, cols["subtask_expert"], cols["subtask_learner"], cols["driver"]).astype(np.float32)
+    if agreements > 0 and source != Source.EXPERT:
+        agreed = (cols["subtask_learner"] >= 0) & (cols["subtask_learner"] == cols["subtask_expert"])
+        meta_weight = np.where(agreed & (meta_weight == 0), np.float32(agreements), meta_weight)
     keep = ~np.isnan(steer) | (meta_weight > 0)
     if not keep.any():
         return
@@ -114,10 +121,10 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
                   augment: AugmentConfig = AugmentConfig(), rig: CameraRig | None = None,
                   car: CarConfig = CarConfig(), seed: int = 0, batch: int = 256, bf16: bool = True,
                   on_episode: Callable[[], None] | None = None, stem: PrepackedStem | None = None,
-                  ) -> CachedSamples:
+                  agreements: float = 0.0) -> CachedSamples:
     """Decode, augment and run the frozen stem over every sample of ``episode_ids`` (in bf16 through
     ``stem``, or one built here from ``model``; ``bf16`` only where the CPU has bfloat16 units, else
-    float32)."""
+    float32). ``agreements``: see :func:`_episode_samples`."""
     bf16 = bf16 and cpu_has_bf16()
     rig = rig or CameraRig(width=store.info["width"], height=store.info["height"])
     correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
@@ -129,7 +136,7 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
     for ep in episode_ids:
         for images, steer, speed, task, weight, meta_w in _episode_samples(store, ep, augment, correction,
                                                                            car.max_steer_deg, rng,
-                                                                           model.cfg.motion_gap):
+                                                                           model.cfg.motion_gap, agreements):
             for i in range(0, len(images), batch):
                 if stem is not None:
                     f = stem(torch.from_numpy(images[i:i + batch]))
