@@ -208,21 +208,18 @@ def test_own_samples_drawn_at_their_share_keep_their_weights():
 
     from crowdpilot.learning.bc import TrainConfig, epoch_order
     from crowdpilot.learning.dagger import _draws
-    from crowdpilot.learning.dataset import CachedSamples
 
     n = 1000
-    samples = CachedSamples(torch.zeros(n, 1, 1, 1), torch.zeros(n, dtype=torch.int64), torch.zeros(n),
-                            torch.zeros(n), torch.ones(n), torch.ones(n))
     own = [False] * 980 + [True] * 20
-    rate = _draws(samples, own, 0.5)
+    rate = _draws(own, 0.5)
     assert rate[980:].sum() == pytest.approx(0.5) and rate[:980].sum() == pytest.approx(0.5)
     assert torch.all(rate[980:] == rate[980]) and torch.all(rate[:980] == rate[0])  # even within each part
     order = epoch_order(np.zeros(n, np.int64), TrainConfig(samples_per_epoch=4000), 0, rate.numpy()).numpy()
     drawn_own = int((order >= 980).sum())
     assert len(order) == 4000 and abs(drawn_own - 2000) < 120  # half the draws, where a permutation gives 2%
     assert len(set(order[order >= 980])) == 20  # every own sample seen, ~100 times each
-    assert _draws(samples, own, 0.01) is None  # 2% is above 1% already: drawn as they come
-    assert _draws(samples, own, 0.0) is None and _draws(samples, [True] * n, 0.5) is None
+    assert _draws(own, 0.01) is None  # 2% is above 1% already: drawn as they come
+    assert _draws(own, 0.0) is None and _draws([True] * n, 0.5) is None
 
 
 def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_batches(warm_start, tmp_path):

@@ -410,13 +410,13 @@ def _balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSa
     return dataclasses.replace(samples, weight=weight)
 
 
-def _draws(samples: CachedSamples, own: list[bool], share: float) -> torch.Tensor | None:
+def _draws(own: list[bool], share: float) -> torch.Tensor | None:
     """Per-sample draw rates (N,) that give the method's own samples at least ``share`` of an
     epoch's draws (never fewer than their number would), or None when they already have it.
 
     The same expected loss as :func:`_balanced`'s, with far less variance at the demo's size: an
-    iteration's ~2,000 samples beside ~100,000 demonstration samples, raised to half the weight,
-    make each own sample weigh ~50 demonstration samples, and a fine-tuning of 10,240 draws sees
+    iteration's ~2,200 samples beside ~99,000 demonstration samples, raised to half the weight,
+    make each own sample weigh ~45 demonstration samples, and a fine-tuning of 10,240 draws sees
     one in ten of them once; drawn at half the rate instead, each is seen about twice at its own
     weight (the stratified sampling of Intervention Weighted Regression's balance).
     """
@@ -506,7 +506,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
         own_samples = [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))]
         by_weight = cfg.share_by == "weight"
-        draw = None if by_weight else _draws(samples, own_samples, cfg.interactive_share)
+        draw = None if by_weight else _draws(own_samples, cfg.interactive_share)
         if by_weight:
             samples = _balanced(samples, own_samples, cfg.interactive_share)
         samples = _action_weighted(samples, own_samples, cfg.action_share)
