@@ -11,8 +11,9 @@ from crowdpilot.learning.dataset import cache_samples
 from crowdpilot.policy.checkpoint import load_checkpoint
 from crowdpilot.policy.model import PolicyConfig
 
-W, H = 64, 48
-CFG = PolicyConfig(image_height=H, image_width=W, crop_top=8, hidden=32, freeze_until="layer1", dropout=0.0)
+# 32x24 (the trunk at a quarter of the demo's 64x48 cost): the toy is learnable at this size
+W, H, BLOCK = 32, 24, 5
+CFG = PolicyConfig(image_height=H, image_width=W, crop_top=4, hidden=32, freeze_until="layer1", dropout=0.0)
 COLOURS = {SubTask.PATH_FOLLOWING: (230, 40, 40), SubTask.CONFRONTING: (40, 230, 40),
            SubTask.PEDESTRIAN_FOLLOWING: (40, 40, 230), SubTask.CROSSING: (230, 230, 40)}
 
@@ -26,11 +27,11 @@ def store(tmp_path_factory):
         with s.writer(source="expert", seed=ep) as w:
             for _ in range(40):
                 task = SubTask(int(rng.integers(4)))
-                col, row = int(rng.integers(0, W - 10)), int(rng.integers(12, H - 10))
+                col, row = int(rng.integers(0, W - BLOCK)), int(rng.integers(6, H - BLOCK))
                 img = np.full((H, W, 3), 90, np.uint8)
-                img[row:row + 10, col:col + 10] = COLOURS[task]
-                steer = (col + 5 - W / 2) / (W / 2) * 40.0
-                speed = (row - 12) / (H - 22) * 1.5
+                img[row:row + BLOCK, col:col + BLOCK] = COLOURS[task]
+                steer = (col + BLOCK / 2 - W / 2) / (W / 2) * 40.0
+                speed = (row - 6) / (H - 6 - BLOCK) * 1.5
                 w.add(Frame(timestamp_s=0.0, speed_mps=0.0, expert_steer_deg=steer, expert_speed_mps=speed,
                             subtask_expert=int(task)), {"left": img, "center": img, "right": img})
             w.commit()
@@ -45,7 +46,7 @@ def test_training_lowers_the_loss_and_fits_the_toy(store, tmp_path):
     model = new_policy(CFG, seed=0)
     samples = _samples(store, model)
     assert len(samples) == 4 * 40 * 2  # centre images and their mirror images
-    rows = train_bc(model, samples, tmp_path / "p.pt", TrainConfig(epochs=15, lr=3e-3, bf16=False))
+    rows = train_bc(model, samples, tmp_path / "p.pt", TrainConfig(epochs=6, lr=3e-3, bf16=False))
     assert rows[-1]["meta_ce"] < 0.2 * rows[0]["meta_ce"]
     assert rows[-1]["action_ce"] < 0.8 * rows[0]["action_ce"]
     assert rows[-1]["meta_acc"] > 0.95
@@ -175,13 +176,14 @@ def test_balanced_meta_classes_raise_a_rare_sub_tasks_recall(store, tmp_path):
     recall = {}
     for mode in ("none", "balanced"):
         m = new_policy(CFG, seed=3)
-        train_bc(m, samples, tmp_path / f"{mode}.pt", TrainConfig(epochs=10, lr=3e-3, bf16=False, meta_classes=mode))
+        train_bc(m, samples, tmp_path / f"{mode}.pt", TrainConfig(epochs=5, lr=3e-3, bf16=False, meta_classes=mode))
         m.eval()
         with torch.no_grad():
             named = m.heads(full.features[rare].float())[0].argmax(-1)
         recall[mode] = float((named == int(SubTask.CONFRONTING)).float().mean())
-    # 0.0 and 0.38 when written, 0.0 and 0.27 since the trunk's convolutions train as matmuls (the
-    # same training up to rounding: on 8 rare samples the recall is that sensitive)
+    # 0.0 and 0.49 (at 64x48 and 10 epochs: 0.0 and 0.38 when written, 0.0 and 0.27 since the trunk's
+    # convolutions train as matmuls, the same training up to rounding: on 8 rare samples the recall is
+    # that sensitive)
     assert recall["none"] < 0.1 and recall["balanced"] > recall["none"] + 0.2, recall
 
 

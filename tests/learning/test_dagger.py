@@ -93,10 +93,10 @@ def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
     from crowdpilot.policy.model import PolicyConfig
     from crowdpilot.sim.scenarios import Scenario
 
-    world = WorldConfig(scenario=ScenarioConfig(n_background=0))
-    store = EpisodeStore.create(tmp_path / "s", 64, 48)
+    world = WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=12.0)  # short episodes
+    store = EpisodeStore.create(tmp_path / "s", 32, 24)
     collect_expert(store, [Scenario.PATH_FOLLOWING, Scenario.CROSSING], ["train-1"], 2, world=world)
-    model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32))
+    model = new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=32))
     augment = AugmentConfig(side_cameras=False, flip=False)
     train_bc(model, cache_samples(store, store.episode_ids(), model, augment), tmp_path / "bc.pt",
              TrainConfig(epochs=1))
@@ -138,12 +138,12 @@ def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_
         from crowdpilot.sim.world import WorldConfig
 
         root = {str(tmp_path)!r}
-        world = WorldConfig(scenario=ScenarioConfig(n_background=0))
+        world = WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=12.0)
         augment = AugmentConfig(side_cameras=False, flip=False)
-        store = EpisodeStore.create(root + "/s", 64, 48)
+        store = EpisodeStore.create(root + "/s", 32, 24)
         if sys.argv[1] == "prepare":
             collect_expert(store, [Scenario.PATH_FOLLOWING], ["train-1"], 1, world=world)
-            model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32))
+            model = new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=32))
             train_bc(model, cache_samples(store, store.episode_ids(), model, augment), root + "/bc.pt",
                      TrainConfig(epochs=1))
         else:

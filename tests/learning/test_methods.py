@@ -112,7 +112,8 @@ def test_unknown_method_and_bc_without_a_budget_are_refused():
 
 @pytest.fixture(scope="module")
 def warm_start(tmp_path_factory):
-    """Two expert demonstrations at 64x48 and a behaviour-cloning checkpoint trained on them."""
+    """Two expert demonstrations at 32x24, episodes cut at 12 s, and a behaviour-cloning checkpoint
+    trained on them."""
     from crowdpilot.data.collect import collect_expert
     from crowdpilot.learning.augment import AugmentConfig
     from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
@@ -121,10 +122,10 @@ def warm_start(tmp_path_factory):
     from crowdpilot.sim.scenarios import Scenario
 
     root = tmp_path_factory.mktemp("warm")
-    world = WorldConfig(scenario=ScenarioConfig(n_background=0))
-    store = EpisodeStore.create(root / "s", 64, 48)
+    world = WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=12.0)
+    store = EpisodeStore.create(root / "s", 32, 24)
     collect_expert(store, [Scenario.PATH_FOLLOWING, Scenario.CROSSING], ["train-1"], 2, world=world)
-    model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32))
+    model = new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=32))
     augment = AugmentConfig(side_cameras=False, flip=False)
     train_bc(model, cache_samples(store, store.episode_ids(), model, augment), root / "bc.pt", TrainConfig(epochs=1))
     return root, world, augment
