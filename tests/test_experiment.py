@@ -103,6 +103,35 @@ def test_the_demo_runs_every_stage_and_writes_the_report(tiny_run):
     assert "report.html" in res.stdout and "policy-002" in res.stdout
 
 
+def test_every_policy_meets_the_same_learner_frames_and_the_driving_policy_matches_d_h(tiny_run):
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.experiment import META_EVERY
+
+    run = tiny_run[0] / "run"
+    meta = json.loads((run / "growth.json").read_text())["meta_mistakes"]
+    assert meta["every"] == META_EVERY == 2 and set(meta["mistakes"]) == {"policy-000", "policy-001", "policy-002"}
+    store = EpisodeStore.open(run / "data")
+    frames, disagreed = {"1": 0, "2": 0}, {"1": 0, "2": 0}
+    for ep in store.episode_ids():
+        m = store.meta(ep)
+        if m["source"] != "lfi":
+            continue
+        t = store.frames(ep)
+        mu = t.column("subtask_expert").to_numpy()[::2]
+        learner = t.column("subtask_learner").to_numpy()[::2]
+        frames[str(m["iteration"])] += len(mu)
+        disagreed[str(m["iteration"])] += int(((learner >= 0) & (learner != mu)).sum())
+    assert meta["frames"] == frames  # every second frame of each learner episode, by iteration
+    for name, counts in meta["mistakes"].items():
+        assert set(counts) == {"1", "2"} and all(0 <= counts[i] <= frames[i] for i in counts), name
+    # policy i-1 drove iteration i: offline (decoded video, PyTorch) it names what it named online
+    # (raw frames, ONNX) on all but a few frames
+    for i in ("1", "2"):
+        driver = meta["mistakes"][f"policy-{int(i) - 1:03d}"][i]
+        assert abs(driver - disagreed[i]) <= max(2, 0.05 * frames[i]), (i, driver, disagreed[i])
+    assert "same frames" in (run / "report" / "report.md").read_text()
+
+
 def test_a_rerun_reuses_every_finished_stage(tiny_run):
     root, _ = tiny_run
     before = (root / "run" / "evaluation.json").read_text()

@@ -6,7 +6,8 @@ stages and an interrupted one resumes from its own keyed steps):
 1. ``collect``: the expert drives ``demo_episodes`` episodes in the training regions (``data/``);
 2. ``bc``: Algorithm 1 trains the warm start (``bc.pt``);
 3. ``dagger``: Algorithm 2 iterates from it (``dagger/policy-00i.pt``, ``dagger/iterations.json``),
-   and ``growth.json`` gets the dataset size per iteration per sub-task;
+   and ``growth.json`` gets the dataset size per iteration per sub-task and every policy's
+   meta-controller on the same frames (the run's learner frames, ``meta_mistakes``);
 4. ``evaluate``: the protocol of :mod:`crowdpilot.evaluation.protocol` on the test roads for
    every policy (``evaluation.json``, ``attempts.jsonl``, ``clips/``);
 5. ``baselines`` (when ``baselines`` names methods): each runs the same iterations from the same
@@ -52,6 +53,9 @@ from crowdpilot.sim.world import WorldConfig
 
 FORMAT_VERSION = 1
 STAGES = ("collect", "bc", "dagger", "evaluate", "baselines", "report")
+# every policy's meta-controller runs on every second learner frame of the run (growth.json's
+# meta_mistakes): all of them took 80 s at the demo's size (4 policies, 9,000 frames), half 40
+META_EVERY = 2
 
 
 @dataclass(frozen=True)
@@ -370,10 +374,30 @@ def _run_method(ctx: Context, method: str, out: Path, label_budget: tuple[int, .
                       cache=ctx.cache, backend=ctx.backend)
 
 
+def _meta_mistakes(ctx: Context, folder: Path, source: str) -> dict:
+    """Every policy of ``folder`` over the same frames: all of ``source``'s learner frames (see
+    :func:`~crowdpilot.evaluation.offline.meta_mistakes`)."""
+    from crowdpilot.evaluation.offline import meta_mistakes
+    from crowdpilot.learning.dagger import method_episodes
+    from crowdpilot.policy.checkpoint import load_checkpoint
+
+    store = _store(ctx.run)
+    episodes = method_episodes(store, source)
+    models = {name: load_checkpoint(path)[0] for name, _, path in _policies(folder, ctx.run.cfg.dagger.iterations)}
+    done = [0]
+
+    def episode() -> None:
+        done[0] += 1
+        ctx.progress("policies on the learner's frames", done[0], len(episodes))
+
+    return meta_mistakes(models, store, episodes, every=META_EVERY, on_episode=episode)
+
+
 def stage_dagger(ctx: Context) -> None:
     run = ctx.run
     stats = _run_method(ctx, "lfi", run.root / "dagger")
-    (run.root / "growth.json").write_text(json.dumps(_dagger_growth(_store(run), stats), indent=1))
+    growth = _dagger_growth(_store(run), stats) | {"meta_mistakes": _meta_mistakes(ctx, run.root / "dagger", "lfi")}
+    (run.root / "growth.json").write_text(json.dumps(growth, indent=1))
 
 
 def _policies(folder: Path, iterations: int) -> list[tuple[str, int, str]]:

@@ -7,7 +7,7 @@ import torch
 
 from crowdpilot.data.store import EpisodeStore, Frame
 from crowdpilot.errors import CheckpointError
-from crowdpilot.evaluation.offline import confusion_rows, meta_confusion
+from crowdpilot.evaluation.offline import confusion_rows, meta_confusion, meta_mistakes
 from crowdpilot.labels import Driver, SubTask
 from crowdpilot.learning.bc import new_policy
 from crowdpilot.policy.checkpoint import save_checkpoint
@@ -40,9 +40,9 @@ def _store(tmp_path) -> EpisodeStore:
     return store
 
 
-def _always_naming(g: SubTask):
+def _always_naming(g: SubTask, seed: int = 0):
     """A policy whose meta-controller names ``g`` on every image."""
-    model = new_policy(PolicyConfig(image_height=H, image_width=W, crop_top=8, freeze_until="layer2"), seed=0)
+    model = new_policy(PolicyConfig(image_height=H, image_width=W, crop_top=8, freeze_until="layer2"), seed=seed)
     with torch.no_grad():
         last = model.meta[-1]
         last.weight.zero_()
@@ -64,6 +64,26 @@ def test_counts_rows_mu_star_columns_named_per_source_iteration_and_driver(tmp_p
     assert rows[("expert", "expert")]["path_following"]["recall"] == 0.0
     assert rows[("expert", "expert")]["confronting"]["recall"] is None
     assert rows[("lfi", "learner")]["confronting"] == {"frames": 7, "recalled": 0, "recall": 0.0, "named": 0}
+
+
+def test_policies_meet_the_same_frames_and_a_shared_stem_runs_once(tmp_path, monkeypatch):
+    store = _store(tmp_path)
+    models = {"crossing": _always_naming(SubTask.CROSSING), "confronting": _always_naming(SubTask.CONFRONTING),
+              "other stem": _always_naming(SubTask.CONFRONTING, seed=1)}
+    calls = {name: 0 for name in models}
+    for name, model in models.items():
+        real = model.stem_features
+        monkeypatch.setattr(model, "stem_features", lambda x, real=real, name=name: calls.__setitem__(
+            name, calls[name] + 1) or real(x))
+    out = meta_mistakes(models, store, store.episode_ids())
+    # the demonstrations' 9 labelled frames (3 path following, 6 crossing), the iteration's 10 of confronting
+    assert out == {"every": 1, "frames": {"0": 9, "2": 10},
+                   "mistakes": {"crossing": {"0": 3, "2": 10}, "confronting": {"0": 9, "2": 0},
+                                "other stem": {"0": 9, "2": 0}}}
+    assert calls == {"crossing": 2, "confronting": 0, "other stem": 2}  # one pass per episode and stem
+    # every second frame: demonstration frames 0, 2, .., 10 (path following, crossing in turn), 0, 2, .., 8
+    half = meta_mistakes(models, store, store.episode_ids(), every=2)
+    assert half["frames"] == {"0": 6, "2": 5} and half["mistakes"]["crossing"] == {"0": 3, "2": 5}
 
 
 class _ByFrameIndex(torch.nn.Module):

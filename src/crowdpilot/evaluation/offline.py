@@ -7,6 +7,10 @@ diagonal share is that sub-task's recall on the group. Run on the demonstrations
 trained on, it tells whether a sub-task was learnt at all; on the learner's frames of the next
 iteration, whether it carries to the states the learner visits (``growth.json``'s ``meta_agreed``
 is this diagonal for the frames the learner drove). Frames without a ``mu*`` label (-1) are left out.
+
+:func:`meta_mistakes` runs several policies over the same frames (a run's learner frames), so
+their meta-controllers are compared on one set of states: D_h as collected counts each policy's
+disagreements on the states it drove into, which differ from iteration to iteration.
 """
 
 from __future__ import annotations
@@ -38,8 +42,9 @@ def meta_confusion(model: HierarchicalPolicy, store: EpisodeStore, episode_ids: 
         mu_star = table.column("subtask_expert").to_numpy().astype(np.int64)
         driver = table.column("driver").to_numpy()
         images = store.images(ep, "center")
-        named = np.concatenate([model(torch.from_numpy(images[i:i + batch]))[0].argmax(-1).numpy()
-                                for i in range(0, len(images), batch)]) if len(images) else np.zeros(0, np.int64)
+        x = _inputs(images, model.cfg.motion_gap)
+        named = np.concatenate([model(torch.from_numpy(x[i:i + batch]))[0].argmax(-1).numpy()
+                                for i in range(0, len(x), batch)]) if len(x) else np.zeros(0, np.int64)
         labelled = mu_star >= 0
         for d in np.unique(driver[labelled]):
             rows = labelled & (driver == d)
@@ -49,6 +54,59 @@ def meta_confusion(model: HierarchicalPolicy, store: EpisodeStore, episode_ids: 
         if on_episode:
             on_episode()
     return dict(sorted(out.items()))
+
+
+def _inputs(images: np.ndarray, motion_gap: int) -> np.ndarray:
+    """A policy's uint8 inputs for an episode's frames: each frame, beside frame max(t - gap, 0) with a gap."""
+    if not motion_gap:
+        return images
+    earlier = np.maximum(np.arange(len(images)) - motion_gap, 0)
+    return np.concatenate([images, images[earlier]], axis=-1)
+
+
+@torch.no_grad()
+def meta_mistakes(models: dict[str, HierarchicalPolicy], store: EpisodeStore, episode_ids: Sequence[str],
+                  every: int = 1, batch: int = 256, on_episode: Callable[[], None] | None = None) -> dict:
+    """Each model's meta-controller over the same frames: per episode iteration, the frames with a
+    ``mu*`` label and, per model, those on which it names another sub-task (the frames it would
+    have added to D_h there). ``every``: every n-th frame of each episode (from its first; at 10 Hz
+    neighbouring frames barely differ). Models with equal frozen stems and inputs share one stem pass.
+
+    Returns ``{"every": every, "frames": {iteration: n}, "mistakes": {name: {iteration: k}}}``
+    (iterations as strings, as JSON keeps them).
+    """
+    for name, model in models.items():
+        check_compatible(model.cfg, store.info["height"], store.info["width"], source=f"{name} for this store")
+        model.eval()
+    # models whose stems (weights and input) are equal share its features
+    groups: list[tuple[HierarchicalPolicy, list[str]]] = []
+    for name, model in models.items():
+        for first, names in groups:
+            if first.cfg.motion_gap == model.cfg.motion_gap and first.cfg.crop_top == model.cfg.crop_top and all(
+                    torch.equal(a, b) for a, b in zip(first.stem.state_dict().values(),
+                                                      model.stem.state_dict().values(), strict=True)):
+                names.append(name)
+                break
+        else:
+            groups.append((model, [name]))
+    frames: dict[str, int] = {}
+    mistakes: dict[str, dict[str, int]] = {name: {} for name in models}
+    for ep in episode_ids:
+        key = str(int(store.meta(ep).get("iteration", 0)))
+        mu_star = store.frames(ep).column("subtask_expert").to_numpy().astype(np.int64)[::every]
+        labelled = mu_star >= 0
+        frames[key] = frames.get(key, 0) + int(labelled.sum())
+        images = store.images(ep, "center")
+        for first, names in groups:
+            x = _inputs(images, first.cfg.motion_gap)[::every]
+            feats = [first.stem_features(torch.from_numpy(x[i:i + batch])) for i in range(0, len(x), batch)]
+            for name in names:
+                named = np.concatenate([models[name].heads(f)[0].argmax(-1).numpy() for f in feats]) \
+                    if feats else np.zeros(0, np.int64)
+                mistakes[name][key] = mistakes[name].get(key, 0) + int((labelled & (named != mu_star)).sum())
+        if on_episode:
+            on_episode()
+    return {"every": every, "frames": frames, "mistakes": mistakes}
 
 
 def confusion_rows(confusion: dict[Group, np.ndarray]) -> list[dict]:

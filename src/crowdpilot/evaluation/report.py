@@ -203,6 +203,21 @@ def _load_growth(run_dir: Path) -> list[dict] | None:
     return out
 
 
+def _load_meta_mistakes(run_dir: Path) -> dict | None:
+    """``growth.json``'s ``meta_mistakes`` (every policy's meta-controller on the run's learner
+    frames), or None where the run has none (runs made before it was recorded)."""
+    path = run_dir / "growth.json"
+    data = _read_json(path)
+    if data is None or "meta_mistakes" not in data:
+        return None
+    block = _field(data, "meta_mistakes", dict, path, "")
+    frames = _frames(block, "frames", path, "meta_mistakes.")
+    mistakes = _field(block, "mistakes", dict, path, "meta_mistakes.")
+    every = int(_number(block, "every", path, "meta_mistakes.", 1.0) or 1)
+    return {"every": every, "frames": frames,
+            "mistakes": {str(p): _frames(mistakes, p, path, "meta_mistakes.mistakes.") for p in mistakes}}
+
+
 def _load_baselines(run_dir: Path) -> list[dict] | None:
     """Per method: key, label and its iterations (fields as in baselines.json, checked)."""
     path = run_dir / "baselines.json"
@@ -619,7 +634,32 @@ def _twi_section(ev: _Evaluation, labels: list[str]) -> tuple[_Section, _Image]:
     return _Section("Time without intervention", [image, table, walk_table]), image
 
 
-def _growth_section(growth: list[dict] | None) -> tuple[_Section, _Image]:
+def _ordinal(n: int) -> str:
+    return {2: "second", 3: "third"}.get(n, f"{n}th")
+
+
+def _meta_table(meta: dict) -> _Table:
+    iterations = sorted(meta["frames"], key=int)
+
+    def cell(k: float | None, n: float) -> str:
+        return _pct(int(k), int(n)) if k is not None else "-"
+
+    rows = []
+    for policy, counts in meta["mistakes"].items():
+        total = sum(counts.get(i, 0.0) for i in iterations)
+        rows.append([policy, *(cell(counts.get(i), meta["frames"][i]) for i in iterations),
+                     cell(total, sum(meta["frames"].values()))])
+    header = ["policy", *(f"iteration {i}'s frames ({_count(meta['frames'][i])})" for i in iterations), "all"]
+    return _Table(header, rows,
+                  "Every policy's meta-controller on the same frames: each iteration's learner frames"
+                  + (f" (every {_ordinal(meta['every'])} one)" if meta["every"] > 1 else "")
+                  + ", and the frames among them on which it names another sub-task than mu*. Added D_h counts "
+                  "each policy on the states it drove into (policy i-1 on iteration i's frames, up to video "
+                  "compression), which change from iteration to iteration; here they are held fixed. A "
+                  "policy's own iterations' frames were in its training data; the later ones were not.")
+
+
+def _growth_section(growth: list[dict] | None, meta: dict | None = None) -> tuple[_Section, _Image]:
     subtasks = _ordered_scenarios(s for it in growth or [] for s in (*it["d_g"], *it["added_d_g"]))
     png = figures.dataset_png(growth or None, subtasks)
     caption = ("Dataset size (frames) per iteration per sub-task: cumulative D_h (meta-controller) and D_g per "
@@ -649,6 +689,8 @@ def _growth_section(growth: list[dict] | None) -> tuple[_Section, _Image]:
             "What D_h is made of: of the iteration's frames on which the learner's meta-controller chose a "
             "sub-task (the previous iteration's policy), those on which it named mu*, per mu*; every other "
             "one joined D_h."))
+    if meta is not None and meta["frames"]:
+        blocks.append(_meta_table(meta))
     return _Section("Dataset growth", blocks), image
 
 
@@ -779,7 +821,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Repo
     trend_section, trend_image = _trend_section(ev, labels, trend)
     success, success_image = _success_section(ev, labels)
     twi, twi_image = _twi_section(ev, labels)
-    dataset, dataset_image = _growth_section(growth)
+    dataset, dataset_image = _growth_section(growth, _load_meta_mistakes(run_dir))
     baselines, baselines_image = _baselines_section(methods, run_dir)
     images = [im for im in (trend_image, success_image, twi_image, dataset_image, baselines_image) if im is not None]
     sections = [trend_section, success, twi, dataset, baselines, _social_section(ev, labels),

@@ -294,7 +294,7 @@ def frame_budget(cfg: DaggerConfig, iteration: int, world: WorldConfig) -> int |
     return None
 
 
-def _method_episodes(store: EpisodeStore, source: str, iteration: int | None = None) -> list[str]:
+def method_episodes(store: EpisodeStore, source: str, iteration: int | None = None) -> list[str]:
     """Episodes of ``source`` from its iterations (all >= 1, or exactly ``iteration``)."""
     out = []
     for ep in store.episode_ids():
@@ -354,7 +354,7 @@ def iteration_stats(store: EpisodeStore, iteration: int, source: str = Source.LF
     """What Fig. 8 shows for one iteration of ``source``, from the stored episodes, and what explains
     D_h: per sub-task ``mu*``, the frames the learner's meta-controller decided and those it named
     ``mu*`` on (``learner_frames``, ``meta_agreed``)."""
-    c = _sum_counts(store, _method_episodes(store, source, iteration))
+    c = _sum_counts(store, method_episodes(store, source, iteration))
     return {"iteration": iteration, "episodes": c["episodes"], "frames_driven": c["frames"], "added_d_h": c["d_h"],
             "added_d_g": c["d_g"], "interventions": c["interventions"],
             "expert_labelled_frames": c["expert_labelled_frames"], "learner_frames": c["learner_frames"],
