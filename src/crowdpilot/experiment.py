@@ -102,14 +102,13 @@ class ExperimentConfig:
     # plainly, an iteration's ~1,100 frames beside 16,624 demonstrations barely moved the policy
     # (successes 32, 26, 37, 33 of 80; with half the loss 32, 43, 37, 34), and a fine-tuning of
     # 24,576 samples, a fifth of the aggregate, gave 32, 39, 44, 33 (these at 128x96, on AMX).
-    # The frames where the learner's meta-controller named mu* teach it too (meta_agreements), and
-    # the heads keep half their action loss on D_g (action_share): taught only its disagreements at
-    # half the loss, the meta-controller swung (its mistakes on the same 9,000 learner frames
-    # 1,400, 1,089, 1,611, 697 over policies 0-3); with its agreements 1,759, 1,391, 1,150, 1,021 on
-    # fresh situations and 1,361, 995, 983, 660 on the same ones (README, 2026-12-17)
+    # Teaching the meta-controller the frames where it named mu* too ([dagger] meta_agreements = 1,
+    # action_share = 0.5) made its mistakes on the same learner frames fall steadily (README,
+    # 2026-12-17), but its samples cost ~30 s of caching an iteration: the demo took 21 min 10 s,
+    # over the 20 minutes, so it stays a --config choice
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="warm_start",
-        interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
+        interactive_share=0.5,
         train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=3))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
