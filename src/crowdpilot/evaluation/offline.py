@@ -22,6 +22,7 @@ import torch
 
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.labels import Driver, Source, SubTask
+from crowdpilot.learning.dataset import frame_inputs
 from crowdpilot.policy.checkpoint import check_compatible
 from crowdpilot.policy.model import N_TASKS, HierarchicalPolicy
 
@@ -42,7 +43,7 @@ def meta_confusion(model: HierarchicalPolicy, store: EpisodeStore, episode_ids: 
         mu_star = table.column("subtask_expert").to_numpy().astype(np.int64)
         driver = table.column("driver").to_numpy()
         images = store.images(ep, "center")
-        x = _inputs(images, model.cfg.motion_gap)
+        x = frame_inputs(images, model.cfg.motion_gap, np.arange(len(images)))
         named = np.concatenate([model(torch.from_numpy(x[i:i + batch]))[0].argmax(-1).numpy()
                                 for i in range(0, len(x), batch)]) if len(x) else np.zeros(0, np.int64)
         labelled = mu_star >= 0
@@ -54,14 +55,6 @@ def meta_confusion(model: HierarchicalPolicy, store: EpisodeStore, episode_ids: 
         if on_episode:
             on_episode()
     return dict(sorted(out.items()))
-
-
-def _inputs(images: np.ndarray, motion_gap: int) -> np.ndarray:
-    """A policy's uint8 inputs for an episode's frames: each frame, beside frame max(t - gap, 0) with a gap."""
-    if not motion_gap:
-        return images
-    earlier = np.maximum(np.arange(len(images)) - motion_gap, 0)
-    return np.concatenate([images, images[earlier]], axis=-1)
 
 
 @torch.no_grad()
@@ -98,7 +91,7 @@ def meta_mistakes(models: dict[str, HierarchicalPolicy], store: EpisodeStore, ep
         frames[key] = frames.get(key, 0) + int(labelled.sum())
         images = store.images(ep, "center")
         for first, names in groups:
-            x = _inputs(images, first.cfg.motion_gap)[::every]
+            x = frame_inputs(images, first.cfg.motion_gap, np.arange(0, len(images), every))
             feats = [first.stem_features(torch.from_numpy(x[i:i + batch])) for i in range(0, len(x), batch)]
             for name in names:
                 named = np.concatenate([models[name].heads(f)[0].argmax(-1).numpy() for f in feats]) \

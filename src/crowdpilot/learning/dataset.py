@@ -55,6 +55,14 @@ class CachedSamples:
                                ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
 
 
+def frame_inputs(images: np.ndarray, motion_gap: int, rows: np.ndarray) -> np.ndarray:
+    """A policy's uint8 inputs for frames ``rows`` of an episode's (T, H, W, 3) images: the frames,
+    or with ``motion_gap`` each beside frame max(t - gap, 0), (N, H, W, 6)."""
+    if not motion_gap:
+        return images[rows]
+    return np.concatenate([images[rows], images[np.maximum(rows - motion_gap, 0)]], axis=-1)
+
+
 def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfig, correction_deg: float,
                      max_steer_deg: float, rng: np.random.Generator, motion_gap: int = 0,
                      agreements: float = 0.0):
@@ -101,11 +109,7 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
 
     kept = np.flatnonzero(keep)
     for cam in cameras:
-        images = store.images(episode_id, cam)
-        if motion_gap:
-            images = np.concatenate([images[kept], images[np.maximum(kept - motion_gap, 0)]], axis=-1)
-        else:
-            images = images[keep]
+        images = frame_inputs(store.images(episode_id, cam), motion_gap, kept)
         cam_steer = camera_steer_labels(steer, cam, correction_deg, max_steer_deg)
         yield lit(images), cam_steer, speed, task, weight, meta_weight
         if augment.flip:
