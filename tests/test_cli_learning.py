@@ -22,7 +22,7 @@ def test_behaviour_cloning_pipeline(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "checkpoint written to" in res.stdout and "trains from scratch" in res.stderr
     model, payload = load_checkpoint(ckpt)
-    assert (model.cfg.image_width, model.cfg.image_height) == (64, 48)
+    assert (model.cfg.image_width, model.cfg.image_height, model.cfg.crop_top) == (64, 48, 8)  # a sixth cropped
     assert payload["training"]["complete"] and payload["dataset_fingerprint"]
     res = _cli("eval", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1")
     assert res.returncode == 0, res.stderr

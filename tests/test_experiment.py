@@ -129,7 +129,18 @@ def test_every_policy_meets_the_same_learner_frames_and_the_driving_policy_match
     for i in ("1", "2"):
         driver = meta["mistakes"][f"policy-{int(i) - 1:03d}"][i]
         assert abs(driver - disagreed[i]) <= max(2, 0.05 * frames[i]), (i, driver, disagreed[i])
-    assert "same frames" in (run / "report" / "report.md").read_text()
+    md = (run / "report" / "report.md").read_text()
+    assert "same frames" in md and "D_h held to the situations" in md
+    # the demo's last lines: what each iteration added, and policy i-1 against the warm start on its frames
+    growth = json.loads((run / "growth.json").read_text())["iterations"]
+    lines = [x for x in tiny_run[1].stdout.splitlines() if x.startswith("iteration ")]
+    assert len(lines) == 2
+    for i, line in zip(("1", "2"), lines, strict=True):
+        g = growth[int(i)]
+        assert line.startswith(f"iteration {i}: added D_h {g['added_d_h']}, D_g {sum(g['added_d_g'].values())} "
+                               f"({g['interventions']} takeovers)"), line
+        assert (f"the policy that drove erred on {meta['mistakes'][f'policy-{int(i) - 1:03d}'][i]}, the warm start "
+                f"on {meta['mistakes']['policy-000'][i]}") in line, line
 
 
 def test_a_rerun_reuses_every_finished_stage(tiny_run):

@@ -212,6 +212,7 @@ def train(
     weights: str = typer.Option(None, help="'imagenet' (torchvision's weights API) or a .pth file; none: scratch"),
     freeze_until: str = typer.Option("layer3", help="last frozen stage (its outputs are cached), or 'none'"),
     motion_gap: int = typer.Option(0, help="steps (0.1 s) back to an earlier image the policy also sees; 0: none"),
+    crop_top: int = typer.Option(None, help="image rows cropped off the top (sky); default: a sixth of the height"),
     side_cameras: bool = typer.Option(True, help="three-camera recovery samples"),
     flip: bool = typer.Option(True, help="mirrored samples"),
     one_hot: bool = typer.Option(False, help="one-hot action targets instead of the soft ones"),
@@ -232,6 +233,7 @@ def train(
         raise CrowdpilotError(f"{data}: holds no episodes; record some with `crowdpilot collect`")
     policy_cfg = PolicyConfig(backbone=backbone, weights=weights, freeze_until=freeze_until,
                               image_height=store.info["height"], image_width=store.info["width"],
+                              crop_top=store.info["height"] // 6 if crop_top is None else crop_top,
                               motion_gap=motion_gap)
     train_cfg = TrainConfig(epochs=epochs, seed=seed, one_hot=one_hot)
     augment = AugmentConfig(side_cameras=side_cameras, flip=flip)
@@ -465,9 +467,11 @@ def demo(
 ) -> None:
     """The paper's experiment: demonstrations, behaviour cloning, learn-from-intervention DAgger,
     evaluation on the test roads, and the report."""
-    from crowdpilot.experiment import STAGES, load_config, success_summary
+    from crowdpilot.experiment import STAGES, growth_summary, load_config, success_summary
 
     run = _experiment(run_dir, load_config(config), STAGES, workers, ray)
+    for line in growth_summary(run):
+        console.print(line, markup=False, highlight=False)
     for policy, rate in success_summary(run).items():
         console.print(f"{policy}: {rate:.0%} successful attempts (confronting, crossing)")
     console.print(f"stages took {run.seconds:.0f} s in all; report: {run.root / 'report' / 'report.html'}")

@@ -22,7 +22,7 @@ Layout of a run directory::
     RUN/data/             the episode store (demonstrations and every method's episodes)
     RUN/bc.pt  RUN/dagger/  RUN/baselines/  RUN/evaluation.json  RUN/growth.json  RUN/report/
 
-The defaults are the demo's size (about 15 minutes on 2 cores); ``full.toml`` in this package is
+The defaults are the demo's size (14-21 minutes on 2 cores); ``full.toml`` in this package is
 the paper's size (5 iterations, 20 attempts on all four test roads).
 """
 
@@ -102,13 +102,15 @@ class ExperimentConfig:
     # plainly, an iteration's ~1,100 frames beside 16,624 demonstrations barely moved the policy
     # (successes 32, 26, 37, 33 of 80; with half the loss 32, 43, 37, 34), and a fine-tuning of
     # 24,576 samples, a fifth of the aggregate, gave 32, 39, 44, 33 (these at 128x96, on AMX).
-    # Teaching the meta-controller the frames where it named mu* too ([dagger] meta_agreements = 1,
-    # action_share = 0.5) made its mistakes on the same learner frames fall steadily (README,
-    # 2026-12-17), but its samples cost ~30 s of caching an iteration: the demo took 21 min 10 s,
-    # over the 20 minutes, so it stays a --config choice
+    # The meta-controller is taught the frames where it named mu* too (meta_agreements = 1; the heads
+    # keep half their action loss on D_g, action_share = 0.5): taught D_h alone at half the loss its
+    # mistakes on the same learner frames swung (643, 714, 835, 568 of 4,511) and success on
+    # confronting and crossing did not rise; with the agreements they fall 873, 686, 578, 514, the
+    # driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and success
+    # rises 7, 8, 9, 12 of 24 (README, 2026-12-17). Their samples cost ~10-30 s of caching an iteration
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="warm_start",
-        interactive_share=0.5,
+        interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
         train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=3))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
@@ -488,6 +490,30 @@ def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = B
         STAGE_FUNCTIONS[stage](ctx)
         run.finish(stage, time.perf_counter() - t0)
     return run
+
+
+def growth_summary(run: Run) -> list[str]:
+    """One line per DAgger iteration (for the CLI's last lines): frames added, and D_h held to the
+    situations (the driving policy's mistakes on its frames against the warm start's there)."""
+    from crowdpilot.evaluation.report import against_warm_start
+
+    path = run.root / "growth.json"
+    if not path.exists():
+        return []
+    growth = json.loads(path.read_text())
+    held = {r["iteration"]: r for r in against_warm_start(growth["meta_mistakes"])} if "meta_mistakes" in growth else {}
+    lines = []
+    for it in growth["iterations"][1:]:
+        line = (f"iteration {it['iteration']}: added D_h {it['added_d_h']}, D_g {sum(it['added_d_g'].values())} "
+                f"({it['interventions']} takeovers)")
+        if (r := held.get(it["iteration"])) is not None:
+            every = growth["meta_mistakes"]["every"]
+            line += (f"; on its frames{f' (one in {every})' if every > 1 else ''} the policy that drove erred on "
+                     f"{r['driving']}, the warm start on {r['warm_start']}")
+            if r["ratio"] is not None:
+                line += f" (ratio {r['ratio']:.2f})"
+        lines.append(line)
+    return lines
 
 
 def success_summary(run: Run) -> dict[str, float]:

@@ -8,7 +8,7 @@ import pytest
 
 from crowdpilot.data.video import Mp4Writer
 from crowdpilot.errors import RunError
-from crowdpilot.evaluation.report import ReportPaths, build_report
+from crowdpilot.evaluation.report import ReportPaths, against_warm_start, build_report
 
 POLICIES = ["policy-000", "policy-001"]
 ROADS = ["test-1", "test-2"]
@@ -69,7 +69,9 @@ def make_run(root, baselines: bool = True, growth: bool = True):
             {"iteration": 1, "d_h": 5240, "d_g": d_g1, "added_d_h": 40,
              "added_d_g": {k: d_g1[k] - d_g0[k] for k in d_g0}, "interventions": 6, "expert_labelled_frames": 40,
              "learner_frames": {"path_following": 150, "confronting": 20, "pedestrian_following": 20, "crossing": 10},
-             "meta_agreed": {"path_following": 140, "confronting": 5, "pedestrian_following": 15, "crossing": 0}}]})
+             "meta_agreed": {"path_following": 140, "confronting": 5, "pedestrian_following": 15, "crossing": 0}}],
+            "meta_mistakes": {"every": 2, "frames": {"1": 100}, "mistakes": {"policy-000": {"1": 20},
+                                                                             "policy-001": {"1": 8}}}})
     if baselines:
         write_json(run / "baselines.json", {"format_version": 1, "methods": {
             "lfi": baseline("LfI DAgger (ours)", 3), "hg_dagger": baseline("HG-DAgger", 1)}})
@@ -89,6 +91,19 @@ def built(tmp_path_factory):
     run = make_run(tmp_path_factory.mktemp("full"))
     paths = build_report(run)
     return run, paths, paths.html.read_text(encoding="utf-8"), paths.markdown.read_text(encoding="utf-8")
+
+
+def test_d_h_held_to_the_situations_compares_the_driving_policy_with_the_warm_start():
+    # policy i-1 drove iteration i; the warm start (policy-000) erred on 20, 40, 30 of the same frames
+    meta = {"every": 2, "frames": {"3": 90, "1": 100, "2": 120},
+            "mistakes": {"policy-000": {"1": 20, "2": 40, "3": 30}, "policy-001": {"1": 15, "2": 30, "3": 20},
+                         "policy-002": {"1": 9, "2": 11, "3": 12}, "policy-003": {"1": 5, "2": 6, "3": 7}}}
+    rows = against_warm_start(meta)
+    assert [(r["iteration"], r["frames"], r["driving_policy"], r["driving"], r["warm_start"]) for r in rows] == [
+        (1, 100, "policy-000", 20, 20), (2, 120, "policy-001", 30, 40), (3, 90, "policy-002", 12, 30)]
+    assert [r["ratio"] for r in rows] == [1.0, 0.75, 0.4]
+    meta["mistakes"]["policy-000"]["2"] = 0  # no warm-start mistake there: no ratio
+    assert against_warm_start(meta)[1]["ratio"] is None
 
 
 def test_html_is_self_contained_with_every_figure_and_the_clip(built):
@@ -128,6 +143,9 @@ def test_tables_carry_the_fixture_numbers(built):
     assert row("1", "140/150 (93%)", "5/20 (25%)", "15/20 (75%)", "0/10 (0%)", "160/200 (80%)") in page
     table = page.split("What D_h is made of")[1].split("</table>")[0]
     assert table.count("<tr>") == 2  # the header and iteration 1: the demonstrations had no learner
+    # every policy on iteration 1's frames, and D_h held to them: policy-000 drove them (ratio 1)
+    assert row("policy-001", "8/100 (8%)", "8/100 (8%)") in page
+    assert row("1", "100", "policy-000", "20", "20", "1.00") in page
     # takeovers of policy-000: crossing and path following on two roads each, following not recorded
     assert row("policy-000 (BC)", "6", "2", "2", "0", "2") in page
     assert row("policy-001 (DAgger 1)", "0", "0", "0", "0", "0") in page

@@ -638,6 +638,29 @@ def _ordinal(n: int) -> str:
     return {2: "second", 3: "third"}.get(n, f"{n}th")
 
 
+def against_warm_start(meta: dict) -> list[dict]:
+    """D_h held to the situations: per learner iteration ``i`` of ``meta`` (``growth.json``'s
+    ``meta_mistakes``, its policies in iteration order, the warm start first), the mistakes on
+    iteration i's frames of the policy that drove them (the ``i``-th, policy i-1) and of the warm
+    start, and their ratio (None where the warm start made none; 1 for iteration 1 by construction).
+
+    Added D_h rises when an iteration's situations are harder whatever the policy; the ratio
+    falls only when the driving policy errs less than the warm start would on the same frames.
+    """
+    names = list(meta["mistakes"])
+    rows = []
+    for key in sorted(meta["frames"], key=int):
+        i = int(key)
+        if i < 1 or i > len(names):
+            continue
+        driving, warm = meta["mistakes"][names[i - 1]].get(key), meta["mistakes"][names[0]].get(key)
+        if driving is None or warm is None:
+            continue
+        rows.append({"iteration": i, "frames": meta["frames"][key], "driving_policy": names[i - 1],
+                     "driving": driving, "warm_start": warm, "ratio": driving / warm if warm else None})
+    return rows
+
+
 def _meta_table(meta: dict) -> _Table:
     iterations = sorted(meta["frames"], key=int)
 
@@ -691,6 +714,16 @@ def _growth_section(growth: list[dict] | None, meta: dict | None = None) -> tupl
             "one joined D_h."))
     if meta is not None and meta["frames"]:
         blocks.append(_meta_table(meta))
+        held = against_warm_start(meta)
+        if held:
+            blocks.append(_Table(
+                ["iteration", "frames", "driving policy", "its mistakes (D_h)", "the warm start's", "ratio"],
+                [[str(r["iteration"]), _count(r["frames"]), r["driving_policy"], _count(r["driving"]),
+                  _count(r["warm_start"]), _fmt(r["ratio"], 2)] for r in held],
+                "D_h held to the situations: on each iteration's frames, the meta-controller mistakes of the "
+                "policy that drove them (the D_h it added, counted on these frames) against the warm start's on "
+                "the same frames. Added D_h rises when an iteration's situations are harder whatever the policy; "
+                "the ratio falls only when the policy errs less than the warm start would there."))
     return _Section("Dataset growth", blocks), image
 
 
