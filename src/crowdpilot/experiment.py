@@ -105,7 +105,7 @@ class ExperimentConfig:
     # The meta-controller is taught the frames where it named mu* too (meta_agreements = 1; the heads
     # keep half their action loss on D_g, action_share = 0.5): taught D_h alone at half the loss its
     # mistakes on the same learner frames swung (643, 714, 835, 568 of 4,511) and success on
-    # confronting and crossing did not rise; with the agreements they fall 873, 686, 578, 514, the
+    # confronting and crossing went 7, 13, 9, 8 of 24; with the agreements they fall 873, 686, 578, 514, the
     # driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and success
     # rises 7, 8, 9, 12 of 24 (README, 2026-12-17). Their samples cost ~10-30 s of caching an iteration
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(

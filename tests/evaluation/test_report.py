@@ -8,6 +8,7 @@ import pytest
 
 from crowdpilot.data.video import Mp4Writer
 from crowdpilot.errors import RunError
+from crowdpilot.evaluation import figures
 from crowdpilot.evaluation.report import ReportPaths, against_warm_start, build_report
 
 POLICIES = ["policy-000", "policy-001"]
@@ -104,6 +105,12 @@ def test_d_h_held_to_the_situations_compares_the_driving_policy_with_the_warm_st
     assert [r["ratio"] for r in rows] == [1.0, 0.75, 0.4]
     meta["mistakes"]["policy-000"]["2"] = 0  # no warm-start mistake there: no ratio
     assert against_warm_start(meta)[1]["ratio"] is None
+    # the dataset figure gets a third panel for them: 15 inches wide at 100 dpi instead of 11
+    growth = [{"iteration": i, "d_h": 100 + i, "d_g": {"crossing": 10 + i}, "added_d_h": 5,
+               "added_d_g": {"crossing": 1}} for i in range(4)]
+    widths = [int.from_bytes(figures.dataset_png(growth, ["crossing"], held)[16:20], "big")
+              for held in ((), against_warm_start(meta))]
+    assert widths == [1100, 1500]
 
 
 def test_html_is_self_contained_with_every_figure_and_the_clip(built):

@@ -163,11 +163,14 @@ def twi_png(samples: Mapping[tuple[str, str, str], Sequence[tuple[float, bool]]]
     return _png(fig)
 
 
-def dataset_png(iterations: Sequence[Mapping] | None, subtasks: Sequence[str]) -> bytes:
-    """Dataset size in frames per DAgger iteration: cumulative D_h and D_g per sub-task (left), frames added (right).
+def dataset_png(iterations: Sequence[Mapping] | None, subtasks: Sequence[str],
+                held: Sequence[Mapping] = ()) -> bytes:
+    """Dataset size in frames per DAgger iteration: cumulative D_h and D_g per sub-task (left), frames added
+    (middle), and with ``held`` D_h held to the situations (right).
 
     Each of ``iterations`` has ``iteration``, ``d_h``, ``d_g`` (per sub-task), ``added_d_h``, ``added_d_g``;
-    None draws a "no DAgger run" notice.
+    None draws a "no DAgger run" notice. Each of ``held`` has ``iteration``, ``driving`` and ``warm_start``
+    (meta-controller mistakes on that iteration's frames) and ``ratio`` (or None).
     """
     if iterations is None:
         fig = Figure(figsize=(8.0, 2.0), layout="constrained")
@@ -175,8 +178,9 @@ def dataset_png(iterations: Sequence[Mapping] | None, subtasks: Sequence[str]) -
         ax.axis("off")
         ax.text(0.5, 0.5, "no DAgger run (no growth.json)", ha="center", va="center", fontsize=14)
         return _png(fig)
-    fig = Figure(figsize=(11.0, 4.2), layout="constrained")
-    left, right = fig.subplots(1, 2)
+    fig = Figure(figsize=(15.0 if held else 11.0, 4.2), layout="constrained")
+    axes = fig.subplots(1, 3 if held else 2)
+    left, right = axes[0], axes[1]
     its = [it["iteration"] for it in iterations]
     colors = [colormaps["tab10"](k) for k in range(len(subtasks))]
     left.plot(its, [it["d_h"] for it in iterations], "-o", color="black", linewidth=2, label="D_h (meta-controller)")
@@ -201,6 +205,22 @@ def dataset_png(iterations: Sequence[Mapping] | None, subtasks: Sequence[str]) -
         ax.set_ylabel("frames")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(axis="y", alpha=0.3)
+    if held:
+        ax = axes[2]
+        x = np.arange(len(held))
+        warm = [r["warm_start"] for r in held]
+        ax.bar(x - 0.2, warm, 0.4, color="0.7", label="the warm start")
+        ax.bar(x + 0.2, [r["driving"] for r in held], 0.4, color="black", label="the policy that drove")
+        for k, r in enumerate(held):
+            if r["ratio"] is not None:
+                ax.annotate(f"{r['ratio']:.2f}", (k + 0.2, r["driving"]), ha="center", va="bottom", fontsize=9,
+                            xytext=(0, 2), textcoords="offset points")
+        ax.set_xticks(x, [str(r["iteration"]) for r in held])
+        ax.set_xlabel("learner iteration (its frames)")
+        ax.set_ylabel("meta-controller mistakes on them")
+        ax.set_title("D_h held to the situations (ratio)")
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
     handles, names = left.get_legend_handles_labels()
     fig.legend(handles, names, loc="outside lower center", ncols=min(len(names), 5), fontsize=8)
     return _png(fig)

@@ -684,10 +684,14 @@ def _meta_table(meta: dict) -> _Table:
 
 def _growth_section(growth: list[dict] | None, meta: dict | None = None) -> tuple[_Section, _Image]:
     subtasks = _ordered_scenarios(s for it in growth or [] for s in (*it["d_g"], *it["added_d_g"]))
-    png = figures.dataset_png(growth or None, subtasks)
+    held = against_warm_start(meta) if growth and meta is not None and meta["frames"] else []
+    png = figures.dataset_png(growth or None, subtasks, held)
     caption = ("Dataset size (frames) per iteration per sub-task: cumulative D_h (meta-controller) and D_g per "
                "sub-task, and frames added per iteration (iteration 0 is the demonstrations; that axis is "
-               "logarithmic when the additions differ by more than 50 times).")
+               "logarithmic when the additions differ by more than 50 times)"
+               + ("; right, D_h held to the situations: on each learner iteration's frames the meta-controller "
+                  "mistakes of the policy that drove them against the warm start's, and their ratio." if held
+                  else "."))
     image = _Image("dataset", "dataset size per iteration per sub-task",
                    caption if growth else "No DAgger run: the run has no growth.json (or it lists no iterations).",
                    png)
@@ -714,7 +718,6 @@ def _growth_section(growth: list[dict] | None, meta: dict | None = None) -> tupl
             "one joined D_h."))
     if meta is not None and meta["frames"]:
         blocks.append(_meta_table(meta))
-        held = against_warm_start(meta)
         if held:
             blocks.append(_Table(
                 ["iteration", "frames", "driving policy", "its mistakes (D_h)", "the warm start's", "ratio"],
