@@ -107,7 +107,8 @@ class ExperimentConfig:
     # mistakes on the same learner frames swung (643, 714, 835, 568 of 4,511) and success on
     # confronting and crossing went 7, 13, 9, 8 of 24; with the agreements they fall 873, 686, 578, 514, the
     # driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and success
-    # rises 7, 8, 9, 12 of 24 (README, 2026-12-17). Their samples cost ~10-30 s of caching an iteration
+    # 7, 8, 9, 12 of 24 (another draw, all seeds 1: 5, 9, 10, 9; ratios 1.00, 0.65, 0.98; README,
+    # 2026-12-17). Their samples cost ~10 s of caching a fine-tuning
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="warm_start",
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
