@@ -105,10 +105,10 @@ class ExperimentConfig:
     # The meta-controller is taught the frames where it named mu* too (meta_agreements = 1; the heads
     # keep half their action loss on D_g, action_share = 0.5): taught D_h alone at half the loss its
     # mistakes on the same learner frames swung (643, 714, 835, 568 of 4,511) and success on
-    # confronting and crossing went 7, 13, 9, 8 of 24; with the agreements they fall 873, 686, 578, 514, the
-    # driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and success
-    # 7, 8, 9, 12 of 24 (another draw, all seeds 1: 5, 9, 10, 9; ratios 1.00, 0.65, 0.98; README,
-    # 2026-12-17). Their samples cost ~10 s of caching a fine-tuning
+    # confronting and crossing went 7, 13, 9, 8 of 24; with the agreements they fall 873, 686, 578,
+    # 514, the driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and
+    # success 7, 8, 9, 12 of 24 (another draw, all seeds 1: 5, 9, 10, 9; ratios 1.00, 0.65, 0.98;
+    # README, 2026-12-17). Their samples cost ~10 s of caching a fine-tuning
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="warm_start",
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
@@ -502,15 +502,16 @@ def growth_summary(run: Run) -> list[str]:
     if not path.exists():
         return []
     growth = json.loads(path.read_text())
-    held = {r["iteration"]: r for r in against_warm_start(growth["meta_mistakes"])} if "meta_mistakes" in growth else {}
+    meta = growth.get("meta_mistakes")
+    held = {r["iteration"]: r for r in against_warm_start(meta)} if meta else {}
+    share = f" (one in {meta['every']})" if meta and meta["every"] > 1 else ""
     lines = []
     for it in growth["iterations"][1:]:
         line = (f"iteration {it['iteration']}: added D_h {it['added_d_h']}, D_g {sum(it['added_d_g'].values())} "
                 f"({it['interventions']} takeovers)")
         if (r := held.get(it["iteration"])) is not None:
-            every = growth["meta_mistakes"]["every"]
-            line += (f"; on its frames{f' (one in {every})' if every > 1 else ''} the policy that drove erred on "
-                     f"{r['driving']}, the warm start on {r['warm_start']}")
+            line += (f"; on its frames{share} the policy that drove erred on {r['driving']}, the warm start on "
+                     f"{r['warm_start']}")
             if r["ratio"] is not None:
                 line += f" (ratio {r['ratio']:.2f})"
         lines.append(line)
