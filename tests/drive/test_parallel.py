@@ -1,3 +1,4 @@
+import itertools
 import multiprocessing
 import os
 import sys
@@ -106,6 +107,49 @@ def test_interrupt_stops_the_pool():
     assert multiprocessing.active_children() == []
 
 
+def _check_until(backend, serial_values):
+    drawn, reported = [], {}
+
+    def jobs():  # endless; every job after the fifth would run 30 s
+        for seed in itertools.count():
+            drawn.append(seed)
+            yield Job(seed, sleep_s=0.1 if seed < 5 else 30.0)
+
+    met_at = []
+
+    def met() -> bool:  # the first five results, in job order, are in
+        if all(i in reported for i in range(5)):
+            met_at.append(time.monotonic())
+        return bool(met_at)
+
+    results = run_jobs(compute, jobs(), backend, on_result=reported.__setitem__, until=met)
+    assert time.monotonic() - met_at[0] < 15  # the 30 s jobs were stopped, not waited for
+    assert [value for value, _ in results[:5]] == serial_values[:5]  # exactly, in job order
+    assert len(results) == len(drawn) and all(r is None for r in results[5:])  # the rest dropped unreported
+    assert sorted(reported) == list(range(5))
+    # serially exactly the five; with two workers at most a job each and one queued beyond (local),
+    # or two queued per actor (Ray)
+    assert len(drawn) == 5 if backend is SERIAL else 5 < len(drawn) <= 5 + (4 if backend is RAY else 3)
+
+
+@pytest.mark.parametrize("backend", [SERIAL, LOCAL], ids=["serial", "local"])
+def test_until_draws_an_endless_generator_only_as_far_as_the_budget(backend, serial_values):
+    _check_until(backend, serial_values)  # (on Ray: in the test below, on its running instance)
+    assert multiprocessing.active_children() == []
+
+
+def test_until_is_asked_before_each_job_is_drawn():
+    seen = []
+
+    def jobs():
+        for seed in range(3):
+            seen.append(seed)
+            yield Job(seed)
+
+    assert len(run_jobs(compute, jobs(), SERIAL, until=lambda: len(seen) >= 2)) == 2
+    assert seen == [0, 1]
+
+
 @pytest.mark.parametrize("kwargs, field", [
     ({"kind": "cluster"}, "kind='cluster'"),
     ({"workers": -1}, "workers=-1"),
@@ -138,7 +182,7 @@ def test_ray_matches_serial_and_shuts_down_what_it_started(serial_values):
     _check(results, calls, serial_values, 2)
 
 
-def test_ray_errors_and_an_unreachable_address():
+def test_ray_errors_an_unreachable_address_and_until(serial_values):
     ray = pytest.importorskip("ray")
     with pytest.raises(ConfigError, match=r"^--ray 127\.0\.0\.1:1: no Ray cluster reachable there"):
         run_jobs(compute, JOBS, Backend(kind="ray", ray_address="127.0.0.1:1"))
@@ -151,6 +195,7 @@ def test_ray_errors_and_an_unreachable_address():
         assert type(info.value) is ConfigError and str(info.value) == "seed=1: rejected"
         with pytest.raises(ConfigError, match=r"^workers=3: the Ray cluster at local has 2 CPUs"):
             run_jobs(compute, JOBS, Backend(kind="ray", ray_address="local", workers=3))
+        _check_until(RAY, serial_values)  # the actors still running a job killed
         assert ray.is_initialized()
     finally:
         ray.shutdown()

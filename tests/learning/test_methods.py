@@ -223,18 +223,18 @@ def test_own_samples_drawn_at_their_share_keep_their_weights():
     assert _draws(own, 0.0) is None and _draws([True] * n, 0.5) is None
 
 
-def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_batches(warm_start, tmp_path):
+def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_workers(warm_start, tmp_path):
     from crowdpilot.learning.dagger import collect_iteration, frame_budget
 
     root, world, _ = warm_start
     runs = {}
-    for first_batch in (1, 6):  # one episode, then top-ups sized from the mean so far; or one batch of six
-        cfg = DaggerConfig(iterations=1, episodes_per_iteration=first_batch, seconds_per_iteration=12.0,
+    for kind in ("serial", "local"):  # episodes drawn one by one, or by two workers (those beyond the budget stopped)
+        cfg = DaggerConfig(iterations=1, seconds_per_iteration=12.0,
                            scenarios=("crossing", "path_following"), regions=("train-1",))
         assert frame_budget(cfg, 1, world) == 120  # 12 s at the car's 0.1 s step
-        shutil.copytree(root / "s", tmp_path / str(first_batch))
-        store = EpisodeStore.open(tmp_path / str(first_batch))
-        new = collect_iteration(store, root / "bc.pt", 1, cfg, world, Backend(kind="serial"))
+        shutil.copytree(root / "s", tmp_path / kind)
+        store = EpisodeStore.open(tmp_path / kind)
+        new = collect_iteration(store, root / "bc.pt", 1, cfg, world, Backend(kind=kind, workers=2))
         metas = [store.meta(e) for e in new]
         assert sum(m["n_frames"] for m in metas) == 120  # exactly the budget
         assert [m["seed"] for m in metas] == list(range(1_000_000, 1_000_000 + len(new)))  # in seed order
@@ -242,8 +242,8 @@ def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_batches(warm_s
         for e, m in zip(new, metas, strict=True):  # a cut episode counts only the takeovers it kept
             assert m["interventions"] == int(store.frames(e).column("intervention").to_numpy().sum())
         assert not metas[-1]["ended_by_takeover"]
-        runs[first_batch] = [(m["seed"], m["n_frames"]) for m in metas]
-    assert runs[1] == runs[6] and len(runs[1]) >= 2
+        runs[kind] = [(m["seed"], m["n_frames"]) for m in metas]
+    assert runs["serial"] == runs["local"] and len(runs["serial"]) >= 2
 
 
 def test_same_situations_drive_iteration_ones_episodes_in_every_iteration(warm_start, tmp_path):

@@ -12,7 +12,7 @@ import pickle
 import signal
 import socket
 import sys
-from collections.abc import Callable, Hashable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterable, Iterator, Sized
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -83,9 +83,17 @@ def worker_cache(key: Hashable, factory: Callable[[], T]) -> T:
         return value
 
 
-def run_jobs(fn: Callable[[J], R], jobs: Sequence[J], backend: Backend = Backend(),
-             on_result: Callable[[int, R], None] | None = None) -> list[R]:
+def run_jobs(fn: Callable[[J], R], jobs: Iterable[J], backend: Backend = Backend(),
+             on_result: Callable[[int, R], None] | None = None,
+             until: Callable[[], bool] | None = None) -> list[R]:
     """Run ``fn(job)`` for every job; returns the results in job order.
+
+    ``jobs`` is drawn lazily, a job only when a worker is about to be free (one queued beyond the
+    workers), so it may be an endless generator when ``until`` is given: ``until()`` is asked before
+    each job is started, and once it returns True no job is started again and those still running
+    are stopped and dropped (their results never reported, None in the returned list). A caller that
+    keeps results in job order up to a budget (``until``: "the budget is met") then drives only what
+    it keeps and at most a job per worker more, whatever the workers' speed.
 
     ``fn`` must be a module-level function and the jobs and results picklable. ``on_result(index, result)`` is
     called in the caller's process as each job finishes (in completion order), e.g. to advance a progress bar or
@@ -102,24 +110,68 @@ def run_jobs(fn: Callable[[J], R], jobs: Sequence[J], backend: Backend = Backend
     cluster must have crowdpilot (and the module of ``fn``) installed, in the versions used here, and be able to
     read the files the jobs name (checkpoints); setting that up, e.g. with a runtime_env, is the user's business.
     """
-    jobs = list(jobs)
-    results: list[Any] = [None] * len(jobs)
+    queue = _Queue(jobs, until)
+    results: dict[int, Any] = {}
 
     def finished(index: int, result: Any) -> None:
         results[index] = result
         if on_result is not None:
             on_result(index, result)
 
-    if not jobs:
-        return results
+    if queue.empty():
+        return []
+    workers = backend.workers or os.cpu_count() or 1
+    if queue.size is not None:
+        workers = min(workers, queue.size)
     if backend.kind == "ray":
-        _run_ray(fn, jobs, backend, finished)
-    elif backend.kind == "local" and min(backend.workers or os.cpu_count() or 1, len(jobs)) > 1:
-        _run_local(fn, jobs, min(backend.workers or os.cpu_count() or 1, len(jobs)), backend.threads_per_worker,
-                   finished)
+        _run_ray(fn, queue, backend, finished)
+    elif backend.kind == "local" and workers > 1:
+        _run_local(fn, queue, workers, backend.threads_per_worker, finished)
     else:
-        _run_serial(fn, jobs, backend.threads_per_worker, finished)
-    return results
+        _run_serial(fn, queue, backend.threads_per_worker, finished)
+    return [results.get(index) for index in range(queue.drawn)]
+
+
+class _Queue:
+    """The jobs, drawn one at a time in order (``next()``: (index, job), or None once they are
+    exhausted or ``until()`` holds); ``job(index)`` names a drawn one for an error."""
+
+    def __init__(self, jobs: Iterable[Any], until: Callable[[], bool] | None):
+        self.size = len(jobs) if isinstance(jobs, Sized) else None  # None: a generator, drawn till it ends
+        self._jobs = iter(jobs)
+        self._until = until
+        self._drawn: list[Any] = []
+        self._peeked: list[Any] = []
+        self._done = False
+
+    @property
+    def drawn(self) -> int:
+        return len(self._drawn)
+
+    def empty(self) -> bool:
+        """Whether there is no job at all (drawn ahead and kept for ``next()``)."""
+        if not self._peeked and not self._done:
+            try:
+                self._peeked.append(next(self._jobs))
+            except StopIteration:
+                self._done = True
+        return not self._peeked
+
+    def stopped(self) -> bool:
+        """Whether ``until()`` holds."""
+        return self._until is not None and self._until()
+
+    def next(self) -> tuple[int, Any] | None:
+        if self.stopped():
+            return None
+        if self.empty():
+            return None
+        job = self._peeked.pop()
+        self._drawn.append(job)
+        return len(self._drawn) - 1, job
+
+    def job(self, index: int) -> Any:
+        return self._drawn[index]
 
 
 def _reraise(index: int, job: Any, exc: BaseException, cause: BaseException | None = None) -> NoReturn:
@@ -160,8 +212,9 @@ def _torch_threads(threads: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def _run_serial(fn: Callable, jobs: list, threads: int, finished: Callable[[int, Any], None]) -> None:
-    for index, job in enumerate(jobs):
+def _run_serial(fn: Callable, queue: _Queue, threads: int, finished: Callable[[int, Any], None]) -> None:
+    while (item := queue.next()) is not None:
+        index, job = item
         try:
             with _torch_threads(threads):
                 result = fn(job)
@@ -188,23 +241,32 @@ def _stop_pool(pool: ProcessPoolExecutor, futures: dict[Future, int]) -> None:
         process.terminate()
 
 
-def _run_local(fn: Callable, jobs: list, workers: int, threads: int, finished: Callable[[int, Any], None]) -> None:
+def _run_local(fn: Callable, queue: _Queue, workers: int, threads: int,
+               finished: Callable[[int, Any], None]) -> None:
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
                                initargs=(threads,))
     futures: dict[Future, int] = {}
+
+    def submit() -> None:
+        if (item := queue.next()) is not None:
+            futures[pool.submit(fn, item[1])] = item[0]
+
     try:
-        for index, job in enumerate(jobs):
-            futures[pool.submit(fn, job)] = index
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+        for _ in range(workers + 1):  # one queued beyond the workers, so none waits for the next job
+            submit()
+        while futures:
+            done, _ = wait(futures, return_when=FIRST_COMPLETED)
             for future in sorted(done, key=futures.__getitem__):
-                index = futures[future]
+                index = futures.pop(future)
                 try:
                     result = future.result()
                 except Exception as exc:
-                    _reraise(index, jobs[index], exc)
+                    _reraise(index, queue.job(index), exc)
+                submit()  # before the caller handles the result (e.g. writes an episode), so the worker goes on
                 finished(index, result)
+            if futures and queue.stopped():
+                _stop_pool(pool, futures)  # until() holds: the jobs still running are not wanted
+                futures.clear()
     except BaseException:
         _stop_pool(pool, futures)
         raise
@@ -251,7 +313,7 @@ def _connect_ray(ray: ModuleType, address: str, cpus: int) -> None:
         raise ConfigError(f"--ray {address}: cannot connect ({reason})") from None
 
 
-def _run_ray(fn: Callable, jobs: list, backend: Backend, finished: Callable[[int, Any], None]) -> None:
+def _run_ray(fn: Callable, queue: _Queue, backend: Backend, finished: Callable[[int, Any], None]) -> None:
     address = backend.ray_address or os.environ.get("RAY_ADDRESS") or "local"
     ray = _import_ray(address)
     threads = backend.threads_per_worker
@@ -266,15 +328,14 @@ def _run_ray(fn: Callable, jobs: list, backend: Backend, finished: Callable[[int
             raise ConfigError(f"workers={workers}: the Ray cluster at {address} has {cpus} CPUs, fewer than "
                               f"{workers} workers x {threads} threads")
         actor_class = ray.remote(_RayWorker).options(num_cpus=threads)
-        actors = [actor_class.remote(threads, list(sys.path)) for _ in range(min(workers, len(jobs)))]
+        actors = [actor_class.remote(threads, list(sys.path))
+                  for _ in range(workers if queue.size is None else min(workers, queue.size))]
         fn_ref = ray.put(fn)
-        queue = iter(enumerate(jobs))
         in_flight: dict[Any, tuple[int, Any]] = {}
 
         def submit(actor: Any) -> None:
-            for index, job in queue:
-                in_flight[actor.run.remote(fn_ref, job)] = index, actor
-                return
+            if (item := queue.next()) is not None:
+                in_flight[actor.run.remote(fn_ref, item[1])] = item[0], actor
 
         for _ in range(2):  # two jobs queued per actor, so it starts the next as soon as one ends
             for actor in actors:
@@ -285,11 +346,13 @@ def _run_ray(fn: Callable, jobs: list, backend: Backend, finished: Callable[[int
             try:
                 result = pickle.loads(ray.get(ref))
             except ray.exceptions.RayTaskError as exc:
-                _reraise(index, jobs[index], exc.cause if isinstance(exc.cause, BaseException) else exc, exc)
+                _reraise(index, queue.job(index), exc.cause if isinstance(exc.cause, BaseException) else exc, exc)
             except ray.exceptions.RayError as exc:  # the actor died (e.g. a crash in native code)
-                _reraise(index, jobs[index], exc)
-            finished(index, result)
+                _reraise(index, queue.job(index), exc)
             submit(actor)
+            finished(index, result)
+            if queue.stopped():
+                break  # until() holds: the jobs still running are dropped (their actors killed below)
     finally:
         for actor in actors:
             ray.kill(actor)

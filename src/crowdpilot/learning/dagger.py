@@ -33,8 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import os
 import shutil
 import time
 from collections.abc import Callable
@@ -78,7 +76,7 @@ class DaggerConfig:
     # > 0: each iteration drives this long (s, frames at the car's dt) instead of a number of
     # episodes: episodes in seed order until the stored frames reach it, the last cut there, so a
     # policy that drives longer before a takeover is not given more frames to make mistakes on;
-    # episodes_per_iteration is then the size of the first batch sent to the workers
+    # episodes_per_iteration is then unused (episodes are drawn until the budget is met)
     seconds_per_iteration: float = 0.0
     # every iteration drives iteration 1's episodes (seeds: the same roads, people and scenarios), as
     # the robot re-drove its training roads; then data added per iteration compares policies on the
@@ -223,9 +221,10 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
 
     Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` (iteration 1's for every iteration
     with ``same_situations``) and scenario ``scenarios[k % n]``.
-    With a frame budget (bc's ``label_budget``, or ``seconds_per_iteration`` of driving) batches of
-    episodes are driven until the budget is met and the last episode is cut at it; which episodes
-    and frames are kept depends on the seeds alone, not on the batches or the workers.
+    With a frame budget (bc's ``label_budget``, or ``seconds_per_iteration`` of driving) episodes are
+    driven until those written in order meet the budget and the last is cut at it (the workers'
+    episodes beyond it are stopped); which episodes and frames are kept depends on the seeds alone,
+    not on the workers.
     """
     method = get_method(cfg.method)
     source = method.source.value
@@ -234,53 +233,55 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
     budget = frame_budget(cfg, iteration, world)
     if method.learner_drives and cfg.inference == "onnx":
         onnx_for(checkpoint)  # once here, not in every worker
-    workers = max(1, backend.workers or os.cpu_count() or 1)
     new_ids: list[str] = []
-    labelled, k = 0, 0
-    while (k < cfg.episodes_per_iteration) if budget is None else (labelled < budget):
-        if budget is None:
-            batch = cfg.episodes_per_iteration - k
-        elif k == 0:
-            batch = workers if method.name == "bc" else cfg.episodes_per_iteration
-        else:  # enough episodes of the mean length so far to meet the budget, a multiple of the workers
-            needed = math.ceil((budget - labelled) * k / max(labelled, 1))
-            batch = workers * math.ceil(needed / workers)
-        jobs = []
-        for _ in range(batch):
+    labelled = 0
+    jobs: list[CollectJob] = []  # drawn so far, by run_jobs index
+
+    def episodes():
+        """This iteration's episodes not yet stored, in seed order (as many as the budget takes)."""
+        nonlocal labelled
+        k = 0
+        while budget is not None or k < cfg.episodes_per_iteration:
             seed = cfg.seed + 1_000_000 * (1 if cfg.same_situations else iteration) + k
             scenario = scenarios[k % len(scenarios)].value
             k += 1
-            if (source, iteration, seed) in stored:
+            if (source, iteration, seed) in stored:  # a resumed iteration: stored in order, so a prefix
                 labelled += stored[(source, iteration, seed)]["n_frames"]
-            else:
-                jobs.append(CollectJob(str(checkpoint), cfg, iteration, seed, scenario, world, store.info["width"],
-                                       store.info["height"]))
-        pending: dict[int, tuple] = {}
-        written = 0
+                continue
+            if budget is not None and labelled >= budget:
+                return
+            jobs.append(CollectJob(str(checkpoint), cfg, iteration, seed, scenario, world, store.info["width"],
+                                   store.info["height"]))
+            yield jobs[-1]
 
-        def write_in_order(index: int, result: tuple, jobs=jobs, pending=pending) -> None:
-            nonlocal written, labelled
-            pending[index] = result
-            while written in pending:
-                frames, images, final = pending.pop(written)
-                job = jobs[written]
-                written += 1
-                n = len(frames) if budget is None else min(len(frames), budget - labelled)
-                if n <= 0:
-                    continue
-                labelled += n
-                cut = n < len(frames)
-                with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed) as w:
-                    for i in range(n):
-                        w.add(frames[i], {c: images[c][i] for c in CAMERAS})
-                    new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
-                                            interventions=sum(f.intervention for f in frames[:n]),
-                                            ended_by_takeover=final["ended_by_takeover"] and not cut,
-                                            method=method.name, truncated_at_budget=cut))
-                if on_episode:
-                    on_episode()
+    pending: dict[int, tuple] = {}
+    written = 0
 
-        run_jobs(run_collect_job, jobs, backend, on_result=write_in_order)
+    def write_in_order(index: int, result: tuple) -> None:
+        nonlocal written, labelled
+        pending[index] = result
+        while written in pending:
+            frames, images, final = pending.pop(written)
+            job = jobs[written]
+            written += 1
+            n = len(frames) if budget is None else min(len(frames), budget - labelled)
+            if n <= 0:
+                continue
+            labelled += n
+            cut = n < len(frames)
+            with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed) as w:
+                for i in range(n):
+                    w.add(frames[i], {c: images[c][i] for c in CAMERAS})
+                new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
+                                        interventions=sum(f.intervention for f in frames[:n]),
+                                        ended_by_takeover=final["ended_by_takeover"] and not cut,
+                                        method=method.name, truncated_at_budget=cut))
+            if on_episode:
+                on_episode()
+
+    # with a budget, episodes are driven until the ones written in order meet it (the last cut there)
+    run_jobs(run_collect_job, episodes(), backend, on_result=write_in_order,
+             until=None if budget is None else (lambda: labelled >= budget))
     return new_ids
 
 
