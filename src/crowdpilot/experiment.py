@@ -108,10 +108,16 @@ class ExperimentConfig:
     # confronting and crossing went 7, 13, 9, 8 of 24; with the agreements they fall 873, 686, 578,
     # 514, the driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and
     # success 7, 8, 9, 12 of 24 (another draw, all seeds 1: 5, 9, 10, 9; ratios 1.00, 0.65, 0.98;
-    # README, 2026-12-17). Their samples cost ~10 s of caching a fine-tuning
+    # README, 2026-12-17). Their samples cost ~10 s of caching a fine-tuning.
+    # The learner drives the encounters (confronting, following, crossing and mixed routes; path
+    # following is the stretches between): over all five, a fifth of the episodes met nobody and an
+    # iteration had 2-9 takeovers; on the encounters 8-16, falling in both draws (12, 9, 9 and 16,
+    # 13, 8), and success on confronting and crossing 7, 10, 8, 12 and 5, 12, 11, 14 of 24 (policy 3
+    # against behaviour cloning +7 / -2 and +9 / -0, McNemar p = 0.18 and 0.004; README, 2026-12-17)
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="warm_start",
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
+        scenarios=("confronting", "pedestrian_following", "crossing", "mixed"),
         train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=3))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
