@@ -132,6 +132,9 @@ def run_jobs(fn: Callable[[J], R], jobs: Iterable[J], backend: Backend = Backend
     return [results.get(index) for index in range(queue.drawn)]
 
 
+_NO_JOB = object()
+
+
 class _Queue:
     """The jobs, drawn one at a time in order (``next()``: (index, job), or None once they are
     exhausted or ``until()`` holds); ``job(index)`` names a drawn one for an error."""
@@ -141,21 +144,17 @@ class _Queue:
         self._jobs = iter(jobs)
         self._until = until
         self._drawn: list[Any] = []
-        self._peeked: list[Any] = []
-        self._done = False
+        self._ahead: Any = _NO_JOB  # the job drawn ahead by empty(), handed out by next()
 
     @property
     def drawn(self) -> int:
         return len(self._drawn)
 
     def empty(self) -> bool:
-        """Whether there is no job at all (drawn ahead and kept for ``next()``)."""
-        if not self._peeked and not self._done:
-            try:
-                self._peeked.append(next(self._jobs))
-            except StopIteration:
-                self._done = True
-        return not self._peeked
+        """Whether there is no job left (one is drawn ahead and kept for ``next()``)."""
+        if self._ahead is _NO_JOB:
+            self._ahead = next(self._jobs, _NO_JOB)
+        return self._ahead is _NO_JOB
 
     def stopped(self) -> bool:
         """Whether ``until()`` holds."""
@@ -166,7 +165,7 @@ class _Queue:
             return None
         if self.empty():
             return None
-        job = self._peeked.pop()
+        job, self._ahead = self._ahead, _NO_JOB
         self._drawn.append(job)
         return len(self._drawn) - 1, job
 
