@@ -215,9 +215,11 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     from crowdpilot.experiment import open_run
 
     older = copy_with("older", lambda info: (info["config"]["policy"].pop("motion_gap"),
-                                             info["config"]["dagger"].pop("share_by")))
+                                             info["config"]["dagger"].pop("share_by"),
+                                             info["config"].pop("demo_noise")))
     run = open_run(older)
     assert run.cfg.policy.motion_gap == 0 and run.cfg.dagger.share_by == "weight" and run.done("evaluate")
+    assert not run.cfg.demo_noise.active
     # but a recorded value other than the default still differs
     changed = copy_with("changed", lambda info: info["config"]["dagger"].update(share_by="draw"))
     _one_line_error(resume(changed), "run.json", "another configuration", "config.dagger.share_by: 'draw' there")
@@ -229,6 +231,7 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     ("[evaluation]\nroads = [\"test-9\"]\n", ("evaluation.roads", "unknown region 'test-9'")),
     ("[evaluation]\nroads = [\"train-1\"]\n", ("evaluation.roads='train-1'", "never used for data")),
     ("baselines = [\"gail\"]\n", ("baselines='gail'",)),
+    ("[demo_noise]\nrate_per_s = -1\n", ("noise.rate_per_s=-1.0", "must not be negative")),
     ("demo_episodes = [\n", ("x.toml", "not valid TOML")),
 ])
 def test_a_bad_config_is_a_one_line_error_naming_it(tmp_path, capsys, monkeypatch, toml, fragments):

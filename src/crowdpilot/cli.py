@@ -60,7 +60,7 @@ def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrian
                       TimeElapsedColumn(), console=err, transient=True) as progress:
             task = progress.add_task(f"{scenario} in {region}, seed {seed}", total=None)
 
-            def on_frame(obs: dict, info: dict, action) -> None:
+            def on_frame(obs: dict, info: dict, action, executed) -> None:
                 progress.advance(task)
                 if writer is not None:
                     views = {k: obs[k] for k in ("left", "center", "right")} if cameras else None
@@ -131,10 +131,13 @@ def collect(
     height: int = typer.Option(96, help="camera image height, pixels"),
     workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
     ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    noise_rate: float = typer.Option(0.0, help="steering impulses per second injected while the expert "
+                                                "drives (labels stay the expert's; 0: none)"),
 ) -> None:
     """The expert drives and the store fills: demonstrations for behaviour cloning (Algorithm 1)."""
     from crowdpilot.data.collect import collect_expert
     from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.expert.noise import SteeringNoise
     from crowdpilot.sim.env import resolve_regions
     from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
     from crowdpilot.sim.scene import CameraRig
@@ -142,6 +145,7 @@ def collect(
 
     if episodes < 1:
         raise CrowdpilotError(f"--episodes {episodes}: must be at least 1")
+    noise = SteeringNoise(rate_per_s=noise_rate)
     chosen = [Scenario.parse(name.strip()) for name in scenarios.split(",") if name.strip()]
     region_list = resolve_regions([r.strip() for r in regions.split(",") if r.strip()])
     world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
@@ -151,7 +155,7 @@ def collect(
                   TimeElapsedColumn(), console=err, transient=True) as progress:
         task = progress.add_task(f"recording {episodes} expert episodes", total=None)
         ids = collect_expert(store, chosen, region_list, episodes, seed, world, rig,
-                             on_frame=lambda: progress.advance(task), backend=_backend(workers, ray))
+                             on_frame=lambda: progress.advance(task), backend=_backend(workers, ray), noise=noise)
     console.print(f"{len(ids)} new episodes ({episodes - len(ids)} already there) in {out}")
 
 

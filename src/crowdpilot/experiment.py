@@ -43,6 +43,7 @@ from crowdpilot.config import from_mapping, require
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
 from crowdpilot.evaluation.protocol import SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
+from crowdpilot.expert.noise import SteeringNoise
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.bc import TrainConfig
 from crowdpilot.learning.dagger import DaggerConfig
@@ -69,6 +70,8 @@ class ExperimentConfig:
     demo_episodes: int = 48
     demo_regions: tuple[str, ...] = ("train",)
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
+    # steering impulses while the expert demonstrates (expert.noise; the labels stay the expert's)
+    demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
     pedestrians: int = 12  # background walkers per episode, 0..20
     seed: int = 0
     # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
@@ -92,12 +95,16 @@ class ExperimentConfig:
     # the 128x96 demo of 2 x 28,672, 7 minutes, 24,576 and 5 attempts took 17.5 min (README)
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288))
     # each iteration the learner drives 5 minutes (episodes end at a takeover: with a number of
-    # episodes instead, a better policy drove more frames and D_h grew with it). Then the warm start
-    # is fine-tuned on everything so far: fine-tuning the last policy on what it got wrong swung its
-    # meta-controller from one kind of mistake to the other (crossing recalled on 4, 19, 5, 31, 4%
-    # of the next frames over five iterations; successes 32, 26, 37, 29, 37, 25 of 80). A fresh
-    # optimiser, the rate rising over the first tenth of the steps to 3e-4 (at 1e-3 D_h added went
-    # 1,007, 1,189, 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise.
+    # episodes instead, a better policy drove more frames and D_h grew with it). Then the last policy
+    # is fine-tuned on everything so far (Algorithm 2's pi_i from pi_{i-1}). Taught D_h alone that
+    # swung its meta-controller from one kind of mistake to the other (crossing recalled on 4, 19, 5,
+    # 31, 4% of the next frames over five iterations; successes 32, 26, 37, 29, 37, 25 of 80), so
+    # the warm start was fine-tuned instead; with the agreements taught and the encounters driven
+    # (below) the warm start's fine-tunings gave 7, 10, 8, 12 of 24 on confronting and crossing
+    # (27, 35, 28, 39 of 80 with 10 attempts a road), the last policy's 7, 10, 11, 13 (27, 35, 35,
+    # 40 of 80) and D_h 776, 693, 578 (README, 2026-12-18). A fresh optimiser each iteration, the
+    # rate rising over the first tenth of the steps to 3e-4 (at 1e-3 D_h added went 1,007, 1,189,
+    # 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise.
     # The iterations' samples carry half the loss (Intervention Weighted Regression's balance): merged
     # plainly, an iteration's ~1,100 frames beside 16,624 demonstrations barely moved the policy
     # (successes 32, 26, 37, 33 of 80; with half the loss 32, 43, 37, 34), and a fine-tuning of
@@ -115,7 +122,7 @@ class ExperimentConfig:
     # 13, 8), and success on confronting and crossing 7, 10, 8, 12 and 5, 12, 11, 14 of 24 (policy 3
     # against behaviour cloning +7 / -2 and +9 / -0, McNemar p = 0.18 and 0.004; README, 2026-12-17)
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="warm_start",
+        iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="previous",
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
         scenarios=("confronting", "pedestrian_following", "crossing", "mixed"),
         train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1)))
@@ -335,7 +342,7 @@ def stage_collect(ctx: Context) -> None:
             progress("expert frames", count[0], 0)
 
     collect_expert(store, [Scenario.parse(s) for s in cfg.demo_scenarios], resolve_regions(list(cfg.demo_regions)),
-                   cfg.demo_episodes, cfg.seed, cfg.world, on_frame=frame, backend=ctx.backend)
+                   cfg.demo_episodes, cfg.seed, cfg.world, on_frame=frame, backend=ctx.backend, noise=cfg.demo_noise)
     log(f"collect: {len(store.episode_ids())} demonstrations in {store.root}")
 
 

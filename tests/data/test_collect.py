@@ -72,3 +72,36 @@ def test_collect_and_data_info_commands(tmp_path):
     res = subprocess.run([*run, "data", "info", str(out)], capture_output=True, text=True)
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "ep-000000" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_injected_steering_noise_moves_the_car_and_leaves_the_expert_labels(tmp_path):
+    from crowdpilot.expert.noise import NoiseInjector, SteeringNoise
+
+    world = WorldConfig(scenario=ScenarioConfig(n_background=2))
+    noise = SteeringNoise(rate_per_s=0.5)
+    stores = {}
+    for name, n in (("clean", SteeringNoise()), ("noisy", noise)):
+        stores[name] = EpisodeStore.create(tmp_path / name, 32, 24)
+        collect_expert(stores[name], [Scenario.CONFRONTING], ["test-1"], 1, seed=4, world=world, noise=n)
+    clean, noisy = (stores[k].frames("ep-000000") for k in ("clean", "noisy"))
+    assert "noise" not in stores["clean"].meta("ep-000000")
+    assert stores["noisy"].meta("ep-000000")["noise"] == {"rate_per_s": 0.5, "duration_s": [0.5, 1.5],
+                                                          "peak_deg": [8.0, 20.0]}
+    label = noisy.column("expert_steer_deg").to_numpy()
+    executed = noisy.column("executed_steer_deg").to_numpy()
+    # what the car executed is the expert's action plus the seed's impulses, frame by frame
+    inject = NoiseInjector(noise, 4, dt_s=0.1, max_steer_deg=world.car.max_steer_deg)
+    expected = np.array([inject.offset_deg(t) for t in noisy.column("timestamp_s").to_numpy()])
+    assert (expected != 0).mean() > 0.2
+    np.testing.assert_allclose(executed - label, expected, atol=1e-4)
+    assert np.array_equal(noisy.column("executed_speed_mps").to_numpy(), noisy.column("expert_speed_mps").to_numpy())
+    # the expert answered the drift: its labels differ from the clean run's once the first impulse moved the car
+    first = int(np.flatnonzero(expected)[0])
+    n = min(clean.num_rows, noisy.num_rows)
+    assert np.array_equal(clean.column("expert_steer_deg").to_numpy()[:first + 1], label[:first + 1])
+    assert not np.allclose(clean.column("expert_steer_deg").to_numpy()[first + 1:n], label[first + 1:n])
+    # a noisy collection into the clean store is new episodes, not a resume of the clean ones; rerun, it resumes
+    for _ in range(2):
+        assert collect_expert(stores["clean"], [Scenario.CONFRONTING], ["test-1"], 1, seed=4, world=world,
+                              noise=noise) == (["ep-000001"] if _ == 0 else [])
+    assert stores["clean"].meta("ep-000001")["noise"]["rate_per_s"] == 0.5

@@ -1,13 +1,16 @@
 """Recording the expert's demonstrations into the store: the data collection of Algorithm 1.
 
-Each frame keeps the three images, the expert's action (also the executed one: the expert drives),
-``mu*`` as ``subtask_expert`` and the sim clock. Episodes are keyed by (source, scenario, seed):
+Each frame keeps the three images, the expert's action (also the executed one: the expert drives,
+unless steering noise is injected, :mod:`crowdpilot.expert.noise`),
+``mu*`` as ``subtask_expert`` and the sim clock. Episodes are keyed by (source, scenario, seed, noise):
 re-running a collection skips the episodes already stored, so an interrupted one resumes. Episodes
 are independent rollouts, driven in parallel like DAgger's (:mod:`crowdpilot.drive.parallel`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -15,6 +18,7 @@ import numpy as np
 
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
+from crowdpilot.expert.noise import SteeringNoise
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source
@@ -35,6 +39,7 @@ class DemoJob:
     regions: tuple[str, ...]
     world: WorldConfig
     camera: CameraRig
+    noise: SteeringNoise = SteeringNoise()
 
 
 def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict]:
@@ -46,37 +51,42 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
     frames: list[Frame] = []
     images: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
 
-    def record(obs: dict, info: dict, action) -> None:
+    def record(obs: dict, info: dict, action, executed) -> None:
         if action is None:
             return  # the last observation has no action to pair with
         t = info["state"].t_s
         frames.append(Frame(timestamp_s=t, speed_mps=float(obs["speed"][0]),
                             expert_steer_deg=action[0], expert_speed_mps=action[1],
-                            executed_steer_deg=action[0], executed_speed_mps=action[1],
+                            executed_steer_deg=executed[0], executed_speed_mps=executed[1],
                             driver=int(Driver.EXPERT), subtask_expert=int(info["subtask"]),
                             t_left_s=t, t_center_s=t, t_right_s=t))
         for c in CAMERAS:
             images[c].append(obs[c])
 
-    final = expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario})
+    final = expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario}, noise=job.noise)
     return frames, {c: np.stack(v) for c, v in images.items()}, {k: final[k] for k in ("region", "outcome", "metrics")}
 
 
 def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
                    seed: int = 0, world: WorldConfig = WorldConfig(), camera: CameraRig | None = None,
                    on_frame: Callable[[], None] | None = None, backend: Backend = Backend(kind="serial"),
-                   ) -> list[str]:
+                   noise: SteeringNoise = SteeringNoise()) -> list[str]:
     """Record ``episodes`` expert episodes, cycling through ``scenarios``; returns the new episode ids.
 
     Episode ``k`` uses scenario ``scenarios[k % len]`` and seed ``seed + k`` (which also draws its
-    region from ``regions``). The episodes are driven on ``backend`` and stored in episode order
-    as they finish (the same store whichever backend drove them); ``on_frame`` is called once per
-    stored frame.
+    region from ``regions``, and with ``noise`` active its steering impulses: the labels stay the
+    expert's, the executed steering is perturbed; the episode's metadata keeps ``noise``). The
+    episodes are driven on ``backend`` and stored in episode order as they finish (the same store
+    whichever backend drove them); ``on_frame`` is called once per stored frame.
     """
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
-    done = {(m.get("source"), m.get("scenario"), m.get("seed")) for m in map(store.meta, store.episode_ids())}
-    jobs = [DemoJob(scenarios[k % len(scenarios)].value, seed + k, tuple(regions), world, camera)
-            for k in range(episodes) if (SOURCE, scenarios[k % len(scenarios)].value, seed + k) not in done]
+    # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
+    tag = dataclasses.asdict(noise) if noise.active else None
+    done = {(m.get("source"), m.get("scenario"), m.get("seed"), json.dumps(m.get("noise"), sort_keys=True))
+            for m in map(store.meta, store.episode_ids())}
+    key = json.dumps(tag, sort_keys=True)  # tuples and the stored lists dump alike
+    jobs = [DemoJob(scenarios[k % len(scenarios)].value, seed + k, tuple(regions), world, camera, noise)
+            for k in range(episodes) if (SOURCE, scenarios[k % len(scenarios)].value, seed + k, key) not in done]
     new_ids: list[str] = []
     pending: dict[int, tuple] = {}
 
@@ -85,7 +95,8 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
         while len(new_ids) in pending:
             job = jobs[len(new_ids)]
             frames, images, final = pending.pop(len(new_ids))
-            with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed) as writer:
+            extra = {"noise": tag} if tag else {}
+            with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed, **extra) as writer:
                 for i, frame in enumerate(frames):
                     writer.add(frame, {c: images[c][i] for c in CAMERAS})
                     if on_frame:

@@ -8,28 +8,34 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from crowdpilot.expert.noise import NoiseInjector, SteeringNoise
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.sim.env import CampusEnv
 
-OnFrame = Callable[[dict, dict, "tuple[float, float] | None"], None]
+Action = tuple[float, float]
+OnFrame = Callable[[dict, dict, "Action | None", "Action | None"], None]
 
 
 def expert_episode(env: CampusEnv, expert: ScriptedExpert, seed: int, on_frame: OnFrame | None = None,
-                   options: dict | None = None) -> dict:
+                   options: dict | None = None, noise: SteeringNoise = SteeringNoise()) -> dict:
     """Drive one seeded episode with ``expert``; returns the final ``info`` (with ``metrics``).
-    ``options`` go to ``env.reset`` (e.g. ``{"scenario": "crossing"}``).
+    ``options`` go to ``env.reset`` (e.g. ``{"scenario": "crossing"}``); with ``noise`` active the
+    executed steering gets its impulses (:mod:`crowdpilot.expert.noise`, drawn from ``seed``).
 
-    ``on_frame(obs, info, action)`` sees every observation with the action chosen from it, and the
-    last observation (after the episode ended) with ``action=None``.
+    ``on_frame(obs, info, action, executed)`` sees every observation with the expert's action for
+    it and the action executed (the same without noise), and the last observation (after the
+    episode ended) with both ``None``.
     """
     expert.reset()
     obs, info = env.reset(seed=seed, options=options)
+    inject = NoiseInjector(noise, seed, expert.car.dt_s, expert.car.max_steer_deg) if noise.active else None
     while True:
         action = expert.act(info["state"])
+        executed = inject(info["state"].t_s, action) if inject else action
         if on_frame:
-            on_frame(obs, info, action)
-        obs, _, terminated, truncated, info = env.step(action)
+            on_frame(obs, info, action, executed)
+        obs, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             if on_frame:
-                on_frame(obs, info, None)
+                on_frame(obs, info, None, None)
             return info

@@ -95,7 +95,7 @@ def run_parts_job(job: PartsJob) -> tuple[np.ndarray, np.ndarray]:
     parts: list[np.ndarray] = []
     step = [0]
 
-    def record(obs: dict, info: dict, action) -> None:
+    def record(obs: dict, info: dict, action, executed) -> None:
         step[0] += 1
         if action is None or (step[0] - 1) % job.every:
             return
