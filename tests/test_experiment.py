@@ -216,7 +216,8 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
 
     older = copy_with("older", lambda info: (info["config"]["policy"].pop("motion_gap"),
                                              info["config"]["dagger"].pop("share_by"),
-                                             info["config"].pop("demo_noise")))
+                                             info["config"].pop("demo_noise"),
+                                             info["config"]["evaluation"].pop("side_by_side")))
     run = open_run(older)
     assert run.cfg.policy.motion_gap == 0 and run.cfg.dagger.share_by == "weight" and run.done("evaluate")
     assert not run.cfg.demo_noise.active
@@ -232,6 +233,7 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     ("[evaluation]\nroads = [\"train-1\"]\n", ("evaluation.roads='train-1'", "never used for data")),
     ("baselines = [\"gail\"]\n", ("baselines='gail'",)),
     ("[demo_noise]\nrate_per_s = -1\n", ("noise.rate_per_s=-1.0", "must not be negative")),
+    ("[evaluation]\nside_by_side = 0\n", ("evaluation.side_by_side=0", "at least 1")),
     ("demo_episodes = [\n", ("x.toml", "not valid TOML")),
 ])
 def test_a_bad_config_is_a_one_line_error_naming_it(tmp_path, capsys, monkeypatch, toml, fragments):

@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import pytest
 from helpers import StraightLearner, person_ahead
@@ -103,10 +104,14 @@ def test_backends_give_identical_results_and_an_interrupted_evaluation_resumes(t
     cfg = ProtocolConfig(roads=("test-1", "test-3"), attempts=1, scenarios=("crossing", "path_following"))
     policies = [("policy-000", 0, str(tiny_checkpoint))]
     runs = {}
-    for kind in ("serial", "local"):
-        runs[kind] = evaluate_policies(policies, tmp_path / kind, cfg, WORLD, Backend(kind=kind, workers=2))
-    assert runs["serial"]["attempts"] == runs["local"]["attempts"]
+    # one attempt a job in this process; two side by side (one batch a step) on each of two workers;
+    # all four side by side in one job
+    for name, kind, n in (("serial", "serial", 1), ("local", "local", 2), ("batch", "serial", 4)):
+        runs[name] = evaluate_policies(policies, tmp_path / name, replace(cfg, side_by_side=n), WORLD,
+                                       Backend(kind=kind, workers=2))
+    assert runs["serial"]["attempts"] == runs["local"]["attempts"] == runs["batch"]["attempts"]
     assert len(runs["serial"]["attempts"]) == 4
+    assert len({(a["duration_s"], a["outcome"]) for a in runs["serial"]["attempts"]}) > 1
     clips = json.loads((tmp_path / "serial" / "clips.json").read_text())["clips"]
     assert len(clips) == 1 and (tmp_path / "serial" / clips[0]["file"]).stat().st_size > 1000
     # cut the log inside its last line, as a kill would: that attempt runs again, the others not
@@ -114,8 +119,8 @@ def test_backends_give_identical_results_and_an_interrupted_evaluation_resumes(t
     lines = log.read_text().splitlines()
     log.write_text("\n".join(lines[:2]) + "\n" + lines[2][:40])
     progress = []
-    again = evaluate_policies(policies, tmp_path / "serial", cfg, WORLD, Backend(kind="serial"),
-                              on_attempt=lambda done, total: progress.append((done, total)))
+    again = evaluate_policies(policies, tmp_path / "serial", replace(cfg, side_by_side=3), WORLD,
+                              Backend(kind="serial"), on_attempt=lambda done, total: progress.append((done, total)))
     assert progress[0] == (2, 4) and progress[-1] == (4, 4)
     assert again["attempts"] == runs["serial"]["attempts"]
 
@@ -131,3 +136,15 @@ def test_ray_backend_gives_the_same_attempts(tiny_checkpoint, tmp_path):
     ray = evaluate_policies(policies, tmp_path / "ray", cfg, WORLD, Backend(kind="ray", ray_address="local", workers=2),
                             clips=False)
     assert serial["attempts"] == ray["attempts"]
+
+
+def test_attempts_are_grouped_by_policy_in_plan_order():
+    from crowdpilot.evaluation.protocol import attempt_groups
+
+    cfg = ProtocolConfig(roads=("test-1",), attempts=3, scenarios=("crossing",))
+    jobs = plan_attempts([("policy-000", 0, "a.pt"), ("policy-001", 1, "b.pt")], cfg)
+    groups = attempt_groups(jobs, 2)
+    assert [[(j.policy, j.attempt) for j in g] for g in groups] == [
+        [("policy-000", 0), ("policy-000", 1)], [("policy-000", 2)], [("policy-001", 0), ("policy-001", 1)],
+        [("policy-001", 2)]]
+    assert [j for g in attempt_groups(jobs, 8) for j in g] == jobs and len(attempt_groups(jobs, 8)) == 2

@@ -56,3 +56,31 @@ def test_onnx_runtime_agrees_with_pytorch(tmp_path):
     for a, b in zip(ref, got, strict=True):
         assert a.shape == b.shape
         assert abs(a - b).max() < 1e-5
+
+
+@pytest.mark.parametrize("motion_gap", [0, 2])
+def test_a_batch_under_onnx_runtime_gives_each_frame_the_bytes_it_gets_alone(tmp_path, motion_gap):
+    import numpy as np
+
+    from crowdpilot.labels import SubTask
+    from crowdpilot.policy.export import OnnxPolicy, _Probabilities
+
+    torch.manual_seed(2)
+    cfg = dataclasses.replace(SMALL, motion_gap=motion_gap)
+    m = HierarchicalPolicy(cfg).eval()
+    policy = OnnxPolicy(export_onnx(m, tmp_path / "p.onnx"), cfg.bins, motion_gap=motion_gap)
+    assert policy.session.get_inputs()[0].shape[0] != 1  # the batch size is free
+    inputs = np.random.default_rng(0).integers(0, 256, (5, 48, 64, cfg.input_channels), dtype=np.uint8)
+    subtasks = [None, SubTask.CROSSING, None, SubTask.CONFRONTING, None]
+    batched = policy.decide_batch(inputs, subtasks)
+    alone = [policy.decide_batch(inputs[i:i + 1], [g])[0] for i, g in enumerate(subtasks)]
+    assert batched == alone  # every probability, bit for bit
+    assert batched[1].subtask == SubTask(int(np.argmax(batched[1].meta_probs)))  # mu's own choice is kept
+    assert len({b.meta_probs for b in batched}) == 5
+    # an export from before the batch was free (fixed at 1) still runs, a frame at a time, alike
+    example = torch.zeros(1, 48, 64, cfg.input_channels, dtype=torch.uint8)
+    torch.onnx.export(_Probabilities(m).eval(), (example,), dynamo=True, input_names=["frames"],
+                      output_names=["meta", "steer", "speed"], verbose=False).save(str(tmp_path / "old.onnx"))
+    old = OnnxPolicy(tmp_path / "old.onnx", cfg.bins, motion_gap=motion_gap)
+    assert old.session.get_inputs()[0].shape[0] == 1
+    assert old.decide_batch(inputs, subtasks) == batched

@@ -22,9 +22,9 @@ and such steps are recorded as driven by the expert, not as interventions).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -68,16 +68,20 @@ class Tick:
 Learner = Callable[[Any, SubTask | None], PolicyOutput]
 
 
-def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | None = None,
-                  cfg: DriveConfig = DriveConfig(), on_tick: Callable[[Tick], None] | None = None,
-                  options: dict | None = None) -> dict:
-    """Run one episode; returns the final info, with ``interventions``, ``ended_by_takeover`` and
-    ``takeover_reasons`` (the gate's reason for each intervention, in order)."""
+# what the loop asks the learner each step: the centre frame, and mu* when collecting (assisted) else None
+Query = tuple[Any, SubTask | None]
+
+
+def drive_steps(env, seed: int, expert: ScriptedExpert, learner_drives: bool = True,
+                cfg: DriveConfig = DriveConfig(), on_tick: Callable[[Tick], None] | None = None,
+                options: dict | None = None) -> Generator[Query, PolicyOutput, dict]:
+    """One episode as a generator: it yields each :data:`Query` the learner must answer and is sent
+    the learner's :class:`PolicyOutput`; its return value is :func:`drive_episode`'s. Without
+    ``learner_drives`` (the expert alone) it asks nothing. Several episodes run this way side by
+    side (:func:`drive_side_by_side`) let one batched forward pass answer them all."""
     expert.reset()
-    if hasattr(learner, "reset"):
-        learner.reset()  # a learner that keeps earlier frames (policy.runtime.FrameHistory) starts afresh
     obs, info = env.reset(seed=seed, options=options)
-    driver = Driver.LEARNER if learner is not None else Driver.EXPERT
+    driver = Driver.LEARNER if learner_drives else Driver.EXPERT
     expert_until = -1.0
     reasons: list[str] = []
     index = 0
@@ -87,10 +91,10 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
         mu_star = info["subtask"]
         expert_action = expert.act(state)
         out, disagrees, intervention = None, False, False
-        if learner is not None:
+        if learner_drives:
             # one forward pass: mu's choice, and the action of mu*'s head (mu's own when they agree)
             # or, unassisted, of the head mu chose
-            out = learner(obs["center"], mu_star if cfg.assist_subtask else None)
+            out = yield obs["center"], (mu_star if cfg.assist_subtask else None)
             disagrees = out.subtask != mu_star
         if driver is Driver.LEARNER and cfg.gate:
             verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)
@@ -109,6 +113,67 @@ def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | Non
         restart = intervention and cfg.takeover == "restart"
         if restart or terminated or truncated:
             return dict(info, interventions=len(reasons), ended_by_takeover=restart, takeover_reasons=reasons)
-        if driver is Driver.EXPERT and learner is not None and info["state"].t_s >= expert_until:
+        if driver is Driver.EXPERT and learner_drives and info["state"].t_s >= expert_until:
             driver = Driver.LEARNER
             expert.reset()
+
+
+def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | None = None,
+                  cfg: DriveConfig = DriveConfig(), on_tick: Callable[[Tick], None] | None = None,
+                  options: dict | None = None) -> dict:
+    """Run one episode; returns the final info, with ``interventions``, ``ended_by_takeover`` and
+    ``takeover_reasons`` (the gate's reason for each intervention, in order)."""
+    return answer_steps(drive_steps(env, seed, expert, learner is not None, cfg, on_tick, options), learner)
+
+
+def answer_steps(steps: Generator[Query, PolicyOutput, dict], learner: Learner | None) -> dict:
+    """Run an episode generator (:func:`drive_steps`, or one that yields from it) to its end with
+    ``learner`` answering each query; returns its value. A learner with ``reset()`` is reset first
+    (one that keeps earlier frames, ``policy.runtime.FrameHistory``, starts afresh)."""
+    if hasattr(learner, "reset"):
+        learner.reset()
+    try:
+        query = next(steps)
+        while True:
+            query = steps.send(learner(*query))
+    except StopIteration as end:
+        return end.value
+
+
+class BatchLearner(Protocol):
+    """A learner that answers several episodes' queries in one forward pass (``policy.runtime``'s
+    and ``policy.export``'s policies): ``decide_batch(inputs, subtasks)`` with the inputs stacked
+    (B, H, W, C) uint8, each frame already joined with its earlier one by that episode's
+    ``FrameHistory(motion_gap)``."""
+
+    motion_gap: int
+
+    def decide_batch(self, inputs: np.ndarray, subtasks: Sequence[SubTask | None]) -> list[PolicyOutput]: ...
+
+
+def drive_side_by_side(episodes: Sequence[Generator[Query, PolicyOutput, dict]], learner: BatchLearner) -> list[dict]:
+    """Run :func:`drive_steps` episodes in lockstep, each step's queries of those still running
+    answered by one ``learner.decide_batch``; returns their final infos in order. Each episode has
+    its own env and frame history, so it ends as it would alone, and with a learner whose batched
+    answers equal its single ones (ONNX Runtime's, tested) so does every step."""
+    from crowdpilot.policy.runtime import FrameHistory
+
+    finals: dict[int, dict] = {}
+    histories = [FrameHistory(learner.motion_gap) for _ in episodes]
+    queries: dict[int, Query] = {}
+    for i, steps in enumerate(episodes):
+        try:
+            queries[i] = next(steps)
+        except StopIteration as end:
+            finals[i] = end.value
+    while queries:
+        running = sorted(queries)
+        inputs = np.stack([histories[i](queries[i][0]) for i in running])
+        answers = learner.decide_batch(inputs, [queries[i][1] for i in running])
+        for i, answer in zip(running, answers, strict=True):
+            try:
+                queries[i] = episodes[i].send(answer)
+            except StopIteration as end:
+                finals[i] = end.value
+                del queries[i]
+    return [finals[i] for i in range(len(episodes))]

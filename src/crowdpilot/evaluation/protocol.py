@@ -21,22 +21,25 @@ sub-task shows as the mistake it leads to.
   surface distance, time inside intimate and personal space, lateral deviation, jerk), cut at the
   takeover.
 
-Every attempt is one job, fully determined by (policy, road, scenario, attempt): its seed is
+Every attempt is fully determined by (policy, road, scenario, attempt): its seed is
 ``seed + 1000 * road_index + attempt`` — the same people for every policy — so results do not depend
-on which backend (:mod:`crowdpilot.drive.parallel`) or how many workers ran them. Finished attempts
-are appended to ``attempts.jsonl`` as they arrive; a rerun skips them, so an interrupted evaluation
-resumes.
+on which backend (:mod:`crowdpilot.drive.parallel`) or how many workers ran them. A job is up to
+``side_by_side`` consecutive attempts of one policy, which its worker drives in lockstep, each in
+its own env, their frames inferred as one batch (:func:`~crowdpilot.drive.loop.drive_side_by_side`):
+the policy's weights are read once per step instead of once per attempt, and under ONNX Runtime an
+attempt's result does not depend on the others beside it (tested). Finished attempts are appended
+to ``attempts.jsonl`` as their jobs finish; a rerun skips them, so an interrupted evaluation resumes.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from crowdpilot.config import require
-from crowdpilot.drive.loop import DriveConfig, Tick, drive_episode
+from crowdpilot.drive.loop import DriveConfig, Query, Tick, answer_steps, drive_side_by_side, drive_steps
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
 from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS
@@ -60,6 +63,10 @@ class ProtocolConfig:
     walking_speed_mps: float = 1.3
     clips_per_policy: int = 1  # the first attempt of the first success scenario on the first road
     inference: str = "onnx"  # a runtime of crowdpilot.policy.runtime: onnx, torch, torch-bf16, torch-compile
+    # attempts a worker drives side by side, one batched forward pass a step: the demo's 192
+    # attempts on 2 cores took 211 s one at a time, 187 s with 4, 161 s with 8, 191 s with 16 (a
+    # job lasts as long as its longest attempt), the same attempts byte for byte (README)
+    side_by_side: int = 8
 
     def __post_init__(self) -> None:
         require(self.attempts >= 1, "evaluation.attempts", self.attempts, "at least 1")
@@ -71,6 +78,7 @@ class ProtocolConfig:
         require(self.inference in INFERENCE, "evaluation.inference", self.inference,
                 f"one of {', '.join(INFERENCE)}")
         require(self.clips_per_policy >= 0, "evaluation.clips_per_policy", self.clips_per_policy, "at least 0")
+        require(self.side_by_side >= 1, "evaluation.side_by_side", self.side_by_side, "at least 1")
 
     def resolved_roads(self) -> tuple[str, ...]:
         from crowdpilot.sim.env import resolve_regions
@@ -135,19 +143,30 @@ class _ClipRecorder:
 UNASSISTED = DriveConfig(takeover="restart", assist_subtask=False)
 
 
-def run_attempt(job: Attempt) -> dict:
-    """Drive one attempt in this worker (its env and policy cached); returns its record."""
+def run_attempts(jobs: tuple[Attempt, ...]) -> list[dict]:
+    """Drive attempts of one policy side by side in this worker (its envs, one per slot, and the
+    policy cached); returns their records in order."""
+    job = jobs[0]
     learner, cfg = worker_cache(("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.inference),
                                 lambda: load_driver(job.checkpoint, job.inference))
-    # the policy sees the centre camera alone; a clip shows all three
-    cameras = ("left", "center", "right") if job.clip else ("center",)
-    env = worker_cache(("env", job.world, cfg.image_width, cfg.image_height, cameras),
-                       lambda: _env(job.world, cfg.image_width, cfg.image_height, cameras))
-    return drive_attempt(env, learner, job)
+    steps = []
+    for slot, job in enumerate(jobs):
+        # the policy sees the centre camera alone; a clip shows all three
+        cameras = ("left", "center", "right") if job.clip else ("center",)
+        env = worker_cache(("env", job.world, cfg.image_width, cfg.image_height, cameras, slot),
+                           lambda job=job, cameras=cameras: _env(job.world, cfg.image_width, cfg.image_height, cameras))
+        steps.append(attempt_steps(env, job))
+    return drive_side_by_side(steps, learner)
 
 
 def drive_attempt(env, learner, job: Attempt) -> dict:
     """One attempt of ``learner`` in ``env`` with the scripted expert watching (see the module docstring)."""
+    return answer_steps(attempt_steps(env, job), learner)
+
+
+def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
+    """One attempt as a drive-loop generator (:func:`~crowdpilot.drive.loop.drive_steps`): it yields
+    the learner's queries and returns the attempt's record."""
     from crowdpilot.expert.scripted import ScriptedExpert
 
     expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
@@ -161,8 +180,8 @@ def drive_attempt(env, learner, job: Attempt) -> dict:
             clip(tick)
 
     try:
-        final = drive_episode(env, job.seed, expert, learner, UNASSISTED, on_tick,
-                              options={"scenario": job.scenario, "region": job.road, "layout_seed": job.layout_seed})
+        final = yield from drive_steps(env, job.seed, expert, True, UNASSISTED, on_tick, options={
+            "scenario": job.scenario, "region": job.road, "layout_seed": job.layout_seed})
     finally:
         if clip:
             clip.close()
@@ -226,20 +245,22 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
                 raise RunError(f"{log}: line {n} is not valid JSON") from None
             done[(rec["policy"], rec["road"], rec["scenario"], rec["attempt"])] = rec
     todo = [j for j in jobs if j.key not in done or (j.clip and not Path(j.clip).exists())]
+    groups = attempt_groups(todo, cfg.side_by_side)
     finished = len(jobs) - len(todo)
     if on_attempt:
         on_attempt(finished, len(jobs))
     with log.open("a") as f:
-        def record(index: int, rec: dict) -> None:
+        def record(index: int, recs: list[dict]) -> None:
             nonlocal finished
-            f.write(json.dumps(rec) + "\n")
+            for job, rec in zip(groups[index], recs, strict=True):
+                f.write(json.dumps(rec) + "\n")
+                done[job.key] = rec
             f.flush()
-            done[todo[index].key] = rec
-            finished += 1
+            finished += len(recs)
             if on_attempt:
                 on_attempt(finished, len(jobs))
 
-        run_jobs(run_attempt, todo, backend, on_result=record)
+        run_jobs(run_attempts, groups, backend, on_result=record)
     evaluation = {"format_version": FORMAT_VERSION, "policies": [p[0] for p in policies],
                   "roads": list(cfg.resolved_roads()), "walking_speed_mps": cfg.walking_speed_mps,
                   "config": asdict(cfg), "attempts": [done[j.key] for j in jobs]}
@@ -251,6 +272,19 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
              "caption": f"{j.policy} on {j.road}, {j.scenario} attempt {j.attempt}: {done[j.key]['outcome']}"}
             for j in jobs if j.clip]}, indent=1))
     return evaluation
+
+
+def attempt_groups(jobs: Sequence[Attempt], size: int) -> list[tuple[Attempt, ...]]:
+    """``jobs`` in order, cut into runs of at most ``size`` consecutive attempts of one policy
+    (checkpoint and runtime)."""
+    groups: list[list[Attempt]] = []
+    for job in jobs:
+        last = groups[-1] if groups else None
+        if last and len(last) < size and (last[0].checkpoint, last[0].inference) == (job.checkpoint, job.inference):
+            last.append(job)
+        else:
+            groups.append([job])
+    return [tuple(g) for g in groups]
 
 
 def success_table(evaluation: dict) -> dict[str, dict[str, dict[str, int]]]:

@@ -1,9 +1,12 @@
 """Deployment export: the policy as an ONNX model for ONNX Runtime (the robot's Jetson or a CPU).
 
-The exported graph takes one raw centre-camera frame, uint8 (1, H, W, 3) (with ``motion_gap``,
-(1, H, W, 6): the current image and the earlier one, as ``runtime.FrameHistory`` joins them), and returns the three
-probability tensors: meta (1, 4), steer (1, 4, n_steer), speed (1, 4, n_speed); decoding (choose
-g, then the action) stays in Python, as in :func:`crowdpilot.policy.model.act`.
+The exported graph takes raw centre-camera frames, uint8 (B, H, W, 3) (with ``motion_gap``,
+(B, H, W, 6): the current image and the earlier one, as ``runtime.FrameHistory`` joins them), and
+returns the three probability tensors: meta (B, 4), steer (B, 4, n_steer), speed (B, 4, n_speed);
+decoding (choose g, then the action) stays in Python, as in :func:`crowdpilot.policy.model.act`.
+The batch size B is free (exports before 2026-12-18 fixed it at 1; they still run, a frame at a
+time): the robot runs B = 1, the evaluation's side-by-side attempts B > 1, and ONNX Runtime gives
+each frame of a batch the same bytes as alone (tested), so batching changes no result.
 """
 
 from __future__ import annotations
@@ -34,9 +37,10 @@ def export_onnx(model: HierarchicalPolicy, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     model.eval()
     cfg = model.cfg
-    example = torch.zeros(1, cfg.image_height, cfg.image_width, cfg.input_channels, dtype=torch.uint8)
+    example = torch.zeros(2, cfg.image_height, cfg.image_width, cfg.input_channels, dtype=torch.uint8)
     program = torch.onnx.export(_Probabilities(model).eval(), (example,), dynamo=True, input_names=["frames"],
-                                output_names=["meta", "steer", "speed"], verbose=False)
+                                output_names=["meta", "steer", "speed"], verbose=False,
+                                dynamic_shapes={"frames": {0: torch.export.Dim("batch", min=1, max=1024)}})
     program.save(str(path))
     return path
 
@@ -79,8 +83,9 @@ class OnnxPolicy:
         from crowdpilot.policy.runtime import FrameHistory
 
         self.session = onnx_session(path, threads)
-        self.bins, self.decode = bins, decode
+        self.bins, self.decode, self.motion_gap = bins, decode, motion_gap
         self.history = FrameHistory(motion_gap)
+        self._one_at_a_time = self.session.get_inputs()[0].shape[0] == 1  # an export with the batch fixed at 1
 
     def reset(self) -> None:
         self.history.reset()
@@ -90,3 +95,16 @@ class OnnxPolicy:
 
         meta, steer, speed = onnx_probabilities(self.session, np.ascontiguousarray(self.history(frame)))
         return decide(meta[0], steer[0], speed[0], self.bins, self.decode, subtask)
+
+    def decide_batch(self, inputs: np.ndarray, subtasks) -> list:
+        """Decisions for a stack of inputs (B, H, W, C) uint8 (frames joined with their earlier ones
+        already), ``subtasks[i]`` acting for frame i as ``subtask`` does in ``__call__``."""
+        from crowdpilot.policy.model import decide
+
+        inputs = np.ascontiguousarray(inputs)
+        if self._one_at_a_time:
+            parts = [self.session.run(None, {"frames": inputs[i:i + 1]}) for i in range(len(inputs))]
+            meta, steer, speed = (np.concatenate([p[k] for p in parts]) for k in range(3))
+        else:
+            meta, steer, speed = self.session.run(None, {"frames": inputs})
+        return [decide(meta[i], steer[i], speed[i], self.bins, self.decode, g) for i, g in enumerate(subtasks)]

@@ -145,6 +145,7 @@ class TorchPolicy:
             raise ValueError(f"unknown PyTorch runtime {runtime!r} (known: {', '.join(INFERENCE[1:])})")
         model = model.eval()
         self.bins, self.decode, self.runtime = model.cfg.bins, decode, runtime
+        self.motion_gap = model.cfg.motion_gap
         self.history = FrameHistory(model.cfg.motion_gap)
         self.autocast = runtime == "torch-compile" and cpu_has_bf16()
         if runtime == "torch-bf16":
@@ -172,6 +173,14 @@ class TorchPolicy:
         frame = self.history(frame)
         meta, steer, speed = self.probabilities(torch.as_tensor(np.ascontiguousarray(frame)).unsqueeze(0))
         return decide(meta[0].numpy(), steer[0].numpy(), speed[0].numpy(), self.bins, self.decode, subtask)
+
+    def decide_batch(self, inputs: np.ndarray, subtasks) -> list:
+        """Decisions for a stack of inputs (B, H, W, C) uint8 (frames joined with their earlier ones
+        already); a batch may differ from single frames in the last bits (oneDNN picks kernels by
+        batch size), unlike ONNX Runtime's."""
+        meta, steer, speed = self.probabilities(torch.as_tensor(np.ascontiguousarray(inputs)))
+        return [decide(meta[i].numpy(), steer[i].numpy(), speed[i].numpy(), self.bins, self.decode, g)
+                for i, g in enumerate(subtasks)]
 
 
 def load_driver(checkpoint: str | Path, inference: str = "onnx"):
