@@ -247,8 +247,9 @@ def train(
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
                TimeElapsedColumn())
     with Progress(*columns, console=err, transient=True) as progress:
-        task = progress.add_task("decoding and caching features", total=len(episodes))
-        samples = cache_samples(store, episodes, model, augment, seed=seed, on_episode=lambda: progress.advance(task))
+        task = progress.add_task("decoding and augmenting", total=len(episodes))
+        samples = cache_samples(store, episodes, model, augment, seed=seed, lazy=True,
+                                on_episode=lambda: progress.advance(task))
         steps = (len(samples) + train_cfg.batch_size - 1) // train_cfg.batch_size
         task = progress.add_task(f"training on {len(samples)} samples", total=steps * epochs)
         rows = train_bc(model, samples, out, train_cfg, store.fingerprint(episodes),

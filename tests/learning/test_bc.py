@@ -223,3 +223,63 @@ def test_float32_training_runs_the_convolutions_as_matmuls(store, tmp_path, monk
         assert all("forward" not in vars(m) for m in load_checkpoint(tmp_path / f"{matmul}.pt")[0].modules())
     for key in ("meta_ce", "action_ce"):
         assert logs[True][key] == pytest.approx(logs[False][key], rel=1e-3)
+
+
+def test_lazy_features_are_the_eager_ones_computed_only_for_the_rows_drawn(store, tmp_path):
+    from crowdpilot.learning.dataset import CachedSamples, LazyFeatures
+
+    model = new_policy(CFG, seed=3)
+    augment = AugmentConfig(side_cameras=False, flip=True, photometric=0.3)
+    eager = [cache_samples(store, [ep], model, augment, seed=5) for ep in store.episode_ids()]
+    lazy = [cache_samples(store, [ep], model, augment, seed=5, lazy=True) for ep in store.episode_ids()]
+    assert isinstance(lazy[0].features, LazyFeatures) and lazy[0].features.computed == 0
+    joined, reference = CachedSamples.concat(lazy), CachedSamples.concat(eager)
+    assert joined.features.shape == reference.features.shape and len(joined) == 4 * 40 * 2
+    for field in ("subtask", "steer_deg", "speed_mps", "weight", "meta_weight"):
+        assert torch.equal(getattr(joined, field), getattr(reference, field))
+    rows = torch.tensor([3, 79, 80, 81, 200, 3, 319])  # across episodes, one row twice
+    assert torch.equal(joined.features[rows], reference.features[rows])
+    assert joined.features.computed == 6
+    assert lazy[0].features.computed == 2 and lazy[1].features.computed == 2  # the parts keep what was computed
+    again = CachedSamples.concat(lazy[1:])  # rows computed through one join serve another
+    assert again.features.computed == 4 and torch.equal(again.features[torch.arange(160)], reference.features[80:240])
+    with pytest.raises(ValueError, match="lazily and eagerly"):
+        CachedSamples.concat([lazy[0], eager[1]])
+    # training on a drawn subset reads the same features, so gives the same weights, and computes only what it drew
+    weights = []
+    for name, samples in (("eager", reference), ("lazy", CachedSamples.concat(
+            [cache_samples(store, [ep], model, augment, seed=5, lazy=True) for ep in store.episode_ids()]))):
+        m = new_policy(CFG, seed=3)
+        train_bc(m, samples, tmp_path / f"{name}.pt", TrainConfig(epochs=2, seed=3, samples_per_epoch=64, bf16=False))
+        weights.append(load_checkpoint(tmp_path / f"{name}.pt")[0].state_dict())
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    assert 64 < samples.features.computed <= 128 < len(samples)
+
+
+def test_the_demo_stem_gives_a_row_the_same_features_whatever_rows_beside_it(tmp_path):
+    """What lazy caching relies on: at the demo's size (64x48, frozen to layer2) a sample's
+    features do not depend on the batch of two or more it is computed in; a lone row is computed
+    beside a copy of itself."""
+    from crowdpilot.learning.dataset import LazyFeatures
+
+    model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, freeze_until="layer2"), seed=0)
+    frames = torch.from_numpy(np.random.default_rng(1).integers(0, 256, (200, 48, 64, 3), dtype=np.uint8))
+    with torch.no_grad():
+        full = model.stem_features(frames)
+        parts = torch.cat([model.stem_features(frames[i:i + n]) for i, n in ((0, 2), (2, 37), (39, 128), (167, 33))])
+        assert torch.equal(full, parts)
+        assert not torch.equal(model.stem_features(frames[:1]), full[:1])  # a batch of one is another kernel
+    s = EpisodeStore.create(tmp_path / "one", 64, 48)
+    with s.writer(source="expert", seed=0) as w:
+        for k in range(3):
+            w.add(Frame(timestamp_s=0.1 * k, speed_mps=0.0, expert_steer_deg=0.0, expert_speed_mps=1.0,
+                        subtask_expert=0), {c: frames[k].numpy() for c in ("left", "center", "right")})
+        w.commit()
+    plain = AugmentConfig(side_cameras=False, flip=False)
+    eager = cache_samples(s, s.episode_ids(), model, plain, batch=2)  # chunks of 2 and 1
+    lazy = cache_samples(s, s.episode_ids(), model, plain, lazy=True)
+    assert isinstance(lazy.features, LazyFeatures)
+    with torch.no_grad():
+        stored = model.stem_features(torch.from_numpy(s.images(s.episode_ids()[0], "center"))).half()
+    assert torch.equal(eager.features, stored)
+    assert torch.equal(lazy.features[torch.tensor([2])], stored[2:])

@@ -376,12 +376,14 @@ def cache_episodes(store: EpisodeStore, episodes: list[str], model: Hierarchical
                    agreements: float = 0.0) -> CachedSamples:
     """The samples of ``episodes``, cached per episode in ``cache`` (episode k's flip noise is drawn
     from ``seed + k``, so every caller caches the same samples; one ``cache`` serves one value of
-    ``agreements``, see :func:`~crowdpilot.learning.dataset.cache_samples`)."""
+    ``agreements``, see :func:`~crowdpilot.learning.dataset.cache_samples`). Their stem features
+    are lazy (:class:`~crowdpilot.learning.dataset.LazyFeatures`): computed when training first
+    draws them, kept in ``cache`` for the next iterations."""
     stem = prepacked_stem(model) if any(ep not in cache for ep in episodes) else None  # once, not per episode
     for ep in episodes:
         if ep not in cache:
             cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]), stem=stem,
-                                      agreements=agreements)
+                                      agreements=agreements, lazy=True)
         if on_episode:
             on_episode()
     return CachedSamples.concat([cache[e] for e in episodes])
@@ -516,8 +518,8 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         last = rows[-1]
         log(f"{cfg.method} iteration {i}: trained on {len(samples)} samples ({t2 - t1:.0f} s): meta accuracy "
             f"{last['meta_acc']:.2f}, steering {last['steer_acc']:.2f}, speed {last['speed_acc']:.2f}")
-        # the concatenation is a copy of the cached features (~5 GB at the demo's size): drop it before
-        # the next iteration builds its own, so at most one lives beside the cache
+        # the concatenation copies the labels (the lazy features are shared with the cache): dropped
+        # before the next iteration builds its own
         del samples
         stats.append(iteration_stats(store, i, cfg.source) | {"collect_s": round(t1 - t0, 2),
                                                               "train_s": round(t2 - t1, 2)})

@@ -6,9 +6,12 @@ sub-task label ``mu*`` (for ``D_h``, the meta-controller) and the action target 
 head of that sub-task); what a frame teaches depends on its episode's source (see
 ``_episode_samples``).
 
-The frozen stem runs once per sample here (in bfloat16: prepacked oneDNN convolutions with folded
-batch norm where the CPU has bfloat16 units, else bf16 autocast); training then reads its cached
-outputs (float16), which is what makes training on 2 CPU cores practical.
+The frozen stem runs at most once per sample (in bfloat16: prepacked oneDNN convolutions with
+folded batch norm where the CPU has bfloat16 units, else bf16 autocast, else float32); training
+then reads its cached outputs (float16), which is what makes training on 2 CPU cores practical.
+With ``lazy`` (what training uses) a sample's stem runs the first time training draws it
+(:class:`LazyFeatures`): the demo's behaviour cloning draws 24,576 of its ~99,000 samples, and
+each iteration 10,240 more, so most never need it.
 """
 
 from __future__ import annotations
@@ -36,10 +39,80 @@ from crowdpilot.sim.scene import CameraRig
 
 
 @dataclass
-class CachedSamples:
-    """Stem features (N, C, h, w) float16 and per-sample labels."""
+class _Block:
+    inputs: torch.Tensor  # (n, H, W, C) uint8, augmented
+    feats: torch.Tensor  # (n, C', h, w) float16, valid where done
+    done: torch.Tensor  # (n,) bool
 
-    features: torch.Tensor
+
+class LazyFeatures:
+    """Stem features (N, C, h, w) float16 computed on first use: ``features[idx]`` (a 1-D index
+    tensor) runs ``stem`` once over the rows of ``idx`` not computed before, keeps them and returns
+    all rows of ``idx``. It holds the samples' augmented uint8 inputs (smaller than their float16
+    features at 64x48). ``concat`` joins several without copying, sharing what each computed (one
+    episode's samples are cached once and serve every iteration); the first part's stem computes
+    for all, as the stem is frozen. The stem's output for a row does not depend on the rows beside
+    it in a batch of two or more (float32 and oneDNN here, tested; ``cache_samples`` never runs a
+    batch of one), so training reads the same features as from an eager cache."""
+
+    def __init__(self, inputs: torch.Tensor, stem: Callable[[torch.Tensor], torch.Tensor], shape: tuple[int, ...]):
+        self._stem, self._shape = stem, tuple(shape)
+        self._blocks = [_Block(inputs, torch.empty((len(inputs), *shape), dtype=torch.float16),
+                               torch.zeros(len(inputs), dtype=torch.bool))]
+        self._starts = torch.tensor([0], dtype=torch.int64)
+
+    @classmethod
+    def concat(cls, parts: Sequence[LazyFeatures]) -> LazyFeatures:
+        joined = cls.__new__(cls)
+        joined._stem, joined._shape = parts[0]._stem, parts[0]._shape
+        joined._blocks = [b for p in parts for b in p._blocks]
+        sizes = torch.tensor([0] + [len(b.done) for b in joined._blocks[:-1]], dtype=torch.int64)
+        joined._starts = torch.cumsum(sizes, 0)
+        return joined
+
+    def __len__(self) -> int:
+        return sum(len(b.done) for b in self._blocks)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self), *self._shape)
+
+    @property
+    def computed(self) -> int:
+        """How many rows the stem has run over so far."""
+        return sum(int(b.done.sum()) for b in self._blocks)
+
+    def __getitem__(self, idx) -> torch.Tensor:
+        idx = torch.as_tensor(idx, dtype=torch.int64).reshape(-1)
+        which = torch.searchsorted(self._starts, idx, right=True) - 1
+        local = idx - self._starts[which]
+        blocks = torch.unique(which).tolist()
+        todo = []
+        for b in blocks:
+            rows = torch.unique(local[which == b])
+            rows = rows[~self._blocks[b].done[rows]]
+            if len(rows):
+                todo.append((self._blocks[b], rows))
+        if todo:
+            with torch.no_grad():
+                feats = self._stem(torch.cat([block.inputs[rows] for block, rows in todo]))
+            k = 0
+            for block, rows in todo:
+                block.feats[rows] = feats[k:k + len(rows)]
+                block.done[rows] = True
+                k += len(rows)
+        out = torch.empty((len(idx), *self._shape), dtype=torch.float16)
+        for b in blocks:
+            mask = which == b
+            out[mask] = self._blocks[b].feats[local[mask]]
+        return out
+
+
+@dataclass
+class CachedSamples:
+    """Stem features (N, C, h, w) float16 (a tensor, or :class:`LazyFeatures`) and per-sample labels."""
+
+    features: torch.Tensor | LazyFeatures
     subtask: torch.Tensor  # (N,) int64, mu*
     steer_deg: torch.Tensor  # (N,) float32, NaN where no action target
     speed_mps: torch.Tensor  # (N,) float32
@@ -51,8 +124,13 @@ class CachedSamples:
 
     @staticmethod
     def concat(parts: list[CachedSamples]) -> CachedSamples:
-        return CachedSamples(*(torch.cat([getattr(p, f) for p in parts]) for f in
-                               ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+        lazy = [isinstance(p.features, LazyFeatures) for p in parts]
+        if any(lazy) and not all(lazy):
+            raise ValueError("cannot join lazily and eagerly cached samples")
+        features = LazyFeatures.concat([p.features for p in parts]) if all(lazy) and parts else \
+            torch.cat([p.features for p in parts])
+        return CachedSamples(features, *(torch.cat([getattr(p, f) for p in parts]) for f in
+                                         ("subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
 
 
 def frame_inputs(images: np.ndarray, motion_gap: int, rows: np.ndarray) -> np.ndarray:
@@ -125,10 +203,11 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
                   augment: AugmentConfig = AugmentConfig(), rig: CameraRig | None = None,
                   car: CarConfig = CarConfig(), seed: int = 0, batch: int = 256, bf16: bool = True,
                   on_episode: Callable[[], None] | None = None, stem: PrepackedStem | None = None,
-                  agreements: float = 0.0) -> CachedSamples:
+                  agreements: float = 0.0, lazy: bool = False) -> CachedSamples:
     """Decode, augment and run the frozen stem over every sample of ``episode_ids`` (in bf16 through
     ``stem``, or one built here from ``model``; ``bf16`` only where the CPU has bfloat16 units, else
-    float32). ``agreements``: see :func:`_episode_samples`."""
+    float32); with ``lazy`` the stem runs when training first draws a sample instead
+    (:class:`LazyFeatures`, the same features). ``agreements``: see :func:`_episode_samples`."""
     bf16 = bf16 and cpu_has_bf16()
     rig = rig or CameraRig(width=store.info["width"], height=store.info["height"])
     correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
@@ -136,18 +215,24 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
     model.eval()
     if stem is None and bf16:
         stem = prepacked_stem(model)
-    feats, tasks, steers, speeds, weights, metas = [], [], [], [], [], []
+
+    def features(x: torch.Tensor) -> torch.Tensor:
+        if len(x) == 1:  # oneDNN runs a batch of one with another kernel (1e-6 off): beside a copy, as in a batch
+            return features(torch.cat([x, x]))[:1]
+        if stem is not None:
+            return stem(x).to(torch.float16)
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            return model.stem_features(x).to(torch.float16)
+
+    feats, inputs, tasks, steers, speeds, weights, metas = [], [], [], [], [], [], []
     for ep in episode_ids:
         for images, steer, speed, task, weight, meta_w in _episode_samples(store, ep, augment, correction,
                                                                            car.max_steer_deg, rng,
                                                                            model.cfg.motion_gap, agreements):
-            for i in range(0, len(images), batch):
-                if stem is not None:
-                    f = stem(torch.from_numpy(images[i:i + batch]))
-                else:
-                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                        f = model.stem_features(torch.from_numpy(images[i:i + batch]))
-                feats.append(f.to(torch.float16))
+            if lazy:
+                inputs.append(images)
+            else:
+                feats.extend(features(torch.from_numpy(images[i:i + batch])) for i in range(0, len(images), batch))
             tasks.append(task)
             steers.append(steer)
             speeds.append(speed)
@@ -155,13 +240,13 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
             metas.append(meta_w)
         if on_episode:
             on_episode()
-    if not feats:
-        shape = model.stem_features(torch.zeros(1, store.info["height"], store.info["width"],
-                                                model.cfg.input_channels, dtype=torch.uint8)).shape[1:]
+    shape = model.stem_features(torch.zeros(1, store.info["height"], store.info["width"],
+                                            model.cfg.input_channels, dtype=torch.uint8)).shape[1:]
+    if not tasks:
         return CachedSamples(torch.zeros(0, *shape, dtype=torch.float16), torch.zeros(0, dtype=torch.int64),
                              *(torch.zeros(0) for _ in range(4)))
     return CachedSamples(
-        features=torch.cat(feats),
+        features=LazyFeatures(torch.from_numpy(np.concatenate(inputs)), features, shape) if lazy else torch.cat(feats),
         subtask=torch.from_numpy(np.concatenate(tasks).astype(np.int64)),
         steer_deg=torch.from_numpy(np.concatenate(steers).astype(np.float32)),
         speed_mps=torch.from_numpy(np.concatenate(speeds).astype(np.float32)),
