@@ -89,9 +89,11 @@ class ExperimentConfig:
     # per-sample lighting (off in the library): the warm start trained without it named pedestrian
     # following or crossing on the unseen roads' empty starts and crept; see README for both runs
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
-    # the sizes below fit the demo in 20 minutes on that CPU (18 min 21 s): behaviour cloning draws
-    # 2 x 12,288 of the ~99,000 cached samples, each iteration drives 5 minutes and fine-tunes on
-    # 10,240 samples, 3 attempts per road and sub-task (48 per policy); on an AMX machine (bfloat16)
+    # the sizes below fit the demo in 20 minutes on that CPU (9 min 45 s on a quick hour of
+    # 2026-12-18, with the stem run only for the samples drawn and the attempts side by side; about
+    # twice that on the machine's slowest hours): behaviour cloning draws 2 x 12,288 of the ~99,000
+    # samples, each iteration drives 5 minutes and fine-tunes on 10,240 samples, 3 attempts per road
+    # and sub-task (48 per policy); on an AMX machine (bfloat16)
     # the 128x96 demo of 2 x 28,672, 7 minutes, 24,576 and 5 attempts took 17.5 min (README)
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288))
     # each iteration the learner drives 5 minutes (episodes end at a takeover: with a number of

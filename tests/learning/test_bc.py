@@ -245,6 +245,19 @@ def test_lazy_features_are_the_eager_ones_computed_only_for_the_rows_drawn(store
     assert again.features.computed == 4 and torch.equal(again.features[torch.arange(160)], reference.features[80:240])
     with pytest.raises(ValueError, match="lazily and eagerly"):
         CachedSamples.concat([lazy[0], eager[1]])
+    # an episode that teaches nothing (the learner drove, named mu*, nobody relabelled) joins as nothing
+    img = np.full((H, W, 3), 90, np.uint8)
+    other = EpisodeStore.create(tmp_path / "idle", W, H)
+    with other.writer(source="lfi", iteration=1, seed=99) as w:
+        for _ in range(3):
+            w.add(Frame(timestamp_s=0.0, speed_mps=0.0, expert_steer_deg=0.0, expert_speed_mps=1.0, subtask_expert=0,
+                        subtask_learner=0, driver=1), {"left": img, "center": img, "right": img})
+        idle = w.commit()
+    empty = cache_samples(other, [idle], model, augment, lazy=True)
+    assert len(empty) == 0 and isinstance(empty.features, LazyFeatures)
+    both = CachedSamples.concat([empty, lazy[0], empty, lazy[1]])
+    assert len(both) == 160 and torch.equal(both.features[torch.tensor([0, 100])], reference.features[[0, 100]])
+    assert len(CachedSamples.concat([empty, empty]).features[torch.tensor([], dtype=torch.int64)]) == 0
     # training on a drawn subset reads the same features, so gives the same weights, and computes only what it drew
     weights = []
     for name, samples in (("eager", reference), ("lazy", CachedSamples.concat(

@@ -65,7 +65,7 @@ class LazyFeatures:
     def concat(cls, parts: Sequence[LazyFeatures]) -> LazyFeatures:
         joined = cls.__new__(cls)
         joined._stem, joined._shape = parts[0]._stem, parts[0]._shape
-        joined._blocks = [b for p in parts for b in p._blocks]
+        joined._blocks = [b for p in parts for b in p._blocks if len(b.done)] or parts[0]._blocks[:1]
         sizes = torch.tensor([0] + [len(b.done) for b in joined._blocks[:-1]], dtype=torch.int64)
         joined._starts = torch.cumsum(sizes, 0)
         return joined
@@ -242,9 +242,12 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
             on_episode()
     shape = model.stem_features(torch.zeros(1, store.info["height"], store.info["width"],
                                             model.cfg.input_channels, dtype=torch.uint8)).shape[1:]
-    if not tasks:
-        return CachedSamples(torch.zeros(0, *shape, dtype=torch.float16), torch.zeros(0, dtype=torch.int64),
-                             *(torch.zeros(0) for _ in range(4)))
+    if not tasks:  # nothing here teaches (an episode whose frames all went to neither level)
+        none = torch.zeros(0, *shape, dtype=torch.float16)
+        if lazy:
+            none = LazyFeatures(torch.zeros(0, store.info["height"], store.info["width"], model.cfg.input_channels,
+                                            dtype=torch.uint8), features, shape)
+        return CachedSamples(none, torch.zeros(0, dtype=torch.int64), *(torch.zeros(0) for _ in range(4)))
     return CachedSamples(
         features=LazyFeatures(torch.from_numpy(np.concatenate(inputs)), features, shape) if lazy else torch.cat(feats),
         subtask=torch.from_numpy(np.concatenate(tasks).astype(np.int64)),
