@@ -240,16 +240,17 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
             metas.append(meta_w)
         if on_episode:
             on_episode()
-    shape = model.stem_features(torch.zeros(1, store.info["height"], store.info["width"],
-                                            model.cfg.input_channels, dtype=torch.uint8)).shape[1:]
+    if feats:  # eager
+        features_out: torch.Tensor | LazyFeatures = torch.cat(feats)
+    else:  # lazy, or nothing to cache: the features' shape from one blank frame
+        blank = torch.zeros(1, store.info["height"], store.info["width"], model.cfg.input_channels, dtype=torch.uint8)
+        shape = model.stem_features(blank).shape[1:]
+        features_out = (LazyFeatures(torch.from_numpy(np.concatenate(inputs)) if inputs else blank[:0], features, shape)
+                        if lazy else torch.zeros(0, *shape, dtype=torch.float16))
     if not tasks:  # nothing here teaches (an episode whose frames all went to neither level)
-        none = torch.zeros(0, *shape, dtype=torch.float16)
-        if lazy:
-            none = LazyFeatures(torch.zeros(0, store.info["height"], store.info["width"], model.cfg.input_channels,
-                                            dtype=torch.uint8), features, shape)
-        return CachedSamples(none, torch.zeros(0, dtype=torch.int64), *(torch.zeros(0) for _ in range(4)))
+        return CachedSamples(features_out, torch.zeros(0, dtype=torch.int64), *(torch.zeros(0) for _ in range(4)))
     return CachedSamples(
-        features=LazyFeatures(torch.from_numpy(np.concatenate(inputs)), features, shape) if lazy else torch.cat(feats),
+        features=features_out,
         subtask=torch.from_numpy(np.concatenate(tasks).astype(np.int64)),
         steer_deg=torch.from_numpy(np.concatenate(steers).astype(np.float32)),
         speed_mps=torch.from_numpy(np.concatenate(speeds).astype(np.float32)),

@@ -91,10 +91,7 @@ class OnnxPolicy:
         self.history.reset()
 
     def __call__(self, frame: np.ndarray, subtask=None):
-        from crowdpilot.policy.model import decide
-
-        meta, steer, speed = onnx_probabilities(self.session, np.ascontiguousarray(self.history(frame)))
-        return decide(meta[0], steer[0], speed[0], self.bins, self.decode, subtask)
+        return self.decide_batch(self.history(frame)[None], [subtask])[0]
 
     def decide_batch(self, inputs: np.ndarray, subtasks) -> list:
         """Decisions for a stack of inputs (B, H, W, C) uint8 (frames joined with their earlier ones

@@ -170,9 +170,7 @@ class TorchPolicy:
         self.history.reset()
 
     def __call__(self, frame: np.ndarray, subtask=None):
-        frame = self.history(frame)
-        meta, steer, speed = self.probabilities(torch.as_tensor(np.ascontiguousarray(frame)).unsqueeze(0))
-        return decide(meta[0].numpy(), steer[0].numpy(), speed[0].numpy(), self.bins, self.decode, subtask)
+        return self.decide_batch(self.history(frame)[None], [subtask])[0]
 
     def decide_batch(self, inputs: np.ndarray, subtasks) -> list:
         """Decisions for a stack of inputs (B, H, W, C) uint8 (frames joined with their earlier ones
