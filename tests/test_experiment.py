@@ -38,6 +38,11 @@ epochs = 1
 attempts = 1
 roads = ["test-1", "test-2"]
 scenarios = ["crossing", "path_following"]
+
+[validation]
+attempts = 1
+roads = ["train-1"]
+scenarios = ["crossing"]
 """
 
 
@@ -97,8 +102,16 @@ def test_the_demo_runs_every_stage_and_writes_the_report(tiny_run):
     assert all(g["d_h"] >= p["d_h"] for p, g in zip(growth, growth[1:], strict=False))
     stats = json.loads((run / "dagger" / "iterations.json").read_text())["iterations"]
     assert [s["frames_driven"] for s in stats] == [80, 80]  # 8 s of driving per iteration at 10 Hz
+    # the ceiling: the expert drove the very same attempts (roads, scenarios, seeds)
+    expert = json.loads((run / "expert" / "evaluation.json").read_text())
+    assert expert["policies"] == ["expert"]
+    key = lambda a: (a["road"], a["scenario"], a["attempt"], a["seed"])  # noqa: E731
+    assert sorted(map(key, expert["attempts"])) == sorted(key(a) for a in evaluation["attempts"]
+                                                          if a["policy"] == "policy-000")
+    assert all(a["interventions"] == 0 for a in expert["attempts"])  # nobody takes over from the expert
     html = (run / "report" / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 3 and "<video" in html
+    assert "The expert through the same protocol" in html
     assert (run / "report" / "report.md").exists()
     assert "report.html" in res.stdout and "policy-002" in res.stdout
 
@@ -276,3 +289,37 @@ def test_baselines_run_from_the_warm_start_and_join_the_report(tiny_run, tmp_pat
     assert json.loads((copy / "run.json").read_text())["config"]["baselines"] == ["bc"]
     assert "Behaviour cloning" in (copy / "report" / "report.html").read_text()
     _one_line_error(_cli("baselines", str(copy), "--methods", "gail"), "baselines='gail'")
+
+
+def test_validation_roads_are_held_out_layouts_of_the_training_regions(tiny_run, tmp_path):
+    """`crowdpilot evaluate RUN --roads validation` drives every policy and the expert there; a
+    layout some recorded episode has is refused."""
+    import dataclasses
+
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.errors import RunError
+    from crowdpilot.experiment import check_validation_roads, open_run
+    from crowdpilot.sim.env import layout_seed_of
+
+    root, _ = tiny_run
+    run = open_run(root / "run")
+    store = EpisodeStore.open(root / "run" / "data")
+    layouts = {layout_seed_of(store.meta(e)["seed"], run.cfg.demo_regions if store.meta(e)["source"] == "expert"
+                              else run.cfg.dagger.regions) for e in store.episode_ids()}
+    assert len(layouts) == len(store.episode_ids()) and run.cfg.validation.layout_seed not in layouts
+    assert run.cfg.validation.layout_seed != run.cfg.evaluation.layout_seed
+    check_validation_roads(store, run.cfg)
+    copy = tmp_path / "run"
+    shutil.copytree(root / "run", copy)
+    res = _cli("evaluate", str(copy), "--roads", "validation", "--workers", "1")
+    assert res.returncode == 0, res.stderr[-3000:]
+    ev = json.loads((copy / "validation" / "evaluation.json").read_text())
+    assert ev["roads"] == ["train-1"] and len(ev["attempts"]) == 3  # three policies, one attempt each
+    assert {a["road"] for a in ev["attempts"]} == {"train-1"}
+    assert json.loads((copy / "validation" / "expert" / "evaluation.json").read_text())["policies"] == ["expert"]
+    # a validation layout that a demonstration was driven on is refused, naming the episode
+    first = store.episode_ids()[0]
+    clash = dataclasses.replace(run.cfg, validation=dataclasses.replace(
+        run.cfg.validation, layout_seed=layout_seed_of(store.meta(first)["seed"], run.cfg.demo_regions)))
+    with pytest.raises(RunError, match=f"episode {first} was driven on the validation roads' layout"):
+        check_validation_roads(store, clash)

@@ -485,13 +485,28 @@ def demo(
 @app.command("evaluate")
 def evaluate_run(
     run_dir: Path = typer.Argument(..., help="a run folder made by `crowdpilot demo`"),
+    roads: str = typer.Option("test", help="'test' (the protocol and the report) or 'validation' (the "
+                              "training regions at a held-out layout, where settings are chosen)"),
     workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
     ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
 ) -> None:
-    """(Re)run the evaluation protocol of a run (finished attempts are reused) and rebuild its report."""
-    from crowdpilot.experiment import open_run
+    """(Re)run the evaluation protocol of a run (finished attempts are reused) and rebuild its report;
+    with ``--roads validation``, the protocol on the validation roads instead (``validation/``)."""
+    from crowdpilot.experiment import Context, open_run, validate
 
+    if roads not in ("test", "validation"):
+        raise CrowdpilotError(f"--roads {roads!r}: 'test' or 'validation'")
     run = open_run(run_dir)
+    if roads == "validation":
+        if not run.done("dagger"):
+            raise CrowdpilotError(f"{run_dir}: stage 'dagger' not finished; run `crowdpilot demo {run_dir}` first")
+        columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
+                   TimeElapsedColumn())
+        with Progress(*columns, console=err) as progress:
+            log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
+            validate(Context(run, log, _StageProgress(progress), _backend(workers, ray)))
+        console.print(f"validation/evaluation.json in {run_dir}/")
+        return
     run.reopen("evaluate")
     _experiment(run_dir, run.cfg, ("evaluate", "report"), workers, ray)
     console.print(f"evaluation.json and report in {run_dir}/")

@@ -42,7 +42,7 @@ from crowdpilot import library_versions
 from crowdpilot.config import from_mapping, require
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
-from crowdpilot.evaluation.protocol import SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
+from crowdpilot.evaluation.protocol import EXPERT, SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
 from crowdpilot.expert.noise import SteeringNoise
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.bc import TrainConfig
@@ -54,6 +54,9 @@ from crowdpilot.sim.world import WorldConfig
 
 FORMAT_VERSION = 1
 STAGES = ("collect", "bc", "dagger", "evaluate", "baselines", "report")
+# the layout of the validation roads (the training regions held out): no demonstration or DAgger
+# episode draws it (check_validation_roads), and it is not the test roads' either
+VALIDATION_LAYOUT_SEED = 424_242
 # every policy's meta-controller runs on every second learner frame of the run (growth.json's
 # meta_mistakes): all of them took 80 s at the demo's size (4 policies, 9,000 frames), half 40
 META_EVERY = 2
@@ -129,6 +132,12 @@ class ExperimentConfig:
         scenarios=("confronting", "pedestrian_following", "crossing", "mixed"),
         train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=3))
+    # the validation roads: the training regions with a layout no recorded episode has (checked,
+    # :func:`check_validation_roads`); settings are chosen on them, never on the test roads
+    # (`crowdpilot evaluate RUN --roads validation`, benchmarks/ablation.py)
+    validation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(
+        roads=("train",), attempts=6, scenarios=("confronting", "crossing"), seed=60_000,
+        layout_seed=VALIDATION_LAYOUT_SEED, clips_per_policy=0))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
     def __post_init__(self) -> None:
@@ -141,14 +150,16 @@ class ExperimentConfig:
 
         for name, regions, split in (("demo_regions", self.demo_regions, "train"),
                                      ("dagger.regions", self.dagger.regions, "train"),
-                                     ("evaluation.roads", self.evaluation.roads, "test")):
+                                     ("evaluation.roads", self.evaluation.roads, "test"),
+                                     ("validation.roads", self.validation.roads, "train")):
             try:
                 resolved = resolve_regions(list(regions))
             except ConfigError as exc:
                 raise ConfigError(f"{name}: {exc}") from None
             for region in resolved:
                 require(get_region(region).split == split, name, region,
-                        f"a {split} region (the test roads are never used for data)")
+                        f"a {split} region (the test roads are never used for data; the validation roads are "
+                        "training regions at a held-out layout)")
         for s in self.demo_scenarios:
             Scenario.parse(s)
         others = [k for k in METHODS if k != "lfi"]
@@ -434,10 +445,50 @@ def stage_evaluate(ctx: Context) -> None:
                            cfg.world, ctx.backend, on_attempt=lambda d, n: ctx.progress("evaluation attempts", d, n))
     for policy, row in success_table(ev).items():
         ctx.log(f"evaluate: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
+    # the ceiling: the scripted expert drives the same attempts (no rendering: it reads the state)
+    ceiling = evaluate_policies([("expert", None, EXPERT)], run.root / "expert",
+                                dataclasses.replace(cfg.evaluation, clips_per_policy=0), cfg.world, ctx.backend,
+                                clips=False, on_attempt=lambda d, n: ctx.progress("expert attempts", d, n))
+    for policy, row in success_table(ceiling).items():
+        ctx.log(f"evaluate: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
 
 
 def _method_success(evaluation: dict, policy: str) -> dict:
     return success_table(evaluation).get(policy, {})
+
+
+def check_validation_roads(store, cfg: ExperimentConfig) -> None:
+    """RunError unless no episode of ``store`` has the validation roads' layout (an episode's layout
+    is drawn from its seed and the regions it was driven over: demonstrations over
+    ``demo_regions``, the iterations over ``dagger.regions``)."""
+    from crowdpilot.labels import Source
+    from crowdpilot.sim.env import layout_seed_of
+
+    layout = cfg.validation.layout_seed
+    for ep in store.episode_ids():
+        meta = store.meta(ep)
+        if meta.get("seed") is None:
+            continue
+        regions = cfg.demo_regions if meta.get("source") == Source.EXPERT else cfg.dagger.regions
+        if layout_seed_of(int(meta["seed"]), regions) == layout:
+            raise RunError(f"{store.root}: episode {ep} was driven on the validation roads' layout "
+                           f"(validation.layout_seed = {layout}); choose another layout_seed")
+
+
+def validate(ctx: Context) -> dict:
+    """The protocol on the validation roads for every policy of the run and for the expert
+    (``validation/evaluation.json`` and ``validation/expert/``); returns the policies' evaluation."""
+    run = ctx.run
+    cfg = run.cfg
+    check_validation_roads(_store(run), cfg)
+    out = run.root / "validation"
+    ev = evaluate_policies(_policies(run.root / "dagger", cfg.dagger.iterations), out, cfg.validation, cfg.world,
+                           ctx.backend, clips=False, on_attempt=lambda d, n: ctx.progress("validation attempts", d, n))
+    ceiling = evaluate_policies([("expert", None, EXPERT)], out / "expert", cfg.validation, cfg.world, ctx.backend,
+                                clips=False, on_attempt=lambda d, n: ctx.progress("expert attempts", d, n))
+    for policy, row in {**success_table(ev), **success_table(ceiling)}.items():
+        ctx.log(f"validation: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
+    return ev
 
 
 def stage_baselines(ctx: Context) -> None:

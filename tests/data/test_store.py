@@ -156,3 +156,37 @@ def test_store_of_another_format_version_or_size_is_refused(tmp_path):
         EpisodeStore.open(root)
     with pytest.raises(StoreError, match="not an episode store"):
         EpisodeStore.open(tmp_path / "elsewhere")
+
+
+def test_privileged_rows_are_kept_beside_the_frames_and_hashed(tmp_path):
+    from crowdpilot.sim.privileged import SceneTargets
+
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    rows = [SceneTargets(0.01 * k, -2.0 * k) if k % 2 else SceneTargets(0.0, 1.0, 5.0 - k, 0.3, -1.1, 0.05)
+            for k in range(5)]
+    with store.writer(source="expert", scenario="confronting", seed=1, iteration=0) as w:
+        for k, row in enumerate(rows):
+            w.add(Frame(timestamp_s=0.1 * k, speed_mps=1.0), synthetic_images(k), row)
+        ep = w.commit()
+    assert "state.parquet" in store.verify(ep)["files"]
+    got = store.scene_targets(ep)
+    want = np.array([[getattr(r, f) for f in ("path_d_m", "path_heading_deg", "ped_x_m", "ped_y_m", "ped_vx_mps",
+                                               "ped_vy_mps")] for r in rows], dtype=np.float32)
+    assert got.shape == (5, 6) and np.array_equal(got, want, equal_nan=True)
+    assert store.scene_targets(write_episode(store, 3, seed=2)) is None  # an episode without any
+    (store.episodes_dir / ep / "state.parquet").write_bytes(b"garbage")
+    with pytest.raises(StoreError, match="state.parquet: 7 bytes"):
+        store.verify(ep)
+
+
+def test_an_episode_gives_privileged_rows_for_every_frame_or_for_none(tmp_path):
+    from crowdpilot.sim.privileged import SceneTargets
+
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    with pytest.raises(StoreError, match="frame 1 lacks a state row"), store.writer(source="expert") as w:
+        w.add(Frame(timestamp_s=0.0, speed_mps=1.0), synthetic_images(0), SceneTargets(0.0, 0.0))
+        w.add(Frame(timestamp_s=0.1, speed_mps=1.0), synthetic_images(1))
+    with pytest.raises(StoreError, match="frame 1 has a state row"), store.writer(source="expert") as w:
+        w.add(Frame(timestamp_s=0.0, speed_mps=1.0), synthetic_images(0))
+        w.add(Frame(timestamp_s=0.1, speed_mps=1.0), synthetic_images(1), SceneTargets(0.0, 0.0))
+    assert store.episode_ids() == [] and store.unfinished() == []  # nothing half-written is left

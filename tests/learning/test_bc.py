@@ -296,3 +296,51 @@ def test_the_demo_stem_gives_a_row_the_same_features_whatever_rows_beside_it(tmp
         stored = model.stem_features(torch.from_numpy(s.images(s.episode_ids()[0], "center"))).half()
     assert torch.equal(eager.features, stored)
     assert torch.equal(lazy.features[torch.tensor([2])], stored[2:])
+
+
+def test_privileged_targets_follow_each_sample_and_teach_the_state_head(tmp_path):
+    """Each sample carries its frame's privileged row as its camera sees it (mirrored with the image),
+    and training with ``state_weight`` fits the state head to them."""
+    from crowdpilot.sim.privileged import SceneTargets, camera_targets, mirror_targets
+    from crowdpilot.sim.scene import CameraRig
+
+    rng = np.random.default_rng(1)
+    s = EpisodeStore.create(tmp_path / "s", W, H)
+    with s.writer(source="expert", seed=0) as w:
+        for k in range(60):
+            col = int(rng.integers(0, W - BLOCK))
+            img = np.full((H, W, 3), 90, np.uint8)
+            if k % 3:  # a person (the block) ahead; its column is the person's offset
+                img[10:10 + BLOCK, col:col + BLOCK] = COLOURS[SubTask.CONFRONTING]
+            y = (W / 2 - col - BLOCK / 2) / (W / 2) * 2.0
+            row = SceneTargets(0.0, 0.0, 5.0, y, -1.0, 0.0) if k % 3 else SceneTargets(0.0, 0.0)
+            w.add(Frame(timestamp_s=0.1 * k, speed_mps=1.0, expert_steer_deg=0.0, expert_speed_mps=1.0,
+                        subtask_expert=int(SubTask.CONFRONTING)), {"left": img, "center": img, "right": img}, row)
+        ep = w.commit()
+    cfg = PolicyConfig(**{**CFG.__dict__, "state_head": True})
+    model = new_policy(cfg, seed=0)
+    samples = cache_samples(s, [ep], model, AugmentConfig(side_cameras=True, flip=True), lazy=True)
+    stored = s.scene_targets(ep).astype(np.float64)
+    rig, n = CameraRig(width=W, height=H), 60
+    (x, y, _), yaw = rig.pose("left")
+    left = camera_targets(stored, (x, y), yaw)
+    got = samples.targets.numpy().astype(np.float64)
+    # in cache order: left, left mirrored, centre, centre mirrored, right, right mirrored
+    assert np.allclose(got[:n], left, equal_nan=True, atol=1e-5)
+    assert np.allclose(got[n:2 * n], mirror_targets(left), equal_nan=True, atol=1e-5)
+    assert np.allclose(got[2 * n:3 * n], stored, equal_nan=True) and np.isnan(got[2 * n:3 * n:3, 2]).all()
+    assert np.allclose(got[3 * n:4 * n], mirror_targets(stored), equal_nan=True)
+    centre = cache_samples(s, [ep], model, AugmentConfig(side_cameras=False, flip=True))
+    rows = train_bc(model, centre, tmp_path / "p.pt", TrainConfig(epochs=15, batch_size=40, lr=3e-3, bf16=False,
+                                                                  state_weight=1.0))
+    assert rows[-1]["state_loss"] < 0.7 * rows[0]["state_loss"]
+    model.eval()
+    with torch.no_grad():
+        pred = model.state(model.trunk(centre.features.float()))
+    present = ~torch.isnan(centre.targets[:, 2])
+    assert ((pred[:, 0] > 0) == present).float().mean() > 0.9  # who is there
+    y = centre.targets[present, 3]
+    assert torch.corrcoef(torch.stack([pred[present, 4], y]))[0, 1] > 0.8  # and where
+    # without the weight the state head is not trained: its loss is not even computed
+    plain = train_bc(new_policy(cfg, seed=0), centre, tmp_path / "q.pt", TrainConfig(epochs=1, bf16=False))
+    assert plain[-1]["state_loss"] == 0.0

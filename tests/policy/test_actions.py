@@ -53,7 +53,12 @@ def test_training_loss_equals_the_hand_computed_cross_entropy():
     speed[0, 2] = torch.tensor([0.0, 1.0])
 
     class Fixed:
-        def heads(self, feats):
+        state = None
+
+        def trunk(self, feats):
+            return feats
+
+        def head_logits(self, z):
             return meta, steer, speed
 
     q_steer, q_speed = bins.steer_labels(np.array([3.0])), bins.speed_labels(np.array([0.8]))

@@ -1,6 +1,7 @@
 """Recording the expert's demonstrations into the store: the data collection of Algorithm 1.
 
-Each frame keeps the three images, the expert's action (also the executed one: the expert drives,
+Each frame keeps the three images, what the simulator knew of it (``state.parquet``,
+:mod:`crowdpilot.sim.privileged`), the expert's action (also the executed one: the expert drives,
 unless steering noise is injected, :mod:`crowdpilot.expert.noise`),
 ``mu*`` as ``subtask_expert`` and the sim clock. Episodes are keyed by (source, scenario, seed, noise):
 re-running a collection skips the episodes already stored, so an interrupted one resumes. Episodes
@@ -23,6 +24,7 @@ from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source
 from crowdpilot.sim.env import CampusEnv
+from crowdpilot.sim.privileged import SceneTargets, scene_targets
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
@@ -49,6 +51,7 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
                                          world=job.world))
     expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
     frames: list[Frame] = []
+    targets: list[SceneTargets] = []
     images: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
 
     def record(obs: dict, info: dict, action, executed) -> None:
@@ -60,11 +63,13 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
                             executed_steer_deg=executed[0], executed_speed_mps=executed[1],
                             driver=int(Driver.EXPERT), subtask_expert=int(info["subtask"]),
                             t_left_s=t, t_center_s=t, t_right_s=t))
+        targets.append(scene_targets(info["state"]))
         for c in CAMERAS:
             images[c].append(obs[c])
 
     final = expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario}, noise=job.noise)
-    return frames, {c: np.stack(v) for c, v in images.items()}, {k: final[k] for k in ("region", "outcome", "metrics")}
+    return frames, {c: np.stack(v) for c, v in images.items()}, {
+        **{k: final[k] for k in ("region", "outcome", "metrics")}, "targets": targets}
 
 
 def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
@@ -98,7 +103,7 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
             extra = {"noise": tag} if tag else {}
             with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed, **extra) as writer:
                 for i, frame in enumerate(frames):
-                    writer.add(frame, {c: images[c][i] for c in CAMERAS})
+                    writer.add(frame, {c: images[c][i] for c in CAMERAS}, final["targets"][i])
                     if on_frame:
                         on_frame()
                 new_ids.append(writer.commit(region=final["region"], outcome=final["outcome"],

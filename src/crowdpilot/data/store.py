@@ -9,6 +9,8 @@ Layout (``format_version`` 1)::
           meta.json               scenario, region, seed, source, iteration, outcome, metrics, and the
                                   size and SHA-256 of every file below
           frames.parquet          one row per frame (columns: FRAME_FIELDS)
+          state.parquet           optional, simulator episodes only: one row per frame of what the
+                                  simulator knew (sim.privileged.SceneTargets), for auxiliary training
           left.mp4 center.mp4 right.mp4   the camera images, H.264 4:4:4, one frame per row
         .tmp-<uuid>/              an episode being written: never read
 
@@ -45,6 +47,7 @@ import pyarrow.parquet as pq
 from crowdpilot.data.video import Mp4Writer, read_mp4
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver
+from crowdpilot.sim.privileged import TARGET_FIELDS
 
 FORMAT_VERSION = 1
 CAMERAS = ("left", "center", "right")
@@ -88,6 +91,7 @@ FRAME_FIELDS: dict[str, pa.DataType] = {
 }
 assert set(FRAME_FIELDS) == {"frame_index"} | {f.name for f in fields(Frame)}
 FRAME_SCHEMA = pa.schema(list(FRAME_FIELDS.items()))
+STATE_SCHEMA = pa.schema([(name, pa.float32()) for name in TARGET_FIELDS])
 
 
 def _sha256(path: Path) -> str:
@@ -123,9 +127,12 @@ class EpisodeWriter:
         self._videos = {c: Mp4Writer(self.tmp / f"{c}.mp4", fps=info["fps"], crf=info["crf"], pix_fmt="yuv444p")
                         for c in CAMERAS}
         self._rows: list[dict[str, Any]] = []
+        self._state: list[dict[str, float]] = []
         self.episode_id: str | None = None
 
-    def add(self, frame: Frame, images: dict[str, np.ndarray]) -> None:
+    def add(self, frame: Frame, images: dict[str, np.ndarray], state: Any = None) -> None:
+        """Append one frame; ``state`` (a :class:`~crowdpilot.sim.privileged.SceneTargets`) is given for
+        every frame of an episode or for none."""
         h, w = self.store.info["height"], self.store.info["width"]
         for c in CAMERAS:
             img = images[c]
@@ -133,9 +140,14 @@ class EpisodeWriter:
                 raise StoreError(f"{self.store.root}: camera {c!r} image {img.shape} {img.dtype}, "
                                  f"the store holds ({h}, {w}, 3) uint8")
             self._videos[c].write(img)
+        if self._rows and (state is not None) != bool(self._state):
+            raise StoreError(f"{self.store.root}: frame {len(self._rows)} {'has' if state is not None else 'lacks'} "
+                             "a state row; an episode's frames all have one or none do")
         row = asdict(frame)
         row["frame_index"] = len(self._rows)
         self._rows.append(row)
+        if state is not None:
+            self._state.append(asdict(state))
 
     def commit(self, **final_meta: Any) -> str:
         """Finish the files, hash them and make the episode visible; returns its id."""
@@ -143,6 +155,9 @@ class EpisodeWriter:
             v.close()
         table = pa.Table.from_pylist(self._rows, schema=FRAME_SCHEMA)
         pq.write_table(table, self.tmp / "frames.parquet", compression="zstd")
+        if self._state:
+            pq.write_table(pa.Table.from_pylist(self._state, schema=STATE_SCHEMA), self.tmp / "state.parquet",
+                           compression="zstd")
         files = {}
         for path in sorted(self.tmp.iterdir()):
             _fsync(path)
@@ -288,6 +303,21 @@ class EpisodeStore:
             return pq.read_table(path)
         except (OSError, pa.ArrowException) as exc:
             raise StoreError(f"{path}: unreadable ({exc}); episode {episode_id} is corrupt") from None
+
+    def scene_targets(self, episode_id: str) -> np.ndarray | None:
+        """(N, 6) float32 privileged rows (columns ``sim.privileged.TARGET_FIELDS``), or None when the
+        episode has none (a robot's, or one recorded before they were kept)."""
+        path = self.episodes_dir / episode_id / "state.parquet"
+        if "state.parquet" not in self.meta(episode_id).get("files", {}):
+            return None
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise StoreError(f"{path}: unreadable ({exc}); episode {episode_id} is corrupt") from None
+        missing = [c for c in TARGET_FIELDS if c not in table.column_names]
+        if missing:
+            raise StoreError(f"{path}: no column {missing[0]!r}; episode {episode_id} is corrupt")
+        return np.stack([table.column(c).to_numpy(zero_copy_only=False) for c in TARGET_FIELDS], axis=1)
 
     def images(self, episode_id: str, camera: str) -> np.ndarray:
         """(N, H, W, 3) uint8 frames of one camera."""

@@ -49,6 +49,9 @@ from crowdpilot.sim.world import WorldConfig
 
 SUCCESS_SCENARIOS, TWI_SCENARIOS = SUCCESS_TASKS, TWI_TASKS  # scenario names equal the sub-task slugs
 FORMAT_VERSION = 1
+# the checkpoint name of the scripted expert driving through the protocol itself (no learner, no
+# gate): the ceiling every policy's figures are shown against
+EXPERT = "expert"
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,7 @@ class Attempt:
 
     checkpoint: str
     policy: str
-    iteration: int
+    iteration: int | None  # None: the expert's own attempts
     road: str
     scenario: str
     attempt: int
@@ -112,8 +115,9 @@ def _env(world: WorldConfig, width: int, height: int, cameras: tuple[str, ...]):
     from crowdpilot.sim.env import CampusEnv
     from crowdpilot.sim.scene import CameraRig
 
+    # the expert alone reads the world's state, not the images: nothing to render
     return CampusEnv(scenario="path_following", region="test", camera=CameraRig(width=width, height=height),
-                     world=world, cameras=cameras)
+                     world=world, cameras=cameras or ("center",), render_cameras=bool(cameras))
 
 
 class _ClipRecorder:
@@ -147,6 +151,14 @@ def run_attempts(jobs: tuple[Attempt, ...]) -> list[dict]:
     """Drive attempts of one policy side by side in this worker (its envs, one per slot, and the
     policy cached); returns their records in order."""
     job = jobs[0]
+    if job.checkpoint == EXPERT:
+        out = []
+        for slot, job in enumerate(jobs):
+            cameras = ("left", "center", "right") if job.clip else ()
+            env = worker_cache(("env", job.world, 64, 48, cameras, slot),
+                               lambda job=job, cameras=cameras: _env(job.world, 64, 48, cameras))
+            out.append(answer_steps(attempt_steps(env, job), None))
+        return out
     learner, cfg = worker_cache(("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.inference),
                                 lambda: load_driver(job.checkpoint, job.inference))
     steps = []
@@ -180,7 +192,7 @@ def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
             clip(tick)
 
     try:
-        final = yield from drive_steps(env, job.seed, expert, True, UNASSISTED, on_tick, options={
+        final = yield from drive_steps(env, job.seed, expert, job.checkpoint != EXPERT, UNASSISTED, on_tick, options={
             "scenario": job.scenario, "region": job.road, "layout_seed": job.layout_seed})
     finally:
         if clip:
@@ -203,8 +215,8 @@ def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None) -
             "walk_time_s": length / job.walking_speed_mps, "metrics": metrics}
 
 
-def plan_attempts(policies: Sequence[tuple[str, int, str]], cfg: ProtocolConfig, world: WorldConfig = WorldConfig(),
-                  clips_dir: Path | None = None) -> list[Attempt]:
+def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: ProtocolConfig,
+                  world: WorldConfig = WorldConfig(), clips_dir: Path | None = None) -> list[Attempt]:
     """Every attempt of the protocol for ``policies`` (name, iteration, checkpoint path), in a fixed order."""
     roads = cfg.resolved_roads()
     jobs = []
@@ -231,7 +243,8 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
     jobs = plan_attempts(policies, cfg, world, out_dir / "clips" if clips else None)
     if cfg.inference == "onnx":
         for _, _, ckpt in policies:
-            onnx_for(ckpt)  # once here, not in every worker
+            if ckpt != EXPERT:
+                onnx_for(ckpt)  # once here, not in every worker
     log = out_dir / "attempts.jsonl"
     done: dict[tuple, dict] = {}
     if log.exists():

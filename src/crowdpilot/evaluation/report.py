@@ -141,8 +141,8 @@ class _Evaluation:
     attempts: list[_Attempt]
 
 
-def _load_evaluation(run_dir: Path) -> _Evaluation:
-    path = run_dir / "evaluation.json"
+def _load_evaluation(run_dir: Path, name: str = "evaluation.json") -> _Evaluation:
+    path = run_dir / name
     data = _read_json(path, f"{path}: the run has no evaluation yet; run it with `crowdpilot demo` or "
                             f"`crowdpilot evaluate`")
     _check_version(path, data)
@@ -540,6 +540,31 @@ def _success_section(ev: _Evaluation, labels: list[str]) -> tuple[_Section, _Ima
     return _Section("Successful attempts per road", [image, table, outcome_table]), image
 
 
+def _ceiling_section(run_dir: Path, ev: _Evaluation, labels: list[str]) -> _Section | None:
+    """The scripted expert driving the same attempts (``expert/evaluation.json``): the ceiling,
+    beside the last policy, with 95% intervals."""
+    if not (run_dir / "expert" / "evaluation.json").is_file():
+        return None
+    expert = _load_evaluation(run_dir / "expert")
+    last, label = (ev.policies[-1], labels[-1]) if ev.policies else (None, NONE)
+    rows = []
+    for s in _ordered_scenarios(a.scenario for a in expert.attempts):
+        cells = []
+        for source, policy in ((expert, None), (ev, last)):
+            these = [a for a in source.attempts if a.scenario == s and (policy is None or a.policy == policy)]
+            if s in SUCCESS_SCENARIOS:
+                cells.append(_interval(sum(a.success for a in these), len(these)))
+            else:
+                share = [a.twi_s / a.walk_time_s for a in these if a.walk_time_s]
+                cells.append(f"median TWI {100 * statistics.median(share):.0f}% of the walk" if share else NONE)
+        rows.append([s, *cells])
+    table = _Table(["scenario", "expert (ceiling)", label], rows,
+                   "The scripted expert through the same protocol (the same roads, seeds and people; it drives, "
+                   "nobody watches) against the last policy: successful attempts with 95% Wilson intervals, and "
+                   "the median time without intervention as a share of the road's walking time.")
+    return _Section("The expert through the same protocol", [table])
+
+
 def _interval(s: int, n: int) -> str:
     if not n:
         return NONE
@@ -860,7 +885,9 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Repo
     dataset, dataset_image = _growth_section(growth, _load_meta_mistakes(run_dir))
     baselines, baselines_image = _baselines_section(methods, run_dir)
     images = [im for im in (trend_image, success_image, twi_image, dataset_image, baselines_image) if im is not None]
-    sections = [trend_section, success, twi, dataset, baselines, _social_section(ev, labels),
+    ceiling = _ceiling_section(run_dir, ev, labels)
+    sections = [trend_section, *([ceiling] if ceiling else []), success, twi, dataset, baselines,
+                _social_section(ev, labels),
                 _takeover_section(ev, labels), _clips_section(clips, run_dir), _run_section(run)]
     found = [n for n in ("run.json", "evaluation.json", "growth.json", "baselines.json", "clips.json")
              if (run_dir / n).is_file()]

@@ -63,6 +63,10 @@ class TrainConfig:
     # rising linearly), so the weights kept are not one draw of constant-rate SGD noise
     schedule: str = "cosine"
     warmup_frac: float = 0.0
+    # weight of the privileged-target loss (a policy with state_head; samples without targets add
+    # nothing): the trunk learns to encode where the path and the nearest person are and how the
+    # person moves, which the action heads' few informative frames alone do not teach it
+    state_weight: float = 0.0
 
     def __post_init__(self) -> None:
         require_positive(self, "train", ("epochs", "batch_size", "lr"))
@@ -73,6 +77,7 @@ class TrainConfig:
                 f"one of {', '.join(META_CLASSES)}")
         require(self.schedule in SCHEDULES, "train.schedule", self.schedule, f"one of {', '.join(SCHEDULES)}")
         require(0.0 <= self.warmup_frac < 1.0, "train.warmup_frac", self.warmup_frac, "within 0..1 (1 excluded)")
+        require(self.state_weight >= 0, "train.state_weight", self.state_weight, "must not be negative")
 
 
 def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
@@ -81,11 +86,31 @@ def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
     return HierarchicalPolicy(cfg)
 
 
+def state_loss(pred: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample loss (B,) of the state head's output (B, 7) against privileged rows (B, 6) (NaN
+    where unknown), and whether each sample had targets: the binary cross-entropy of "a person
+    ahead" plus the smooth L1 of the path terms and, where someone is ahead, the person's terms,
+    each in units of ``STATE_SCALES``."""
+    from crowdpilot.policy.model import STATE_SCALES
+
+    known = ~torch.isnan(targets[:, 0])
+    present = ~torch.isnan(targets[:, 2])
+    scaled = torch.nan_to_num(targets / torch.tensor(STATE_SCALES)).float()
+    err = F.smooth_l1_loss(pred[:, 1:], scaled, reduction="none")
+    mask = torch.cat([known[:, None].expand(-1, 2), present[:, None].expand(-1, 4)], 1).float()
+    bce = F.binary_cross_entropy_with_logits(pred[:, 0], present.float(), reduction="none")
+    return torch.where(known, bce + (err * mask).sum(1), torch.zeros_like(bce)), known
+
+
 def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Tensor, steer_target: torch.Tensor,
                speed_target: torch.Tensor, has_action: torch.Tensor, weight: torch.Tensor,
-               meta_weight: torch.Tensor | None = None):
-    """(loss, stats) of one batch; targets are soft-label rows, stats are summed counts for accuracies."""
-    meta, steer_logits, speed_logits = model.heads(feats)
+               meta_weight: torch.Tensor | None = None, targets: torch.Tensor | None = None,
+               state_weight: float = 0.0):
+    """(loss, stats) of one batch; targets are soft-label rows, stats are summed counts for accuracies.
+    With ``state_weight`` and a state head, ``targets`` (privileged rows) add ``state_weight`` times
+    :func:`state_loss` per sample."""
+    z = model.trunk(feats)
+    meta, steer_logits, speed_logits = model.head_logits(z)
     meta, steer_logits, speed_logits = meta.float(), steer_logits.float(), speed_logits.float()
     rows = torch.arange(len(subtask))
     meta_ce = F.cross_entropy(meta, subtask, reduction="none")
@@ -94,9 +119,15 @@ def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Te
     action_ce = -(steer_target * s_logp).sum(-1) - (speed_target * v_logp).sum(-1)
     meta_w = torch.ones_like(meta_ce) if meta_weight is None else meta_weight
     per_sample = meta_w * meta_ce + torch.where(has_action, action_ce, torch.zeros_like(action_ce))
+    n_state, state_sum = 0, 0.0
+    if state_weight > 0 and model.state is not None and targets is not None:
+        s_loss, known = state_loss(model.state(z).float(), targets)
+        per_sample = per_sample + state_weight * s_loss
+        n_state, state_sum = int(known.sum()), float(s_loss.detach().sum())
     loss = (weight * per_sample).sum() / weight.sum().clamp_min(1e-9)
     with torch.no_grad():
         stats = {
+            "n_state": n_state, "state_loss": state_sum,
             "n": len(subtask), "n_action": int(has_action.sum()), "n_meta": float(meta_w.sum()),
             "meta_ce": float((meta_w * meta_ce).sum()), "action_ce": float(action_ce[has_action].sum()),
             "meta_correct": float((meta_w * (meta.argmax(-1) == subtask)).sum()),
@@ -185,7 +216,8 @@ def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
     na, nm = max(stats["n_action"], 1), max(stats["n_meta"], 1)
     return {"epoch": epoch, "meta_ce": stats["meta_ce"] / nm, "action_ce": stats["action_ce"] / na,
             "meta_acc": stats["meta_correct"] / nm, "steer_acc": stats["steer_correct"] / na,
-            "speed_acc": stats["speed_correct"] / na, "samples_per_s": stats["n"] / max(seconds, 1e-9),
+            "speed_acc": stats["speed_correct"] / na, "state_loss": stats["state_loss"] / max(stats["n_state"], 1),
+            "samples_per_s": stats["n"] / max(seconds, 1e-9),
             "seconds": seconds}
 
 
@@ -248,7 +280,8 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
                      else samples.features[idx].float())
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx],
-                                         speed_t[idx], has_action[idx], samples.weight[idx], meta_w[idx])
+                                         speed_t[idx], has_action[idx], samples.weight[idx], meta_w[idx],
+                                         samples.targets[idx], cfg.state_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -58,6 +58,7 @@ from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.policy.runtime import INFERENCE, load_driver, prepacked_stem
 from crowdpilot.sim.env import CampusEnv
+from crowdpilot.sim.privileged import SceneTargets, scene_targets
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
@@ -157,6 +158,7 @@ class EpisodeRecorder:
         self.labeller = labeller
         self.frames: list[Frame] = []
         self.images: list[dict] = []
+        self.targets: list[SceneTargets] = []
 
     def __call__(self, tick: Tick) -> None:
         t = tick.info["state"].t_s
@@ -171,6 +173,7 @@ class EpisodeRecorder:
             frame.subtask_learner = int(learner.subtask)
         self.frames.append(frame)
         self.images.append({c: tick.obs[c] for c in CAMERAS})
+        self.targets.append(scene_targets(tick.info["state"]))
         self.labeller(self.frames, tick)
 
 
@@ -196,7 +199,8 @@ def _collect_env(world: WorldConfig, width: int, height: int, regions: tuple[str
 
 
 def run_collect_job(job: CollectJob) -> tuple[list[Frame], dict[str, np.ndarray], dict]:
-    """Drive one episode the way ``job.cfg.method`` does; returns (frames, images per camera, final info)."""
+    """Drive one episode the way ``job.cfg.method`` does; returns (frames, images per camera, final
+    info with the frames' privileged ``targets``)."""
     method = get_method(job.cfg.method)
     env = worker_cache(("collect-env", job.world, job.width, job.height, job.cfg.regions),
                        lambda: _collect_env(job.world, job.width, job.height, job.cfg.regions))
@@ -210,7 +214,7 @@ def run_collect_job(job: CollectJob) -> tuple[list[Frame], dict[str, np.ndarray]
                           options={"scenario": job.scenario})
     images = {c: np.stack([im[c] for im in rec.images]) for c in CAMERAS}
     keep = ("region", "outcome", "ended_by_takeover")
-    return rec.frames, images, {k: final[k] for k in keep}
+    return rec.frames, images, {**{k: final[k] for k in keep}, "targets": rec.targets}
 
 
 def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: int, cfg: DaggerConfig,
@@ -271,7 +275,7 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
             cut = n < len(frames)
             with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed) as w:
                 for i in range(n):
-                    w.add(frames[i], {c: images[c][i] for c in CAMERAS})
+                    w.add(frames[i], {c: images[c][i] for c in CAMERAS}, final["targets"][i])
                 new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
                                         interventions=sum(f.intervention for f in frames[:n]),
                                         ended_by_takeover=final["ended_by_takeover"] and not cut,

@@ -35,6 +35,7 @@ from crowdpilot.learning.methods import meta_mask
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.policy.runtime import PrepackedStem, cpu_has_bf16, prepacked_stem
 from crowdpilot.sim.car import CarConfig
+from crowdpilot.sim.privileged import TARGET_FIELDS, camera_targets, mirror_targets
 from crowdpilot.sim.scene import CameraRig
 
 
@@ -118,6 +119,13 @@ class CachedSamples:
     speed_mps: torch.Tensor  # (N,) float32
     weight: torch.Tensor  # (N,) float32
     meta_weight: torch.Tensor  # (N,) float32: 1 where the sample teaches the meta-controller
+    # (N, 6) float32: the privileged targets of sim.privileged, seen from the sample's camera (and
+    # mirrored with it); NaN where the episode has none, the person's columns NaN with nobody ahead
+    targets: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.targets is None:
+            self.targets = torch.full((len(self.subtask), len(TARGET_FIELDS)), float("nan"))
 
     def __len__(self) -> int:
         return len(self.subtask)
@@ -130,7 +138,7 @@ class CachedSamples:
         features = LazyFeatures.concat([p.features for p in parts]) if all(lazy) and parts else \
             torch.cat([p.features for p in parts])
         return CachedSamples(features, *(torch.cat([getattr(p, f) for p in parts]) for f in
-                                         ("subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+                                         ("subtask", "steer_deg", "speed_mps", "weight", "meta_weight", "targets")))
 
 
 def frame_inputs(images: np.ndarray, motion_gap: int, rows: np.ndarray) -> np.ndarray:
@@ -143,8 +151,9 @@ def frame_inputs(images: np.ndarray, motion_gap: int, rows: np.ndarray) -> np.nd
 
 def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfig, correction_deg: float,
                      max_steer_deg: float, rng: np.random.Generator, motion_gap: int = 0,
-                     agreements: float = 0.0):
-    """(images, steer, speed, subtask, weight, meta_weight) per camera (and mirror) of one episode.
+                     agreements: float = 0.0, rig: CameraRig = CameraRig()):
+    """(images, steer, speed, subtask, weight, meta_weight, targets) per camera (and mirror) of one
+    episode; ``targets`` are the episode's privileged rows seen from that camera (NaN without).
 
     ``agreements`` > 0: in the interactive methods' episodes the frames where the learner's
     meta-controller named ``mu*`` (and the expert let it drive on) teach it too, at that weight.
@@ -176,6 +185,9 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     if not keep.any():
         return
     task, weight = cols["subtask_expert"][keep], cols["weight"][keep]
+    state = store.scene_targets(episode_id)
+    state = np.full((len(keep), len(TARGET_FIELDS)), np.nan) if state is None else state
+    state = state[keep]
     steer, speed, meta_weight = steer[keep], speed[keep], meta_weight[keep]
     cameras = ("left", "center", "right") if augment.side_cameras else ("center",)
 
@@ -189,13 +201,15 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     for cam in cameras:
         images = frame_inputs(store.images(episode_id, cam), motion_gap, kept)
         cam_steer = camera_steer_labels(steer, cam, correction_deg, max_steer_deg)
-        yield lit(images), cam_steer, speed, task, weight, meta_weight
+        position, yaw = rig.pose(cam)
+        cam_state = camera_targets(state, position[:2], yaw)
+        yield lit(images), cam_steer, speed, task, weight, meta_weight, cam_state
         if augment.flip:
             # a flipped left image stands for the right camera of the mirrored world, and its
             # mirrored label, -(centre + left correction), is exactly that camera's label
             flipped, flipped_steer = mirror(images, cam_steer, rng, augment.flip_noise_deg)
             yield (lit(flipped), np.clip(flipped_steer, -max_steer_deg, max_steer_deg), speed, task, weight,
-                   meta_weight)
+                   meta_weight, mirror_targets(cam_state))
 
 
 @torch.no_grad()
@@ -224,11 +238,12 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             return model.stem_features(x).to(torch.float16)
 
-    feats, inputs, tasks, steers, speeds, weights, metas = [], [], [], [], [], [], []
+    feats, inputs, tasks, steers, speeds, weights, metas, states = [], [], [], [], [], [], [], []
     for ep in episode_ids:
-        for images, steer, speed, task, weight, meta_w in _episode_samples(store, ep, augment, correction,
-                                                                           car.max_steer_deg, rng,
-                                                                           model.cfg.motion_gap, agreements):
+        for images, steer, speed, task, weight, meta_w, state in _episode_samples(store, ep, augment, correction,
+                                                                                  car.max_steer_deg, rng,
+                                                                                  model.cfg.motion_gap, agreements,
+                                                                                  rig):
             if lazy:
                 inputs.append(images)
             else:
@@ -238,6 +253,7 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
             speeds.append(speed)
             weights.append(weight)
             metas.append(meta_w)
+            states.append(state)
         if on_episode:
             on_episode()
     if feats:  # eager
@@ -256,4 +272,5 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
         speed_mps=torch.from_numpy(np.concatenate(speeds).astype(np.float32)),
         weight=torch.from_numpy(np.concatenate(weights).astype(np.float32)),
         meta_weight=torch.from_numpy(np.concatenate(metas).astype(np.float32)),
+        targets=torch.from_numpy(np.concatenate(states).astype(np.float32)),
     )

@@ -48,6 +48,15 @@ def resolve_regions(region: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(out)
 
 
+def layout_seed_of(seed: int, regions: Sequence[str]) -> int:
+    """The layout seed an episode reset with ``seed`` over ``regions`` draws for its world (as
+    :meth:`CampusEnv.reset` does), so a held-out road (a region with a fixed ``layout_seed``) can be
+    checked against every recorded episode's layout."""
+    rng, _ = gym.utils.seeding.np_random(seed)
+    rng.integers(len(resolve_regions(list(regions))))
+    return int(rng.integers(2**31 - 1))
+
+
 class CampusEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 

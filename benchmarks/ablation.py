@@ -1,0 +1,108 @@
+"""Behaviour cloning's components, one at a time, on the validation roads (never the test roads).
+
+From a run folder whose demonstrations are collected (``crowdpilot demo RUN`` at least through its
+``collect`` stage), every variant trains the warm start on the same demonstrations with the run's
+configuration changed in one place, and drives the same validation attempts (the training regions
+at the held-out layout ``validation.layout_seed``, the same people for every variant); the expert
+drives them too, as the ceiling. Prints one row per variant: successful attempts per scenario with
+95% Wilson intervals, and the McNemar test against the first variant on the same attempts.
+Variants are kept in ``RUN/ablation/<name>/`` and reused when rerun (a killed run resumes).
+
+    python benchmarks/ablation.py RUN [--variants base,no_state,...] [--attempts 6]
+
+The variants (``VARIANTS``) are overrides of the run's configuration, as a TOML file would give them.
+The learn-from-intervention ablations (backtrack shapes, D_h off) need DAgger iterations per
+variant and are not in this table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+VARIANTS: dict[str, dict] = {
+    "base": {},
+    "no_state": {"bc": {"state_weight": 0.0}},
+    "no_side_cameras": {"augment": {"side_cameras": False}},
+    "no_flip": {"augment": {"flip": False}},
+    "flatten": {"policy": {"pool": "flatten"}},
+    "balanced": {"bc": {"balance": "subtask"}},
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="a run folder with its demonstrations collected")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names of VARIANTS")
+    parser.add_argument("--attempts", type=int, default=0, help="attempts per road and scenario (0: the run's "
+                        "validation.attempts)")
+    parser.add_argument("--workers", type=int, default=0, help="rollout processes (0: one per core)")
+    args = parser.parse_args()
+
+    from crowdpilot.config import from_mapping
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.drive.parallel import Backend
+    from crowdpilot.evaluation.protocol import EXPERT, evaluate_policies
+    from crowdpilot.evaluation.stats import paired_change, wilson_interval
+    from crowdpilot.experiment import ExperimentConfig, _jsonable, _merged, check_validation_roads, open_run
+    from crowdpilot.labels import Source
+    from crowdpilot.learning.bc import new_policy, train_bc
+    from crowdpilot.learning.dagger import cache_episodes
+
+    run = open_run(args.run)
+    store = EpisodeStore.open(args.run / "data")
+    demos = [e for e in store.episode_ids() if store.meta(e).get("source") == Source.EXPERT]
+    check_validation_roads(store, run.cfg)
+    protocol = run.cfg.validation
+    if args.attempts:
+        protocol = dataclasses.replace(protocol, attempts=args.attempts)
+    backend = Backend(kind="local", workers=args.workers)
+    names = [n.strip() for n in args.variants.split(",") if n.strip()]
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"--variants: unknown {unknown[0]!r} (known: {', '.join(VARIANTS)})")
+    out = args.run / "ablation"
+    records: dict[str, list[dict]] = {}
+    ceiling = evaluate_policies([("expert", None, EXPERT)], out / "expert", protocol, run.cfg.world, backend,
+                                clips=False)
+    records["expert (ceiling)"] = ceiling["attempts"]
+    for name in names:
+        base = _jsonable(dataclasses.asdict(run.cfg))
+        cfg = from_mapping(ExperimentConfig, _merged(base, VARIANTS[name]), source=f"variant {name}")
+        folder = out / name
+        folder.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        model = new_policy(cfg.policy, cfg.bc.seed)
+        samples = cache_episodes(store, demos, model, cfg.augment, cfg.dagger.seed, {})
+        train_bc(model, samples, folder / "bc.pt", cfg.bc, store.fingerprint(demos))
+        ev = evaluate_policies([(name, 0, str(folder / "bc.pt"))], folder, protocol, cfg.world, backend, clips=False)
+        (folder / "variant.json").write_text(json.dumps({"overrides": VARIANTS[name], "roads": ev["roads"],
+                                                         "layout_seed": protocol.layout_seed,
+                                                         "seconds": time.perf_counter() - t0}, indent=1))
+        records[name] = ev["attempts"]
+    scenarios = list(protocol.scenarios)
+    first = names[0] if names else None
+    print(f"validation roads {', '.join(ceiling['roads'])} at layout {protocol.layout_seed}, "
+          f"{protocol.attempts} attempts a road and scenario; behaviour cloning on {len(demos)} demonstrations")
+    print("| variant | " + " | ".join(scenarios) + f" | against {first} (all) |")
+    print("|---" * (len(scenarios) + 2) + "|")
+    for name, attempts in records.items():
+        cells = []
+        for s in scenarios:
+            these = [a for a in attempts if a["scenario"] == s]
+            k, n = sum(a["success"] for a in these), len(these)
+            lo, hi = wilson_interval(k, n) if n else (0.0, 1.0)
+            cells.append(f"{k}/{n} ({100 * lo:.0f}-{100 * hi:.0f}%)")
+        change = ""
+        if first and name != first and name in VARIANTS:
+            key = lambda a: (a["road"], a["scenario"], a["attempt"])  # noqa: E731
+            c = paired_change({key(a): a["success"] for a in attempts}, {key(a): a["success"] for a in records[first]})
+            change = f"+{c.gained} / -{c.lost}, p = {c.p_value:.2f}"
+        print(f"| {name} | " + " | ".join(cells) + f" | {change} |")
+
+
+if __name__ == "__main__":
+    main()
