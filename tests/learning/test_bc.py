@@ -18,12 +18,8 @@ COLOURS = {SubTask.PATH_FOLLOWING: (230, 40, 40), SubTask.CONFRONTING: (40, 230,
            SubTask.PEDESTRIAN_FOLLOWING: (40, 40, 230), SubTask.CROSSING: (230, 230, 40)}
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """A learnable toy: the block's colour is the sub-task, its column the steering, its row the speed."""
-    rng = np.random.default_rng(0)
-    s = EpisodeStore.create(tmp_path_factory.mktemp("toy"), W, H)
-    for ep in range(4):
+def _toy_episodes(s, rng, episodes):
+    for ep in range(episodes):
         with s.writer(source="expert", seed=ep) as w:
             for _ in range(40):
                 task = SubTask(int(rng.integers(4)))
@@ -36,6 +32,12 @@ def store(tmp_path_factory):
                             subtask_expert=int(task)), {"left": img, "center": img, "right": img})
             w.commit()
     return s
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A learnable toy: the block's colour is the sub-task, its column the steering, its row the speed."""
+    return _toy_episodes(EpisodeStore.create(tmp_path_factory.mktemp("toy"), W, H), np.random.default_rng(0), 4)
 
 
 def _samples(store, model):
@@ -51,6 +53,19 @@ def test_training_lowers_the_loss_and_fits_the_toy(store, tmp_path):
     assert rows[-1]["action_ce"] < 0.8 * rows[0]["action_ce"]
     assert rows[-1]["meta_acc"] > 0.95
     assert (tmp_path / "p.pt.csv").read_text().splitlines()[0].startswith("epoch,meta_ce,action_ce")
+    # the regression floor: on frames it never saw, the seeded training names the sub-task and
+    # steers within a bin of the label (5 degrees) on most of them
+    held = _toy_episodes(EpisodeStore.create(tmp_path / "held", W, H), np.random.default_rng(99), 1)
+    test = cache_samples(held, held.episode_ids(), model, AugmentConfig(side_cameras=False, flip=False))
+    model.eval()
+    with torch.no_grad():
+        meta, steer, _ = model.heads(test.features.float())
+    from crowdpilot.policy.actions import decode_peak
+
+    named = (meta.argmax(-1) == test.subtask).float().mean()
+    pred = decode_peak(steer[torch.arange(len(test)), test.subtask].softmax(-1).numpy(), CFG.bins.steer_centres_deg)
+    close = np.mean(np.abs(pred - test.steer_deg.numpy()) < 5.0)
+    assert named >= 0.95 and close >= 0.5, (float(named), float(close))
 
 
 def test_two_seeded_runs_give_identical_weights(store, tmp_path):
