@@ -9,7 +9,8 @@ stages and an interrupted one resumes from its own keyed steps):
    and ``growth.json`` gets the dataset size per iteration per sub-task and every policy's
    meta-controller on the same frames (the run's learner frames, ``meta_mistakes``);
 4. ``evaluate``: the protocol of :mod:`crowdpilot.evaluation.protocol` on the test roads for
-   every policy (``evaluation.json``, ``attempts.jsonl``, ``clips/``);
+   every policy (``evaluation.json``, ``attempts.jsonl``, ``clips/``) and for the scripted expert
+   on the same attempts, the ceiling (``expert/``);
 5. ``baselines`` (when ``baselines`` names methods): each runs the same iterations from the same
    warm start, behaviour cloning at LfI's expert-labelled frames, and is evaluated the same way
    (``baselines/<method>/``, ``baselines.json``);
@@ -20,7 +21,8 @@ Layout of a run directory::
     RUN/run.json          format_version, the config, the world (simulator settings and regions as
                           loaded), library versions, stage timings
     RUN/data/             the episode store (demonstrations and every method's episodes)
-    RUN/bc.pt  RUN/dagger/  RUN/baselines/  RUN/evaluation.json  RUN/growth.json  RUN/report/
+    RUN/bc.pt  RUN/dagger/  RUN/baselines/  RUN/evaluation.json  RUN/expert/  RUN/growth.json  RUN/report/
+    RUN/validation/       the protocol on the validation roads (:func:`validate`, on request)
 
 The defaults are the demo's size (14-21 minutes on 2 cores); ``full.toml`` in this package is
 the paper's size (5 iterations, 20 attempts on all four test roads).

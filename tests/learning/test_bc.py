@@ -307,8 +307,12 @@ def test_the_demo_stem_gives_a_row_the_same_features_whatever_rows_beside_it(tmp
     eager = cache_samples(s, s.episode_ids(), model, plain, batch=2)  # chunks of 2 and 1
     lazy = cache_samples(s, s.episode_ids(), model, plain, lazy=True)
     assert isinstance(lazy.features, LazyFeatures)
+    from crowdpilot.policy.runtime import cpu_has_bf16, prepacked_stem
+
+    # the stem as cache_samples runs it: prepacked bfloat16 where the CPU has bfloat16 units, else float32
+    stem = prepacked_stem(model) if cpu_has_bf16() else model.stem_features
     with torch.no_grad():
-        stored = model.stem_features(torch.from_numpy(s.images(s.episode_ids()[0], "center"))).half()
+        stored = stem(torch.from_numpy(s.images(s.episode_ids()[0], "center"))).half()
     assert torch.equal(eager.features, stored)
     assert torch.equal(lazy.features[torch.tensor([2])], stored[2:])
 

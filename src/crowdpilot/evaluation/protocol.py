@@ -21,6 +21,9 @@ sub-task shows as the mistake it leads to.
   surface distance, time inside intimate and personal space, lateral deviation, jerk), cut at the
   takeover.
 
+The policy named by the checkpoint :data:`EXPERT` is the scripted expert itself: it drives the
+same attempts with no learner and no gate (nothing is rendered), the ceiling of the figures.
+
 Every attempt is fully determined by (policy, road, scenario, attempt): its seed is
 ``seed + 1000 * road_index + attempt`` — the same people for every policy — so results do not depend
 on which backend (:mod:`crowdpilot.drive.parallel`) or how many workers ran them. A job is up to
