@@ -157,6 +157,7 @@ def run_attempts(jobs: tuple[Attempt, ...]) -> list[dict]:
     if job.checkpoint == EXPERT:
         out = []
         for slot, job in enumerate(jobs):
+            # no policy fixes an image size: a clip of the expert is filmed at the demo's 64x48
             cameras = ("left", "center", "right") if job.clip else ()
             env = worker_cache(("env", job.world, 64, 48, cameras, slot),
                                lambda job=job, cameras=cameras: _env(job.world, 64, 48, cameras))

@@ -32,7 +32,7 @@ from crowdpilot.learning.conv_grad import matmul_weight_grads
 from crowdpilot.learning.dataset import CachedSamples
 from crowdpilot.policy.actions import ActionBins
 from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_checkpoint
-from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+from crowdpilot.policy.model import STATE_SCALES, HierarchicalPolicy, PolicyConfig
 from crowdpilot.policy.runtime import cpu_has_bf16
 
 BALANCE = ("none", "subtask")
@@ -91,8 +91,6 @@ def state_loss(pred: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor,
     where unknown), and whether each sample had targets: the binary cross-entropy of "a person
     ahead" plus the smooth L1 of the path terms and, where someone is ahead, the person's terms,
     each in units of ``STATE_SCALES``."""
-    from crowdpilot.policy.model import STATE_SCALES
-
     known = ~torch.isnan(targets[:, 0])
     present = ~torch.isnan(targets[:, 2])
     scaled = torch.nan_to_num(targets / torch.tensor(STATE_SCALES)).float()
