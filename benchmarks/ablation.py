@@ -5,10 +5,11 @@ From a run folder whose demonstrations are collected (``crowdpilot demo RUN`` at
 configuration changed in one place, and drives the same validation attempts (the training regions
 at the held-out layout ``validation.layout_seed``, the same people for every variant); the expert
 drives them too, as the ceiling. Prints one row per variant: successful attempts per scenario with
-95% Wilson intervals, and the McNemar test against the first variant on the same attempts.
+95% Wilson intervals, and the McNemar test against the first variant on the same attempts. A
+variant of two (`--variants base,flatten --attempts 1`) took ~15 minutes on 2 cores.
 Variants are kept in ``RUN/ablation/<name>/`` and reused when rerun (a killed run resumes).
 
-    python benchmarks/ablation.py RUN [--variants base,no_state,...] [--attempts 6]
+    python benchmarks/ablation.py RUN [--variants base,state_head,...] [--attempts 6]
 
 The variants (``VARIANTS``) are overrides of the run's configuration, as a TOML file would give them.
 The learn-from-intervention ablations (backtrack shapes, D_h off) need DAgger iterations per
@@ -25,7 +26,7 @@ from pathlib import Path
 
 VARIANTS: dict[str, dict] = {
     "base": {},
-    "no_state": {"bc": {"state_weight": 0.0}},
+    "state_head": {"policy": {"state_head": True}, "bc": {"state_weight": 1.0}},
     "no_side_cameras": {"augment": {"side_cameras": False}},
     "no_flip": {"augment": {"flip": False}},
     "flatten": {"policy": {"pool": "flatten"}},
