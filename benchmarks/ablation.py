@@ -29,7 +29,6 @@ VARIANTS: dict[str, dict] = {
     "state_head": {"policy": {"state_head": True}, "bc": {"state_weight": 1.0}},
     "no_side_cameras": {"augment": {"side_cameras": False}},
     "no_flip": {"augment": {"flip": False}},
-    "flatten": {"policy": {"pool": "flatten"}},
     "balanced": {"bc": {"balance": "subtask"}},
 }
 

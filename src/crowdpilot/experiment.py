@@ -445,14 +445,17 @@ def stage_evaluate(ctx: Context) -> None:
     cfg = run.cfg
     ev = evaluate_policies(_policies(run.root / "dagger", cfg.dagger.iterations), run.root, cfg.evaluation,
                            cfg.world, ctx.backend, on_attempt=lambda d, n: ctx.progress("evaluation attempts", d, n))
-    for policy, row in success_table(ev).items():
-        ctx.log(f"evaluate: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
+    _log_success(ctx, "evaluate", ev)
     # the ceiling: the scripted expert drives the same attempts (no rendering: it reads the state)
     ceiling = evaluate_policies([("expert", None, EXPERT)], run.root / "expert",
                                 dataclasses.replace(cfg.evaluation, clips_per_policy=0), cfg.world, ctx.backend,
                                 clips=False, on_attempt=lambda d, n: ctx.progress("expert attempts", d, n))
-    for policy, row in success_table(ceiling).items():
-        ctx.log(f"evaluate: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
+    _log_success(ctx, "evaluate", ceiling)
+
+
+def _log_success(ctx: Context, stage: str, evaluation: dict) -> None:
+    for policy, row in success_table(evaluation).items():
+        ctx.log(f"{stage}: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
 
 
 def _method_success(evaluation: dict, policy: str) -> dict:
@@ -488,8 +491,8 @@ def validate(ctx: Context) -> dict:
                            ctx.backend, clips=False, on_attempt=lambda d, n: ctx.progress("validation attempts", d, n))
     ceiling = evaluate_policies([("expert", None, EXPERT)], out / "expert", cfg.validation, cfg.world, ctx.backend,
                                 clips=False, on_attempt=lambda d, n: ctx.progress("expert attempts", d, n))
-    for policy, row in {**success_table(ev), **success_table(ceiling)}.items():
-        ctx.log(f"validation: {policy}: " + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in row.items()))
+    _log_success(ctx, "validation", ev)
+    _log_success(ctx, "validation", ceiling)
     return ev
 
 

@@ -47,7 +47,7 @@ import pyarrow.parquet as pq
 from crowdpilot.data.video import Mp4Writer, read_mp4
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver
-from crowdpilot.sim.privileged import TARGET_FIELDS
+from crowdpilot.sim.privileged import TARGET_FIELDS, SceneTargets
 
 FORMAT_VERSION = 1
 CAMERAS = ("left", "center", "right")
@@ -130,9 +130,9 @@ class EpisodeWriter:
         self._state: list[dict[str, float]] = []
         self.episode_id: str | None = None
 
-    def add(self, frame: Frame, images: dict[str, np.ndarray], state: Any = None) -> None:
-        """Append one frame; ``state`` (a :class:`~crowdpilot.sim.privileged.SceneTargets`) is given for
-        every frame of an episode or for none."""
+    def add(self, frame: Frame, images: dict[str, np.ndarray], state: SceneTargets | None = None) -> None:
+        """Append one frame; ``state`` (what the simulator knew of it) is given for every frame of an
+        episode or for none."""
         h, w = self.store.info["height"], self.store.info["width"]
         for c in CAMERAS:
             img = images[c]

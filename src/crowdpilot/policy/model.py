@@ -34,7 +34,6 @@ _WARNED: set = set()  # the scale warnings given in this process (once each)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 N_TASKS = len(SubTask)
-POOLS = ("avg", "flatten")
 # the typical size of each privileged target (sim.privileged.TARGET_FIELDS: path offset m, heading
 # degrees, the person's x and y m, vx and vy m/s): the state head predicts them divided by these
 STATE_SCALES = (0.5, 20.0, 10.0, 2.0, 1.5, 1.5)
@@ -58,10 +57,6 @@ class PolicyConfig:
     # sees beside it, so it can tell how people move (an oncoming walker grows, a crosser moves
     # sideways); 0: the current image alone. Both pass the frozen stem, a 1x1 convolution joins them
     motion_gap: int = 0
-    # how the trunk's last map (C, h, w) becomes the heads' input: "avg" pools it to C numbers (where
-    # a person stands is lost, only that one does); "flatten" keeps every cell (C h w numbers), so a
-    # walker left of the path and one right of it give the heads different inputs
-    pool: str = "avg"
     # a head that predicts the simulator's privileged targets (sim.privileged: the car's place on
     # its path, the nearest person ahead and how that person moves) from the trunk's features,
     # trained beside the others (TrainConfig.state_weight) and unused when driving
@@ -76,7 +71,6 @@ class PolicyConfig:
         require(self.hidden > 0, "policy.hidden", self.hidden, "must be positive")
         require(0.0 <= self.dropout < 1.0, "policy.dropout", self.dropout, "within 0..1")
         require(self.motion_gap >= 0, "policy.motion_gap", self.motion_gap, "at least 0 (0: the current image alone)")
-        require(self.pool in POOLS, "policy.pool", self.pool, f"one of {', '.join(POOLS)}")
 
     @property
     def n_images(self) -> int:
@@ -121,8 +115,7 @@ def campus_weights(cfg: PolicyConfig) -> Path:
 
 
 def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
-    """(stem, trunk): the frozen stages and the trainable ones, ending in a flat vector per image
-    (global average pooling, or the map's cells in turn: ``cfg.pool``)."""
+    """(stem, trunk): the frozen stages and the trainable ones (with global average pooling)."""
     import torchvision
 
     if cfg.backbone not in torchvision.models.list_models(module=torchvision.models):
@@ -146,8 +139,7 @@ def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
         raise ConfigError(f"policy.freeze_until={cfg.freeze_until!r}: one of none, {', '.join(names)}")
     cut = 0 if cfg.freeze_until == "none" else names.index(cfg.freeze_until) + 1
     stem = nn.Sequential(*(m for _, m in stages[:cut]))
-    pool = [nn.AdaptiveAvgPool2d(1)] if cfg.pool == "avg" else []
-    trunk = nn.Sequential(*(m for _, m in stages[cut:]), *pool, nn.Flatten())
+    trunk = nn.Sequential(*(m for _, m in stages[cut:]), nn.AdaptiveAvgPool2d(1), nn.Flatten())
     for p in stem.parameters():
         p.requires_grad_(False)
     return stem, trunk

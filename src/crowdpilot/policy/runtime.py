@@ -110,8 +110,7 @@ class _Bf16Graph(nn.Module):
         x = self.model.preprocess(frames).to_mkldnn(torch.bfloat16)
         if self.stem is not None:
             x = self.model.join_images(self.stem(x).to_dense()).to_mkldnn(torch.bfloat16)
-        z = self.convs(x).to_dense().float()
-        z = z.mean((2, 3)) if self.model.cfg.pool == "avg" else z.flatten(1)  # as the trunk ends (cfg.pool)
+        z = self.convs(x).to_dense().float().mean((2, 3))  # the trunk's global average pool
         return self.model.head_logits(z)
 
 
