@@ -79,3 +79,30 @@ def test_the_expert_alone_asks_the_learner_nothing():
     final = drive_side_by_side([steps], PixelLearner())[0]
     env.close()
     assert final["outcome"] == "success" and final["interventions"] == 0
+
+
+def test_a_learner_that_reads_the_state_drives_a_world_that_renders_nothing():
+    """A world without cameras hands the learner no frame (None): a state-reading learner (the expert
+    perturbed, benchmarks/tolerance.py) is judged by the same gate; one that drives straight is not."""
+    world = WorldConfig(scenario=ScenarioConfig(n_background=3))
+    env = CampusEnv(scenario="confronting", region="train", world=world, render_cameras=False)
+    frames = []
+
+    def reads_state(frame, subtask):
+        frames.append(frame)
+        steer, speed = expert_driver.act(env.world.privileged())
+        return PolicyOutput(SubTask.PATH_FOLLOWING, steer, speed, (), (), ())
+
+    def straight(frame, subtask):
+        return PolicyOutput(SubTask.PATH_FOLLOWING, 0.0, 1.2, (), (), ())
+
+    expert_driver = ScriptedExpert(scenario=world.scenario)
+    finals = []
+    for learner in (reads_state, straight):
+        expert_driver.reset()
+        finals.append(drive_episode(env, 7, ScriptedExpert(scenario=world.scenario), learner,
+                                    DriveConfig(assist_subtask=False), options={"scenario": "confronting"}))
+    env.close()
+    assert frames and all(f is None for f in frames)
+    assert finals[0]["interventions"] == 0 and finals[0]["outcome"] == "success"
+    assert finals[1]["ended_by_takeover"] and "pedestrian" in finals[1]["takeover_reasons"][0]

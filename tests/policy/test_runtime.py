@@ -101,3 +101,15 @@ def test_compiled_runtime_matches_float32():
     got = TorchPolicy(m, "torch-compile").probabilities(frames)
     for a, b in zip(got, _reference(m, frames), strict=True):
         assert float((a - b).abs().max()) < 2e-2
+
+
+@pytest.mark.parametrize("caps, onednn, expected", [
+    ({"avx512_bf16": False, "amx_bf16": False}, True, False),  # AVX512 without BF16: oneDNN emulates it
+    ({"avx512_bf16": True, "amx_bf16": False}, True, True),
+    ({"avx512_bf16": False, "amx_bf16": True}, True, True),
+    ({"avx512_bf16": False, "amx_bf16": True}, False, False),
+])
+def test_bfloat16_counts_only_where_the_cpu_has_bfloat16_units(monkeypatch, caps, onednn, expected):
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: caps)
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: onednn)
+    assert cpu_has_bf16() is expected

@@ -94,7 +94,8 @@ def drive_steps(env, seed: int, expert: ScriptedExpert, learner_drives: bool = T
         if learner_drives:
             # one forward pass: mu's choice, and the action of mu*'s head (mu's own when they agree)
             # or, unassisted, of the head mu chose
-            out = yield obs["center"], (mu_star if cfg.assist_subtask else None)
+            # the centre frame (None from a world that renders nothing, for a learner that reads its state)
+            out = yield obs.get("center"), (mu_star if cfg.assist_subtask else None)
             disagrees = out.subtask != mu_star
         if driver is Driver.LEARNER and cfg.gate:
             verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)

@@ -61,9 +61,14 @@ class PrepackedStem(nn.Module):
 
 
 def cpu_has_bf16() -> bool:
-    """Whether oneDNN runs bfloat16 natively on this CPU (AVX512 with BF16 or AMX). Elsewhere bfloat16
-    is emulated: ResNet-18's forward under bf16 autocast took 18x as long as in float32 on an AVX2
-    CPU, so training and caching fall back to float32 there."""
+    """Whether this CPU computes bfloat16 in hardware (AVX512-BF16 or AMX). Elsewhere bfloat16 is
+    emulated and slower than float32, so training and caching fall back to float32: ResNet-18's
+    forward under bf16 autocast took 18x as long as in float32 on an AVX2 CPU, and on an AVX512 CPU
+    without BF16 (where oneDNN still reports bfloat16 support) the demo's trunk trained at 49
+    samples/s against 236 in float32."""
+    caps = torch.cpu.get_capabilities() if hasattr(torch.cpu, "get_capabilities") else None
+    if caps is not None and not (caps.get("avx512_bf16") or caps.get("amx_bf16")):
+        return False
     return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
