@@ -148,3 +148,31 @@ def test_attempts_are_grouped_by_policy_in_plan_order():
         [("policy-000", 0), ("policy-000", 1)], [("policy-000", 2)], [("policy-001", 0), ("policy-001", 1)],
         [("policy-001", 2)]]
     assert [j for g in attempt_groups(jobs, 8) for j in g] == jobs and len(attempt_groups(jobs, 8)) == 2
+
+
+def test_the_record_counts_the_encounter_frames_the_meta_controller_named(straight_region):
+    """An oncoming walker: of the learner's frames while mu* is confronting, those it named so."""
+    from crowdpilot.expert import ScriptedExpert
+    from crowdpilot.labels import SubTask
+    from crowdpilot.policy.model import PolicyOutput
+
+    env = _env(straight_region)
+    driver = ScriptedExpert(scenario=WORLD.scenario)
+    tally = {"frames": 0, "named": 0, "steps": 0}
+
+    def learner(frame, g):
+        state = env.world.privileged()
+        tally["steps"] += 1
+        named = state.subtask if tally["steps"] % 3 else SubTask.PEDESTRIAN_FOLLOWING
+        if state.subtask is not SubTask.PATH_FOLLOWING:
+            tally["frames"] += 1
+            tally["named"] += named == state.subtask
+        steer, speed = driver.act(state)
+        return PolicyOutput(named, steer, speed, (0.25,) * 4, (), ())
+
+    rec = drive_attempt(env, learner, _attempt(straight_region, "confronting"))
+    env.close()
+    m = rec["metrics"]
+    assert rec["success"] and m["encounter_frames"] == tally["frames"] > 20
+    assert m["encounter_frames_named"] == tally["named"]
+    assert 0.55 * tally["frames"] < tally["named"] < 0.8 * tally["frames"]  # two steps in three

@@ -38,7 +38,10 @@ def attempt(p: int, road: str, scenario: str, k: int) -> dict:
             "metrics": {"time_s": 15.0, "path_length_m": ROUTE_M[road], "mean_speed_mps": 1.2,
                         "min_surface_distance_m": 0.5 if k == 0 else 0.7, "intimate_fraction": 0.1,
                         "personal_fraction": 0.25, "mean_lateral_deviation_m": 0.125, "mean_abs_jerk_mps3": 0.5,
-                        "max_abs_jerk_mps3": 2.0, "collision": collision}}
+                        "max_abs_jerk_mps3": 2.0, "collision": collision,
+                        # the meta-controller named the encounter on 4 + k of 10 frames (policy-000), all (policy-001)
+                        "encounter_frames": 0 if scenario == "path_following" else 10,
+                        "encounter_frames_named": 0 if scenario == "path_following" else 10 if p else 4 + k}}
 
 
 def baseline(label: str, base: int) -> dict:
@@ -156,6 +159,9 @@ def test_tables_carry_the_fixture_numbers(built):
     # takeovers of policy-000: crossing and path following on two roads each, following not recorded
     assert row("policy-000 (BC)", "6", "2", "2", "0", "2") in page
     assert row("policy-001 (DAgger 1)", "0", "0", "0", "0", "0") in page
+    # the meta-controller on the encounters: (4 + 5) x 2 roads of 40 frames per scenario for policy-000
+    assert row("policy-000 (BC)", "18/40 (45%)", "18/40 (45%)", "18/40 (45%)") in page
+    assert row("policy-001 (DAgger 1)", "40/40 (100%)", "40/40 (100%)", "40/40 (100%)") in page
     # baselines: lfi iteration 2, 5/8 everywhere -> rate 0.625
     assert row("2", "40", "5280", "4", "20.1", "60.3", "80.4", "5/8", "5/8", "5/8", "5/8", "0.625") in page
     assert "LfI DAgger (ours)" in page and "HG-DAgger" in page

@@ -45,7 +45,7 @@ from crowdpilot.config import require
 from crowdpilot.drive.loop import DriveConfig, Query, Tick, answer_steps, drive_side_by_side, drive_steps
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
-from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS
+from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS, Driver, SubTask
 from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.runtime import INFERENCE, load_driver
 from crowdpilot.sim.world import WorldConfig
@@ -187,11 +187,15 @@ def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
 
     expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
     takeover_s: list[float] = []
+    named = [0, 0]  # the learner's frames of an encounter (mu* not path following), and those mu named
     clip = _ClipRecorder(job.clip, env) if job.clip else None
 
     def on_tick(tick: Tick) -> None:
         if tick.intervention and not takeover_s:
             takeover_s.append(tick.info["state"].t_s)
+        if tick.learner is not None and tick.driver is Driver.LEARNER and tick.subtask_expert is not SubTask.PATH_FOLLOWING:
+            named[0] += 1
+            named[1] += tick.learner.subtask == tick.subtask_expert
         if clip:
             clip(tick)
 
@@ -201,12 +205,15 @@ def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
     finally:
         if clip:
             clip.close()
-    return attempt_record(job, final, env.world, takeover_s[0] if takeover_s else None)
+    return attempt_record(job, final, env.world, takeover_s[0] if takeover_s else None, tuple(named))
 
 
-def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None) -> dict:
-    """The attempt's record from the drive loop's final info and the world it ended in."""
+def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None,
+                   named: tuple[int, int] = (0, 0)) -> dict:
+    """The attempt's record from the drive loop's final info and the world it ended in; ``named``:
+    the learner's frames of an encounter and how many of them its meta-controller named as ``mu*``."""
     metrics = world.summary()
+    metrics["encounter_frames"], metrics["encounter_frames_named"] = named
     outcome = "intervention" if final["ended_by_takeover"] else final["outcome"]
     metrics["collision"] = outcome == "collision"
     length = float(world.route.length_m)

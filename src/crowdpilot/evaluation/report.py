@@ -806,6 +806,29 @@ def _social_section(ev: _Evaluation, labels: list[str]) -> _Section:
     return _Section("Social navigation", [_Table(header, rows, caption)])
 
 
+def _meta_section(ev: _Evaluation, labels: list[str]) -> _Section | None:
+    """How often each policy's meta-controller named the encounter it drove through (``metrics``'
+    ``encounter_frames`` and ``encounter_frames_named`` of each attempt); None for older records."""
+    scenarios = [s for s in SUBTASKS if s != SubTask.PATH_FOLLOWING.slug]
+    groups = _group(ev.attempts, "policy", "scenario")
+    rows, seen = [], False
+    for p, label in zip(ev.policies, labels, strict=True):
+        cells = []
+        for s in scenarios:
+            these = [a for a in groups.get((p, s), []) if isinstance(a.metrics.get("encounter_frames"), int)]
+            frames = sum(a.metrics["encounter_frames"] for a in these)
+            named = sum(int(a.metrics.get("encounter_frames_named", 0)) for a in these)
+            seen = seen or bool(frames)
+            cells.append(f"{named}/{frames} ({100 * named / frames:.0f}%)" if frames else "-")
+        rows.append([label, *cells])
+    if not seen:
+        return None
+    caption = ("Of the frames the learner drove while an encounter was the sub-task (mu* not path following), "
+               "those on which its meta-controller named it. A sub-task's head acts only when it is named: "
+               "an oncoming walker named pedestrian following or path following is not passed aside.")
+    return _Section("The meta-controller on the encounters", [_Table(["policy", *scenarios], rows, caption)])
+
+
 TAKEOVER_KINDS = (  # (prefix of the gate's reason, column header)
     ("predicted to come within", "too close to a person"),
     ("about to leave the path", "leaving the path"),
@@ -886,9 +909,11 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Repo
     baselines, baselines_image = _baselines_section(methods, run_dir)
     images = [im for im in (trend_image, success_image, twi_image, dataset_image, baselines_image) if im is not None]
     ceiling = _ceiling_section(run_dir, ev, labels)
+    meta = _meta_section(ev, labels)
     sections = [trend_section, *([ceiling] if ceiling else []), success, twi, dataset, baselines,
                 _social_section(ev, labels),
-                _takeover_section(ev, labels), _clips_section(clips, run_dir), _run_section(run)]
+                _takeover_section(ev, labels), *([meta] if meta else []), _clips_section(clips, run_dir),
+                _run_section(run)]
     found = [n for n in ("run.json", "evaluation.json", "growth.json", "baselines.json", "clips.json")
              if (run_dir / n).is_file()]
     absent = [n for n in ("growth.json", "baselines.json", "clips.json") if n not in found]
