@@ -227,7 +227,7 @@ def train(
 
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.learning.augment import AugmentConfig
-    from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+    from crowdpilot.learning.bc import TrainConfig, epoch_batches, new_policy, train_bc
     from crowdpilot.learning.dataset import cache_samples
     from crowdpilot.policy.model import PolicyConfig
 
@@ -250,7 +250,7 @@ def train(
         task = progress.add_task("decoding and augmenting", total=len(episodes))
         samples = cache_samples(store, episodes, model, augment, seed=seed, lazy=True,
                                 on_episode=lambda: progress.advance(task))
-        steps = (len(samples) + train_cfg.batch_size - 1) // train_cfg.batch_size
+        steps = epoch_batches(train_cfg, len(samples))
         task = progress.add_task(f"training on {len(samples)} samples", total=steps * epochs)
         rows = train_bc(model, samples, out, train_cfg, store.fingerprint(episodes),
                         on_batch=lambda e, b: progress.update(task, completed=e * steps + b + 1))

@@ -362,7 +362,7 @@ def stage_collect(ctx: Context) -> None:
 
 
 def stage_bc(ctx: Context) -> None:
-    from crowdpilot.learning.bc import new_policy, train_bc
+    from crowdpilot.learning.bc import epoch_batches, new_policy, train_bc
     from crowdpilot.learning.dagger import cache_episodes
 
     run, log, progress = ctx.run, ctx.log, ctx.progress
@@ -377,7 +377,7 @@ def stage_bc(ctx: Context) -> None:
         progress("caching demonstrations", done[0], len(demos))
 
     samples = cache_episodes(store, demos, model, cfg.augment, cfg.dagger.seed, ctx.cache, on_episode=episode)
-    steps = (len(samples) + cfg.bc.batch_size - 1) // cfg.bc.batch_size
+    steps = epoch_batches(cfg.bc, len(samples))
     rows = train_bc(model, samples, run.root / "bc.pt", cfg.bc, store.fingerprint(demos),
                     on_batch=lambda e, b: progress(f"behaviour cloning, epoch {e + 1}/{cfg.bc.epochs}", b + 1, steps))
     last = rows[-1]

@@ -363,3 +363,16 @@ def test_privileged_targets_follow_each_sample_and_teach_the_state_head(tmp_path
     # without the weight the state head is not trained: its loss is not even computed
     plain = train_bc(new_policy(cfg, seed=0), centre, tmp_path / "q.pt", TrainConfig(epochs=1, bf16=False))
     assert plain[-1]["state_loss"] == 0.0
+
+
+def test_an_epoch_trains_on_as_many_batches_as_it_draws():
+    from crowdpilot.learning.bc import epoch_batches, epoch_order
+
+    subtask = np.array([0] * 90 + [1] * 10)
+    for cfg, weighted in ((TrainConfig(batch_size=16), False), (TrainConfig(batch_size=16, samples_per_epoch=40), False),
+                          (TrainConfig(batch_size=16, samples_per_epoch=400), False),
+                          (TrainConfig(batch_size=16, samples_per_epoch=400, balance="subtask"), False),
+                          (TrainConfig(batch_size=16, samples_per_epoch=400), True)):
+        order = epoch_order(subtask, cfg, 0, np.ones(100) if weighted else None)
+        assert epoch_batches(cfg, 100, weighted) == -(-len(order) // 16)
+    assert epoch_batches(TrainConfig(batch_size=16, samples_per_epoch=400), 100) == 7  # cut to the 100 there are

@@ -168,6 +168,15 @@ def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int, draw: np.ndar
     return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p / p.sum()))
 
 
+def epoch_batches(cfg: TrainConfig, n: int, weighted: bool = False) -> int:
+    """The batches one epoch trains on, of ``n`` samples, as :func:`epoch_order` draws them
+    (``weighted``: with a ``draw`` weighting)."""
+    per_epoch = cfg.samples_per_epoch or n
+    if cfg.balance == "none" and not weighted:
+        per_epoch = min(per_epoch, n)  # a permutation, cut
+    return (per_epoch + cfg.batch_size - 1) // cfg.batch_size
+
+
 def meta_class_weights(subtask: torch.Tensor, meta_weight: torch.Tensor, weight: torch.Tensor,
                        mode: str) -> torch.Tensor:
     """Per-sample multipliers (N,) of the meta-controller's loss that weight each class of ``mu*``
@@ -259,10 +268,8 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
     steer_t, speed_t, has_action = soft_targets(samples, model.cfg.bins, cfg.one_hot)
     meta_w = samples.meta_weight * meta_class_weights(samples.subtask, samples.meta_weight, samples.weight,
                                                       cfg.meta_classes)
-    per_epoch = cfg.samples_per_epoch or n
     draw_np = None if draw is None else draw.numpy()
-    per_epoch = min(per_epoch, n) if cfg.balance == "none" and draw is None else per_epoch  # as epoch_order draws them
-    steps = (per_epoch + cfg.batch_size - 1) // cfg.batch_size
+    steps = epoch_batches(cfg, n, draw is not None)
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
         order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)
