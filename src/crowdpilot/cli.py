@@ -213,7 +213,8 @@ def train(
     out: Path = typer.Option(..., help="checkpoint to write (its per-epoch log goes to OUT.csv)"),
     epochs: int = typer.Option(8, help="passes over the samples"),
     backbone: str = typer.Option("resnet18", help="any torchvision classification model by name"),
-    weights: str = typer.Option(None, help="'imagenet' (torchvision's weights API) or a .pth file; none: scratch"),
+    weights: str = typer.Option(None, help="'campus' (the stem pretrained on the campus, shipped), 'imagenet' "
+                                "(torchvision's weights API) or a .pth file; none: scratch"),
     freeze_until: str = typer.Option("layer3", help="last frozen stage (its outputs are cached), or 'none'"),
     motion_gap: int = typer.Option(0, help="steps (0.1 s) back to an earlier image the policy also sees; 0: none"),
     crop_top: int = typer.Option(None, help="image rows cropped off the top (sky); default: a sixth of the height"),
@@ -369,7 +370,7 @@ def confusion(
 
 @app.command()
 def pretrain(
-    out: Path = typer.Argument(..., help="weights file to write (.pth; its record goes to OUT.json)"),
+    out: Path = typer.Argument(..., help="weights file to write (.pth; its record goes to OUT.pth.json)"),
     episodes: int = typer.Option(80, help="expert episodes in the training regions"),
     every: int = typer.Option(3, help="keep every n-th frame of an episode (its three cameras)"),
     steps: int = typer.Option(3000, help="optimiser steps of batch 64"),

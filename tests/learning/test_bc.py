@@ -369,7 +369,8 @@ def test_an_epoch_trains_on_as_many_batches_as_it_draws():
     from crowdpilot.learning.bc import epoch_batches, epoch_order
 
     subtask = np.array([0] * 90 + [1] * 10)
-    for cfg, weighted in ((TrainConfig(batch_size=16), False), (TrainConfig(batch_size=16, samples_per_epoch=40), False),
+    for cfg, weighted in ((TrainConfig(batch_size=16), False),
+                          (TrainConfig(batch_size=16, samples_per_epoch=40), False),
                           (TrainConfig(batch_size=16, samples_per_epoch=400), False),
                           (TrainConfig(batch_size=16, samples_per_epoch=400, balance="subtask"), False),
                           (TrainConfig(batch_size=16, samples_per_epoch=400), True)):

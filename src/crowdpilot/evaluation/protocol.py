@@ -193,7 +193,8 @@ def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
     def on_tick(tick: Tick) -> None:
         if tick.intervention and not takeover_s:
             takeover_s.append(tick.info["state"].t_s)
-        if tick.learner is not None and tick.driver is Driver.LEARNER and tick.subtask_expert is not SubTask.PATH_FOLLOWING:
+        encounter = tick.subtask_expert is not SubTask.PATH_FOLLOWING
+        if tick.learner is not None and tick.driver is Driver.LEARNER and encounter:
             named[0] += 1
             named[1] += tick.learner.subtask == tick.subtask_expert
         if clip:
