@@ -11,9 +11,10 @@ Each perturbation is one way a policy from pixels can fall short of the expert:
 - ``delay=K``: it acts on what it saw K control steps (K/10 s) before;
 - ``noise=S``: Gaussian steering noise of S degrees on every step.
 
-Prints one row per perturbation: successes per scenario with 95% Wilson intervals, and the gate's
-first reasons. Nothing is rendered (the perturbed expert reads the simulator's state), so 48
-attempts take about 20 s on one core.
+The perturbed expert names ``mu*`` as its sub-task (a perfect meta-controller), so the table
+isolates the action. Prints one row per perturbation: successes per scenario with 95% Wilson
+intervals, and the gate's first reasons. Nothing is rendered (the perturbed expert reads the simulator's state), so 48
+attempts take 20-50 s on one core.
 
     python benchmarks/tolerance.py [--attempts 6] [--perturbations none,side=wrong,side=coin,delay=3,noise=4]
 """
@@ -77,7 +78,9 @@ class PerturbedExpert:
         state = self.env.world.privileged()
         sides = self.expert._mem.bypass_side  # the side the expert keeps to, per walker
         for enc in state.encounters:
-            if enc.kind is SubTask.CONFRONTING and enc.ped not in sides and self.p.side != "expert":
+            # decided where the expert decides (bypass_start_m ahead), once per walker
+            deciding = enc.ped_s - state.car_s <= self.expert.cfg.bypass_start_m
+            if enc.kind is SubTask.CONFRONTING and enc.ped not in sides and deciding and self.p.side != "expert":
                 room = -1.0 if enc.ped_d > 0 else 1.0  # the expert's rule: the side with more room
                 sides[enc.ped] = -room if self.p.side == "wrong" else float(self.rng.choice((-1.0, 1.0)))
         steer, speed = self.expert.act(state)
