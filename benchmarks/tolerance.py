@@ -13,8 +13,8 @@ Each perturbation is one way a policy from pixels can fall short of the expert:
 
 The perturbed expert names ``mu*`` as its sub-task (a perfect meta-controller), so the table
 isolates the action. Prints one row per perturbation: successes per scenario with 95% Wilson
-intervals, and the gate's first reasons. Nothing is rendered (the perturbed expert reads the simulator's state), so 48
-attempts take 20-50 s on one core.
+intervals, and the gate's first reasons. Nothing is rendered (the perturbed expert reads the
+simulator's state), so 48 attempts take 20-50 s on one core.
 
     python benchmarks/tolerance.py [--attempts 6] [--perturbations none,side=wrong,side=coin,delay=3,noise=4]
 """
