@@ -92,14 +92,14 @@ class ExperimentConfig:
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(
         weights="campus", freeze_until="layer2", image_height=48, image_width=64, crop_top=8))
     # per-sample lighting (off in the library): the warm start trained without it named pedestrian
-    # following or crossing on the unseen roads' empty starts and crept; see README for both runs
+    # following or crossing on the unseen roads' empty starts and crept; see docs/experiments.md for both runs
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
     # the sizes below fit the demo in 20 minutes on that CPU (9 min 45 s on a quick hour of
     # 2026-12-18, with the stem run only for the samples drawn and the attempts side by side; about
     # twice that on the machine's slowest hours): behaviour cloning draws 2 x 12,288 of the ~99,000
     # samples, each iteration drives 5 minutes and fine-tunes on 10,240 samples, 3 attempts per road
     # and sub-task (48 per policy); on an AMX machine (bfloat16)
-    # the 128x96 demo of 2 x 28,672, 7 minutes, 24,576 and 5 attempts took 17.5 min (README)
+    # the 128x96 demo of 2 x 28,672, 7 minutes, 24,576 and 5 attempts took 17.5 min (docs/experiments.md)
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288))
     # each iteration the learner drives 5 minutes (episodes end at a takeover: with a number of
     # episodes instead, a better policy drove more frames and D_h grew with it). Then the last policy
@@ -109,7 +109,7 @@ class ExperimentConfig:
     # the warm start was fine-tuned instead; with the agreements taught and the encounters driven
     # (below) the warm start's fine-tunings gave 7, 10, 8, 12 of 24 on confronting and crossing
     # (27, 35, 28, 39 of 80 with 10 attempts a road), the last policy's 7, 10, 11, 13 (27, 35, 35,
-    # 40 of 80) and D_h 776, 693, 578 (README, 2026-12-18). A fresh optimiser each iteration, the
+    # 40 of 80) and D_h 776, 693, 578 (docs/experiments.md, 2026-12-18). A fresh optimiser each iteration, the
     # rate rising over the first tenth of the steps to 3e-4 (at 1e-3 D_h added went 1,007, 1,189,
     # 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise.
     # The iterations' samples carry half the loss (Intervention Weighted Regression's balance): merged
@@ -122,12 +122,12 @@ class ExperimentConfig:
     # confronting and crossing went 7, 13, 9, 8 of 24; with the agreements they fall 873, 686, 578,
     # 514, the driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and
     # success 7, 8, 9, 12 of 24 (another draw, all seeds 1: 5, 9, 10, 9; ratios 1.00, 0.65, 0.98;
-    # README, 2026-12-17). Their samples cost ~10 s of caching a fine-tuning.
+    # docs/experiments.md, 2026-12-17). Their samples cost ~10 s of caching a fine-tuning.
     # The learner drives the encounters (confronting, following, crossing and mixed routes; path
     # following is the stretches between): over all five, a fifth of the episodes met nobody and an
     # iteration had 2-9 takeovers; on the encounters 8-16, falling in both draws (12, 9, 9 and 16,
     # 13, 8), and success on confronting and crossing 7, 10, 8, 12 and 5, 12, 11, 14 of 24 (policy 3
-    # against behaviour cloning +7 / -2 and +9 / -0, McNemar p = 0.18 and 0.004; README, 2026-12-17)
+    # against behaviour cloning +7 / -2 and +9 / -0, McNemar p = 0.18 and 0.004; docs/experiments.md, 2026-12-17)
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="previous",
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,

@@ -71,7 +71,7 @@ class ProtocolConfig:
     inference: str = "onnx"  # a runtime of crowdpilot.policy.runtime: onnx, torch, torch-bf16, torch-compile
     # attempts a worker drives side by side, one batched forward pass a step: the demo's 192
     # attempts on 2 cores took 211 s one at a time, 187 s with 4, 161 s with 8, 191 s with 16 (a
-    # job lasts as long as its longest attempt), the same attempts byte for byte (README)
+    # job lasts as long as its longest attempt), the same attempts byte for byte (docs/experiments.md)
     side_by_side: int = 8
 
     def __post_init__(self) -> None:

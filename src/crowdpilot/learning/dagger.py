@@ -81,7 +81,7 @@ class DaggerConfig:
     seconds_per_iteration: float = 0.0
     # every iteration drives iteration 1's episodes (seeds: the same roads, people and scenarios), as
     # the robot re-drove its training roads; then data added per iteration compares policies on the
-    # same situations (with fresh seeds it mostly measured the situations drawn, see README)
+    # same situations (with fresh seeds it mostly measured the situations drawn, see docs/experiments.md)
     same_situations: bool = False
     # what each iteration fine-tunes: "previous" (the last policy), "warm_start" (the behaviour-
     # cloning policy, on everything gathered so far, as DAgger trains each policy on the aggregate)
@@ -105,7 +105,7 @@ class DaggerConfig:
     # weight with which the frames where the learner's meta-controller named mu* (the expert let it
     # drive on) teach it too, beside the disagreements (D_h); 0: D_h alone, Algorithm 2's rule. Taught
     # only its mistakes, at half the loss, the meta-controller got worse on the situations it was
-    # corrected on (README); the frames it got right keep it where it was right
+    # corrected on (docs/experiments.md); the frames it got right keep it where it was right
     meta_agreements: float = 0.0
     # least share of each sub-task head's action loss carried by the method's own action targets (the
     # D_g its iterations relabelled; the meta-controller's loss unchanged); 0: plain merge

@@ -3,7 +3,7 @@
 The paper's ResNet starts from ImageNet weights and retrains only its last layers. Without them
 (these machines cannot download them) the frozen stages are random, and with a few dozen
 demonstrations the meta-controller did not learn the rare sub-tasks from what a random stem keeps
-(README). Here the stem learns to see instead, before any demonstration: the expert drives
+(docs/experiments.md). Here the stem learns to see instead, before any demonstration: the expert drives
 episodes in the *training* regions, and on its frames the stages up to ``freeze_until`` learn,
 with a small convolutional head, which part of the scene every pixel shows (the sky, grass, path,
 kerb, trees, posts, walls, the car, and a person's shirt, skin, hair, backpack and trousers:
