@@ -84,7 +84,9 @@ class PerturbedExpert:
                 room = -1.0 if enc.ped_d > 0 else 1.0  # the expert's rule: the side with more room
                 sides[enc.ped] = -room if self.p.side == "wrong" else float(self.rng.choice((-1.0, 1.0)))
         steer, speed = self.expert.act(state)
-        steer += float(self.rng.normal(0.0, self.p.noise_deg)) if self.p.noise_deg else 0.0
+        if self.p.noise_deg:  # within the car's limits, as a policy's decoded action is
+            limit = self.expert.car.max_steer_deg
+            steer = float(np.clip(steer + self.rng.normal(0.0, self.p.noise_deg), -limit, limit))
         self.history.append((steer, speed))
         steer, speed = self.history[max(0, len(self.history) - 1 - self.p.delay)]
         return PolicyOutput(state.subtask, steer, speed, (), (), ())
