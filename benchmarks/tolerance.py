@@ -55,16 +55,34 @@ class Perturbation:
         raise SystemExit(f"--perturbations: {text!r} is none of none, side=wrong, side=coin, delay=K, noise=S")
 
 
+def _sided_expert():
+    from crowdpilot.expert.scripted import ScriptedExpert
+
+    class SidedExpert(ScriptedExpert):
+        """The scripted expert passing oncoming walkers on the side ``side`` picks: "wrong" (the one with
+        less room) or "coin"."""
+
+        def __init__(self, side: str, rng: np.random.Generator, **kw):
+            super().__init__(**kw)
+            self.side, self.rng = side, rng
+
+        def bypass_side(self, enc) -> float:
+            room = super().bypass_side(enc)
+            if self.side == "wrong":
+                return -room
+            return float(self.rng.choice((-1.0, 1.0))) if self.side == "coin" else room
+
+    return SidedExpert
+
+
 class PerturbedExpert:
     """A learner for the drive loop that is the scripted expert reading ``env``'s state, perturbed."""
 
     def __init__(self, env, perturbation: Perturbation, seed: int):
-        from crowdpilot.expert.scripted import ScriptedExpert
-
         world = env.world_cfg
         self.env, self.p = env, perturbation
-        self.expert = ScriptedExpert(car=world.car, scenario=world.scenario)
         self.rng = np.random.default_rng(seed)
+        self.expert = _sided_expert()(perturbation.side, self.rng, car=world.car, scenario=world.scenario)
         self.history: list[tuple[float, float]] = []
 
     def reset(self) -> None:
@@ -72,17 +90,9 @@ class PerturbedExpert:
         self.history = []
 
     def __call__(self, frame, subtask):
-        from crowdpilot.labels import SubTask
         from crowdpilot.policy.model import PolicyOutput
 
         state = self.env.world.privileged()
-        sides = self.expert._mem.bypass_side  # the side the expert keeps to, per walker
-        for enc in state.encounters:
-            # decided where the expert decides (bypass_start_m ahead), once per walker
-            deciding = enc.ped_s - state.car_s <= self.expert.cfg.bypass_start_m
-            if enc.kind is SubTask.CONFRONTING and enc.ped not in sides and deciding and self.p.side != "expert":
-                room = -1.0 if enc.ped_d > 0 else 1.0  # the expert's rule: the side with more room
-                sides[enc.ped] = -room if self.p.side == "wrong" else float(self.rng.choice((-1.0, 1.0)))
         steer, speed = self.expert.act(state)
         if self.p.noise_deg:  # within the car's limits, as a policy's decoded action is
             limit = self.expert.car.max_steer_deg

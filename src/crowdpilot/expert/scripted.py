@@ -115,11 +115,15 @@ class ScriptedExpert:
             need = float(state.ped_radius[enc.ped]) + c.half_width_m + self.rules.confront_clearance_m \
                 + self.cfg.bypass_margin_m
             side = self._mem.bypass_side.get(enc.ped)
-            if side is None:  # pass on the side with more room, and keep to it
-                side = -1.0 if enc.ped_d > 0 else 1.0
-                self._mem.bypass_side[enc.ped] = side
+            if side is None:  # decided once, bypass_start_m before the walker, and kept to
+                side = self._mem.bypass_side[enc.ped] = self.bypass_side(enc)
             target = float(np.clip(enc.ped_d + side * need, -limit, limit))
         return target
+
+    def bypass_side(self, enc: EncounterInfo) -> float:
+        """The side (-1 right, +1 left of the path's centre line) to pass an oncoming walker on: the
+        one with more room."""
+        return -1.0 if enc.ped_d > 0 else 1.0
 
     def _pursue(self, state: PrivilegedState, lateral: float) -> float:
         c, car = self.car, state.car
