@@ -62,10 +62,8 @@ class PrepackedStem(nn.Module):
 
 def cpu_has_bf16() -> bool:
     """Whether this CPU computes bfloat16 in hardware (AVX512-BF16 or AMX). Elsewhere bfloat16 is
-    emulated and slower than float32, so training and caching fall back to float32: ResNet-18's
-    forward under bf16 autocast took 18x as long as in float32 on an AVX2 CPU, and on an AVX512 CPU
-    without BF16 (where oneDNN still reports bfloat16 support) the demo's trunk trained at 49
-    samples/s against 236 in float32."""
+    emulated and slower than float32 (BENCHMARKS.md), so training and caching fall back to float32;
+    oneDNN's own check says yes on AVX512 CPUs without BF16, hence the CPU's capabilities first."""
     caps = torch.cpu.get_capabilities() if hasattr(torch.cpu, "get_capabilities") else None
     if caps is not None and not (caps.get("avx512_bf16") or caps.get("amx_bf16")):
         return False
