@@ -1,5 +1,6 @@
-"""Shared pieces of the tests: a scripted learner and a road with a known obstacle."""
+"""Shared pieces of the tests: a scripted learner, a road with a known obstacle, a small store."""
 
+import numpy as np
 import pytest
 
 from crowdpilot.labels import SubTask
@@ -40,3 +41,29 @@ def person_ahead(monkeypatch, s_m: float = 8.0) -> None:
 
 
 straight_region = pytest.fixture(straight_region_fixture)
+
+
+def small_store(root, episodes: int = 2, frames: int = 6, width: int = 32, height: int = 24):
+    """A store of ``episodes`` expert demonstrations of ``frames`` frames each (smooth synthetic
+    images, sub-tasks alternating), written in a fraction of a second."""
+    from crowdpilot.data.store import EpisodeStore, Frame
+
+    store = EpisodeStore.create(root, width, height)
+    v, u = np.mgrid[0:height, 0:width]
+    for ep in range(episodes):
+        with store.writer(source="expert", scenario="crossing", seed=ep, iteration=0) as w:
+            for k in range(frames):
+                img = np.stack([(u * 5 + k) % 256, (v * 7 + ep) % 256, np.full_like(u, 120)], -1).astype(np.uint8)
+                w.add(Frame(timestamp_s=0.1 * k, speed_mps=1.0, expert_steer_deg=float(k - frames // 2),
+                            expert_speed_mps=1.0, subtask_expert=int(SubTask.CROSSING if k % 2 else
+                                                                     SubTask.PATH_FOLLOWING)),
+                      {"left": img, "center": img, "right": img})
+            w.commit(outcome="success")
+    return store
+
+
+def flip_byte(path, at: float = 0.5) -> None:
+    """Flip one byte ``at`` that fraction of the file's length (the size stays the same)."""
+    data = bytearray(path.read_bytes())
+    data[int(len(data) * at)] ^= 0xFF
+    path.write_bytes(bytes(data))

@@ -76,3 +76,25 @@ def test_pretrain_writes_a_stem_that_train_loads(tmp_path):
         res = _cli("pretrain", str(tmp_path / "bad.pth"), flag, value)
         assert res.returncode == 2 and culprit in res.stderr and "Traceback" not in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_training_verifies_the_store_and_refuses_a_corrupt_episode(tmp_path):
+    from helpers import flip_byte, small_store
+
+    from crowdpilot.data.store import EpisodeStore
+
+    store = small_store(tmp_path / "s")
+    ckpt = tmp_path / "p.pt"
+    res = _cli("train", str(store.root), "--out", str(ckpt), "--epochs", "1")
+    assert res.returncode == 0, res.stderr
+    # the checkpoint names the data it was trained on, which was verified
+    assert load_checkpoint(ckpt)[1]["dataset_fingerprint"] == EpisodeStore.open(store.root).fingerprint()
+    for name in ("frames.parquet", "left.mp4"):  # a flipped byte in a table, then in a video
+        damaged = small_store(tmp_path / name)
+        flip_byte(damaged.episodes_dir / "ep-000001" / name)
+        res = _cli("train", str(damaged.root), "--out", str(tmp_path / f"{name}.pt"), "--epochs", "1")
+        assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+        line = res.stderr.strip().splitlines()[-1]
+        assert line.startswith("error: ") and f"ep-000001/{name}: contents changed" in line
+        assert "episode ep-000001 is corrupt" in line
+        assert not (tmp_path / f"{name}.pt").exists()

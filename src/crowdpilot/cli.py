@@ -248,6 +248,8 @@ def train(
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
                TimeElapsedColumn())
     with Progress(*columns, console=err, transient=True) as progress:
+        task = progress.add_task("verifying the episodes (SHA-256)", total=len(episodes))
+        store.verify_episodes(episodes, on_episode=lambda: progress.advance(task))
         task = progress.add_task("decoding and augmenting", total=len(episodes))
         samples = cache_samples(store, episodes, model, augment, seed=seed, lazy=True,
                                 on_episode=lambda: progress.advance(task))

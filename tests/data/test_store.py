@@ -190,3 +190,84 @@ def test_an_episode_gives_privileged_rows_for_every_frame_or_for_none(tmp_path):
         w.add(Frame(timestamp_s=0.0, speed_mps=1.0), synthetic_images(0))
         w.add(Frame(timestamp_s=0.1, speed_mps=1.0), synthetic_images(1), SceneTargets(0.0, 0.0))
     assert store.episode_ids() == [] and store.unfinished() == []  # nothing half-written is left
+
+
+@pytest.mark.parametrize("name", ["frames.parquet", "center.mp4"])
+def test_every_read_is_verified_and_names_the_episode_and_file(tmp_path, name):
+    from helpers import flip_byte
+
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    good, bad = write_episode(store, 4, 0), write_episode(store, 4, 1)
+    flip_byte(store.episodes_dir / bad / name)
+    read = store.frames if name == "frames.parquet" else lambda ep: store.images(ep, "center")
+    read(good)
+    with pytest.raises(StoreError, match=f"{bad}/{name}: contents changed since written.*episode {bad} is corrupt"):
+        read(bad)
+    with pytest.raises(StoreError, match=f"{bad}/{name}"):
+        store.verify_episodes([good, bad])
+    with pytest.raises(StoreError, match=f"{bad}/{name}"):  # a dataset version names verified data only
+        store.fingerprint()
+    assert store.fingerprint([good])
+
+
+def _count_hashes(monkeypatch) -> list:
+    from crowdpilot.data import store as store_mod
+
+    calls, real = [], store_mod._sha256
+    monkeypatch.setattr(store_mod, "_sha256", lambda path: calls.append(path) or real(path))
+    return calls
+
+
+def test_hashes_are_cached_in_the_store_by_size_and_times(tmp_path, monkeypatch):
+    from helpers import flip_byte
+
+    from crowdpilot.data import store as store_mod
+
+    monkeypatch.setattr(store_mod, "RACY_NS", 0)  # files written a moment ago count as settled
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    eps = [write_episode(store, 4, 0), write_episode(store, 4, 1)]
+    n_files = sum(len(store.meta(ep)["files"]) for ep in eps)
+    calls = _count_hashes(monkeypatch)
+    store.verify_episodes(eps)
+    assert len(calls) == n_files
+    for ep in eps:  # the reads check the same files again, from the process's memory
+        store.frames(ep), store.images(ep, "left"), store.scene_targets(ep), store.verify(ep)
+    reopened = EpisodeStore.open(tmp_path / "s")  # another process: the cache file in the store root
+    reopened.verify_episodes(eps)
+    reopened.fingerprint(eps)
+    assert len(calls) == n_files
+    cache = json.loads((tmp_path / "s" / store_mod.HASH_CACHE).read_text())["files"]
+    assert f"episodes/{eps[0]}/frames.parquet" in cache
+    flip_byte(store.episodes_dir / eps[1] / "right.mp4")  # same size, new mtime: hashed again and refused
+    with pytest.raises(StoreError, match=f"{eps[1]}/right.mp4: contents changed"):
+        EpisodeStore.open(tmp_path / "s").verify_episodes(eps)
+    assert len(calls) == n_files + 1
+
+
+def test_a_damaged_cache_costs_a_hash_never_a_verdict(tmp_path, monkeypatch):
+    from crowdpilot.data import store as store_mod
+
+    monkeypatch.setattr(store_mod, "RACY_NS", 0)
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    ep = write_episode(store, 4, 0)
+    store.verify(ep)
+    path = tmp_path / "s" / store_mod.HASH_CACHE
+    cache = json.loads(path.read_text())
+    for entry in cache["files"].values():
+        entry["sha256"] = "0" * 64  # wrong hashes under the right sizes and times: hashed again, still good
+    path.write_text(json.dumps(cache))
+    assert EpisodeStore.open(tmp_path / "s").verify(ep)["episode_id"] == ep
+    path.write_text("{not json")
+    calls = _count_hashes(monkeypatch)
+    assert EpisodeStore.open(tmp_path / "s").verify(ep)["episode_id"] == ep
+    assert len(calls) == len(store.meta(ep)["files"])
+
+
+def test_a_file_changed_just_before_it_was_hashed_is_not_cached(tmp_path, monkeypatch):
+    # a change within the timestamp granularity of the file system could keep size and times
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    ep = write_episode(store, 4, 0)
+    calls = _count_hashes(monkeypatch)
+    store.verify(ep)
+    store.verify(ep)
+    assert len(calls) == 2 * len(store.meta(ep)["files"])

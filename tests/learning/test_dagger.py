@@ -178,3 +178,23 @@ def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_
     for m, ep in zip(metas, store.episode_ids(), strict=True):
         assert store.frames(ep).num_rows == m["n_frames"]
     assert (tmp_path / "run" / "policy-002.pt").exists()
+
+
+def test_caching_episodes_verifies_them_first(tmp_path):
+    from helpers import flip_byte, small_store
+
+    from crowdpilot.errors import StoreError
+    from crowdpilot.learning.augment import AugmentConfig
+    from crowdpilot.learning.bc import new_policy
+    from crowdpilot.learning.dagger import cache_episodes
+    from crowdpilot.policy.model import PolicyConfig
+
+    store = small_store(tmp_path / "s")
+    model = new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=16, freeze_until="layer1"), 0)
+    cache = {}
+    samples = cache_episodes(store, ["ep-000000"], model, AugmentConfig(side_cameras=False, flip=False), 0, cache)
+    assert len(samples) == 6 and list(cache) == ["ep-000000"]
+    flip_byte(store.episodes_dir / "ep-000001" / "center.mp4")
+    with pytest.raises(StoreError, match="ep-000001/center.mp4: contents changed.*episode ep-000001 is corrupt"):
+        cache_episodes(store, store.episode_ids(), model, AugmentConfig(side_cameras=False, flip=False), 0, cache)
+    assert list(cache) == ["ep-000000"]

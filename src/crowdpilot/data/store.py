@@ -4,6 +4,7 @@ Layout (``format_version`` 1)::
 
     STORE/
       store.json                  format_version, fps, cameras and image size, codec, the frame schema
+      .sha256-cache.json          a cache of the episodes' file hashes (see "Verified reads"); safe to delete
       episodes/
         ep-000000/
           meta.json               scenario, region, seed, source, iteration, outcome, metrics, and the
@@ -21,6 +22,14 @@ under a file lock, so parallel writers never collide). A writer killed mid-episo
 is untouched. A complete episode whose file no longer matches its recorded hash is corrupt and
 named in the error.
 
+Verified reads: ``frames``, ``images`` and ``scene_targets`` check the file they read against its
+size and SHA-256 in ``meta.json`` before decoding it, and the training readers ``verify_episodes``
+first, so nothing corrupt is trained on and a checkpoint's ``fingerprint`` names only verified data.
+A file is hashed once: its hash is kept, in the process and in ``.sha256-cache.json``, under its
+size, mtime and ctime (in ns), and used again while all three are unchanged. A file changed within
+``RACY_NS`` of its hashing is not cached, since a change in the same timestamp tick could keep all
+three. The cache guards against damage, not against a writer who also rewrites ``meta.json``.
+
 Frame ``t`` pairs the images seen at ``t`` with the actions chosen from them. The layout maps onto
 LeRobotDataset v3 one to one (per-episode Parquet rows and one MP4 per camera key), so an export
 only renames columns and writes LeRobot's ``meta/`` files.
@@ -36,6 +45,7 @@ import os
 import shutil
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -52,6 +62,10 @@ from crowdpilot.sim.privileged import TARGET_FIELDS, SceneTargets
 FORMAT_VERSION = 1
 CAMERAS = ("left", "center", "right")
 NAN = float("nan")
+HASH_CACHE = ".sha256-cache.json"
+# A hash is cached only for a file last changed this long (ns) before: a later change within the
+# file system's timestamp granularity (2 s on FAT, ms on ext4) could leave its size and times as they were.
+RACY_NS = 2_000_000_000
 
 
 @dataclass
@@ -112,6 +126,21 @@ def _fsync(path: Path) -> None:
 
 def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=True) + "\n")
+
+
+def _read_hash_cache(path: Path) -> dict[str, dict[str, Any]]:
+    """The entries of a hash cache file, {path in the store: {"stat": [bytes, mtime_ns, ctime_ns],
+    "sha256": hex}}; a missing or damaged cache, or a damaged entry, is simply not there."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    files = data.get("files") if isinstance(data, dict) else None
+    if not isinstance(files, dict):
+        return {}
+    return {k: v for k, v in files.items()
+            if isinstance(v, dict) and isinstance(v.get("sha256"), str) and isinstance(v.get("stat"), list)
+            and len(v["stat"]) == 3 and all(type(x) is int for x in v["stat"])}
 
 
 class EpisodeWriter:
@@ -196,6 +225,8 @@ class EpisodeStore:
         self.root = root
         self.info = info
         self.episodes_dir = root / "episodes"
+        self._hashes: dict[str, dict[str, Any]] | None = None  # the hash cache, read when first needed
+        self._hashes_changed = False
 
     # -- opening ----------------------------------------------------------------------------------
     @classmethod
@@ -282,23 +313,83 @@ class EpisodeStore:
         except json.JSONDecodeError as exc:
             raise StoreError(f"{path}: not valid JSON ({exc}); episode {episode_id} is corrupt") from None
 
-    def verify(self, episode_id: str) -> dict[str, Any]:
-        """The episode's meta after checking every file's size and hash; StoreError names the culprit."""
+    def verify(self, episode_id: str, save: bool = True) -> dict[str, Any]:
+        """The episode's meta after checking every file's size and hash; StoreError names the culprit.
+        ``save``: write the hashes found to the cache now (off: ``save_hashes`` later, once for many)."""
         meta = self.meta(episode_id)
-        folder = self.episodes_dir / episode_id
-        for name, want in meta.get("files", {}).items():
-            path = folder / name
-            if not path.exists():
-                raise StoreError(f"{path}: missing; episode {episode_id} is corrupt")
-            size = path.stat().st_size
-            if size != want["bytes"]:
-                raise StoreError(f"{path}: {size} bytes, {want['bytes']} were written; episode {episode_id} is corrupt")
-            if _sha256(path) != want["sha256"]:
-                raise StoreError(f"{path}: contents changed since written (SHA-256); episode {episode_id} is corrupt")
+        for name in meta.get("files", {}):
+            self._checked(episode_id, name, meta)
+        if save:
+            self.save_hashes()
         return meta
 
+    def verify_episodes(self, episode_ids: list[str], on_episode: Callable[[], None] | None = None) -> None:
+        """``verify`` each episode (StoreError at the first corrupt one), saving the hash cache once."""
+        try:
+            for ep in episode_ids:
+                self.verify(ep, save=False)
+                if on_episode:
+                    on_episode()
+        finally:
+            self.save_hashes()
+
+    def _checked(self, episode_id: str, name: str, meta: dict[str, Any]) -> Path:
+        """The path of the episode's file ``name`` once its size and SHA-256 match ``meta``."""
+        path = self.episodes_dir / episode_id / name
+        want = meta.get("files", {}).get(name)
+        if want is None:  # not in the table: nothing to check it against
+            return path
+        if not path.exists():
+            raise StoreError(f"{path}: missing; episode {episode_id} is corrupt")
+        size = path.stat().st_size
+        if size != want["bytes"]:
+            raise StoreError(f"{path}: {size} bytes, {want['bytes']} were written; episode {episode_id} is corrupt")
+        digest, cached = self._file_hash(path)
+        if digest != want["sha256"] and cached:  # the cache itself may be what is damaged: hash again
+            digest, _ = self._file_hash(path, fresh=True)
+        if digest != want["sha256"]:
+            raise StoreError(f"{path}: contents changed since written (SHA-256); episode {episode_id} is corrupt")
+        return path
+
+    def _file_hash(self, path: Path, fresh: bool = False) -> tuple[str, bool]:
+        """(SHA-256 of the file, whether it came from the cache): cached while the file's size, mtime
+        and ctime are those it was hashed at."""
+        if self._hashes is None:
+            self._hashes = _read_hash_cache(self.root / HASH_CACHE)
+        key = path.relative_to(self.root).as_posix()
+        now_ns = time.time_ns()
+        st = path.stat()
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+        entry = self._hashes.get(key)
+        if not fresh and entry is not None and entry["stat"] == stamp:
+            return entry["sha256"], True
+        digest = _sha256(path)
+        if max(st.st_mtime_ns, st.st_ctime_ns) < now_ns - RACY_NS:
+            self._hashes[key] = {"stat": stamp, "sha256": digest}
+            self._hashes_changed = True
+        else:
+            self._hashes.pop(key, None)
+        return digest, False
+
+    def save_hashes(self) -> None:
+        """Write the hash cache (``HASH_CACHE`` in the store root) if this process found new hashes:
+        merged with what other readers wrote, through a temporary file and ``os.replace``, so it is
+        never half written. A store that cannot be written keeps no cache (its reads hash again)."""
+        if not self._hashes_changed or self._hashes is None:
+            return
+        path = self.root / HASH_CACHE
+        merged = {k: v for k, v in (_read_hash_cache(path) | self._hashes).items() if (self.root / k).exists()}
+        tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex}")
+        try:
+            tmp.write_text(json.dumps({"files": merged}, sort_keys=True) + "\n")
+            os.replace(tmp, path)
+        except OSError:
+            tmp.unlink(missing_ok=True)
+            return
+        self._hashes, self._hashes_changed = merged, False
+
     def frames(self, episode_id: str) -> pa.Table:
-        path = self.episodes_dir / episode_id / "frames.parquet"
+        path = self._checked(episode_id, "frames.parquet", self.meta(episode_id))
         try:
             return pq.read_table(path)
         except (OSError, pa.ArrowException) as exc:
@@ -307,9 +398,10 @@ class EpisodeStore:
     def scene_targets(self, episode_id: str) -> np.ndarray | None:
         """(N, 6) float32 privileged rows (columns ``sim.privileged.TARGET_FIELDS``), or None when the
         episode has none (a robot's, or one recorded before they were kept)."""
-        path = self.episodes_dir / episode_id / "state.parquet"
-        if "state.parquet" not in self.meta(episode_id).get("files", {}):
+        meta = self.meta(episode_id)
+        if "state.parquet" not in meta.get("files", {}):
             return None
+        path = self._checked(episode_id, "state.parquet", meta)
         try:
             table = pq.read_table(path)
         except (OSError, pa.ArrowException) as exc:
@@ -323,20 +415,24 @@ class EpisodeStore:
         """(N, H, W, 3) uint8 frames of one camera."""
         if camera not in CAMERAS:
             raise StoreError(f"unknown camera {camera!r} (known: {', '.join(CAMERAS)})")
-        path = self.episodes_dir / episode_id / f"{camera}.mp4"
+        meta = self.meta(episode_id)
+        path = self._checked(episode_id, f"{camera}.mp4", meta)
         try:
             frames = read_mp4(path)
         except Exception as exc:  # noqa: BLE001 - any decoder failure means a damaged file
             raise StoreError(f"{path}: undecodable ({exc}); episode {episode_id} is corrupt") from None
-        n = self.meta(episode_id)["n_frames"]
+        n = meta["n_frames"]
         if len(frames) != n:
             raise StoreError(f"{path}: {len(frames)} frames, meta.json says {n}; episode {episode_id} is corrupt")
         return frames
 
     def fingerprint(self, episode_ids: list[str] | None = None) -> str:
-        """A short dataset version: the hash of the episodes' ids and file hashes."""
+        """A short dataset version: the hash of the episodes' ids and file hashes, of verified
+        episodes only (StoreError names a corrupt one; the hash cache makes this cheap)."""
+        episode_ids = self.episode_ids() if episode_ids is None else episode_ids
+        self.verify_episodes(episode_ids)
         h = hashlib.sha256()
-        for ep in episode_ids if episode_ids is not None else self.episode_ids():
+        for ep in episode_ids:
             files = self.meta(ep).get("files", {})
             h.update(ep.encode())
             for name in sorted(files):
@@ -360,10 +456,11 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
     episodes = frames = 0
     for ep in store.episode_ids():
         try:
-            meta = store.verify(ep)
+            meta = store.verify(ep, save=False)
             table = store.frames(ep)
         except StoreError as exc:
             if not skip_corrupt:
+                store.save_hashes()
                 raise
             corrupt.append(str(exc))
             continue
@@ -387,6 +484,7 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
         per_source["expert"] += int(np.sum(driver == int(Driver.EXPERT)))
         per_source["learner"] += int(np.sum(driver == int(Driver.LEARNER)))
         per_source["intervention"] += int(np.sum(np.asarray(table.column("intervention"))))
+    store.save_hashes()
     return {"episodes": episodes, "frames": frames, "per_subtask": per_task, "per_source": per_source,
             "per_iteration": dict(sorted(per_iteration.items())),
             "per_source_iteration": [{"source": k[0], "iteration": k[1], **v} for k, v in sorted(per_method.items())],

@@ -382,7 +382,9 @@ def cache_episodes(store: EpisodeStore, episodes: list[str], model: Hierarchical
     from ``seed + k``, so every caller caches the same samples; one ``cache`` serves one value of
     ``agreements``, see :func:`~crowdpilot.learning.dataset.cache_samples`). Their stem features
     are lazy (:class:`~crowdpilot.learning.dataset.LazyFeatures`): computed when training first
-    draws them, kept in ``cache`` for the next iterations."""
+    draws them, kept in ``cache`` for the next iterations. The episodes not cached yet are verified
+    against their recorded hashes first (StoreError names a corrupt one)."""
+    store.verify_episodes([ep for ep in episodes if ep not in cache])  # one save of the hash cache, not one each
     stem = prepacked_stem(model) if any(ep not in cache for ep in episodes) else None  # once, not per episode
     for ep in episodes:
         if ep not in cache:

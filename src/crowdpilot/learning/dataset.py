@@ -221,7 +221,11 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
     """Decode, augment and run the frozen stem over every sample of ``episode_ids`` (in bf16 through
     ``stem``, or one built here from ``model``; ``bf16`` only where the CPU has bfloat16 units, else
     float32); with ``lazy`` the stem runs when training first draws a sample instead
-    (:class:`LazyFeatures`, the same features). ``agreements``: see :func:`_episode_samples`."""
+    (:class:`LazyFeatures`, the same features). ``agreements``: see :func:`_episode_samples`.
+
+    Every episode is verified against its recorded hashes first (``EpisodeStore.verify_episodes``):
+    a corrupt one raises StoreError naming it and its file before anything is decoded."""
+    store.verify_episodes(list(episode_ids))
     bf16 = bf16 and cpu_has_bf16()
     rig = rig or CameraRig(width=store.info["width"], height=store.info["height"])
     correction = side_camera_correction_deg(rig, car, augment.recovery_distance_m)
