@@ -43,3 +43,69 @@ def test_regions_lists_both_splits():
     res = _cli("regions")
     assert res.returncode == 0
     assert "train-1" in res.stdout and "test-4" in res.stdout
+
+
+def test_export_refuses_to_overwrite_its_checkpoint_or_a_folder(tmp_path):
+    from crowdpilot.policy.checkpoint import save_checkpoint
+    from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+
+    ckpt = save_checkpoint(tmp_path / "p.pt", HierarchicalPolicy(PolicyConfig(image_height=24, image_width=32,
+                                                                              crop_top=4, hidden=16)))
+    before = ckpt.read_bytes()
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "link.pt").symlink_to(ckpt)
+    for out, message in ((ckpt, f"error: --out {ckpt}: is the input {ckpt} itself"),
+                         (tmp_path / "link.pt", "itself; write to another file"),
+                         (tmp_path / "folder", f"error: --out {tmp_path / 'folder'}: is a folder")):
+        res = _cli("export", str(ckpt), "--out", str(out))
+        assert res.returncode == 2 and message in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert ckpt.read_bytes() == before and list((tmp_path / "folder").iterdir()) == []
+
+
+def _main(monkeypatch, capsys, *args) -> tuple[int, str]:
+    """Run the CLI in this process (so tests can patch what it calls): its exit code and stderr."""
+    from crowdpilot import cli
+
+    monkeypatch.setattr(sys, "argv", ["crowdpilot", *args])
+    with pytest.raises(SystemExit) as exc:
+        cli.main()
+    return exc.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("case", ["missing folder", "file as folder", "read-only", "a folder", "log a folder"])
+def test_train_refuses_an_unwritable_out_before_it_trains(tmp_path, monkeypatch, capsys, case):
+    import errno
+    import os
+    import tempfile
+
+    from helpers import small_store
+
+    from crowdpilot.learning import bc, dataset
+
+    store = small_store(tmp_path / "s", episodes=1, frames=2)
+
+    def started(*args, **kwargs):
+        raise AssertionError("training started")
+
+    monkeypatch.setattr(bc, "train_bc", started)
+    monkeypatch.setattr(dataset, "cache_samples", started)
+    (tmp_path / "file").write_text("")
+    (tmp_path / "dir").mkdir()
+    out, words = {"missing folder": (tmp_path / "nowhere" / "p.pt", f"folder {tmp_path / 'nowhere'} does not exist"),
+                  "file as folder": (tmp_path / "file" / "p.pt", f"{tmp_path / 'file'} is not a folder"),
+                  "read-only": (tmp_path / "p.pt", f"cannot write in {tmp_path} (Read-only file system)"),
+                  "a folder": (tmp_path / "dir", "is a folder; give a file name"),
+                  "log a folder": (tmp_path / "q.pt", "is a folder; give a file name")}[case]
+    if case == "read-only":  # root writes through permission bits, so the file system's refusal is stood in for
+        def read_only(*args, **kwargs):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+        monkeypatch.setattr(tempfile, "NamedTemporaryFile", read_only)
+    if case == "log a folder":
+        (tmp_path / "q.pt.csv").mkdir()
+    code, stderr = _main(monkeypatch, capsys, "train", str(store.root), "--out", str(out), "--epochs", "1")
+    assert code == 2, stderr
+    assert len(stderr.strip().splitlines()) == 1 and words in stderr and "Traceback" not in stderr
+    named = tmp_path / "q.pt.csv" if case == "log a folder" else out
+    assert stderr.startswith(f"error: --out{' log' if case == 'log a folder' else ''} {named}: ")

@@ -230,8 +230,11 @@ def train(
     from crowdpilot.learning.augment import AugmentConfig
     from crowdpilot.learning.bc import TrainConfig, epoch_batches, new_policy, train_bc
     from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.policy.checkpoint import check_output_file
     from crowdpilot.policy.model import PolicyConfig
 
+    check_output_file(out)  # the checkpoint and its log: refused now, not after an epoch
+    check_output_file(out.with_suffix(out.suffix + ".csv"), flag="--out log")
     store = EpisodeStore.open(data)
     episodes = store.episode_ids()
     if not episodes:
@@ -421,9 +424,10 @@ def export_cmd(checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
     import numpy as np
     import torch
 
-    from crowdpilot.policy.checkpoint import load_checkpoint
+    from crowdpilot.policy.checkpoint import check_output_file, load_checkpoint
     from crowdpilot.policy.export import export_onnx, onnx_probabilities, onnx_session
 
+    check_output_file(out, inputs=(checkpoint,))  # never the checkpoint itself, nor a folder
     model, _ = load_checkpoint(checkpoint)
     export_onnx(model, out)
     cfg = model.cfg

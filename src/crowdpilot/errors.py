@@ -35,3 +35,8 @@ class CheckpointError(CrowdpilotError, RuntimeError):
 
 class RunError(CrowdpilotError, RuntimeError):
     """A run directory is missing, half-written, or made by another configuration (path and field named)."""
+
+
+class OutputError(CrowdpilotError, ValueError):
+    """An output path cannot take the file: its folder is missing or not writable, it is a folder, or
+    it is one of the command's own inputs (path named)."""

@@ -84,3 +84,29 @@ def test_a_batch_under_onnx_runtime_gives_each_frame_the_bytes_it_gets_alone(tmp
     old = OnnxPolicy(tmp_path / "old.onnx", cfg.bins, motion_gap=motion_gap)
     assert old.session.get_inputs()[0].shape[0] == 1
     assert old.decide_batch(inputs, subtasks) == batched
+
+
+def test_checkpoints_are_replaced_atomically_from_a_file_beside_them(tmp_path, monkeypatch):
+    import os
+
+    from crowdpilot.policy.checkpoint import copy_checkpoint
+
+    m = HierarchicalPolicy(SMALL)
+    path = save_checkpoint(tmp_path / "p.pt", m, dataset_fingerprint="old")
+    replaced, real_replace = [], os.replace
+    monkeypatch.setattr(os, "replace", lambda src, dst: replaced.append((src, dst)) or real_replace(src, dst))
+    save_checkpoint(path, m, dataset_fingerprint="new")
+    (src, dst), = replaced
+    assert dst == path and src.parent == path.parent and src.name.startswith(".p.pt.tmp-")
+
+    def dies_half_way(payload, f):  # a full disk or a kill mid-write
+        f.write_bytes(b"half a checkpoint")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", dies_half_way)
+    with pytest.raises(OSError, match="No space left"):
+        save_checkpoint(path, m, dataset_fingerprint="lost")
+    assert load_checkpoint(path)[1]["dataset_fingerprint"] == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.pt"]  # no temporary file left behind
+    copy_checkpoint(path, tmp_path / "copy.pt")  # dagger's policy 0, copied the same way
+    assert (tmp_path / "copy.pt").read_bytes() == path.read_bytes()

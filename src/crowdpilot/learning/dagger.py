@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -53,7 +52,7 @@ from crowdpilot.learning.backtrack import WEIGHTS
 from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
 from crowdpilot.learning.dataset import CachedSamples, cache_samples
 from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_method, meta_mask
-from crowdpilot.policy.checkpoint import load_checkpoint, read_checkpoint
+from crowdpilot.policy.checkpoint import copy_checkpoint, load_checkpoint, read_checkpoint
 from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.policy.runtime import INFERENCE, load_driver, prepacked_stem
@@ -486,7 +485,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
     first = out / "policy-000.pt"
     if not first.exists():
         read_checkpoint(init_checkpoint)  # a clear error if it is not a checkpoint
-        shutil.copyfile(init_checkpoint, first)
+        copy_checkpoint(init_checkpoint, first)
     model, _ = load_checkpoint(first)
     cache = {} if cache is None else cache
     log_path = out / "iterations.json"

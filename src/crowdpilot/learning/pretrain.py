@@ -35,6 +35,7 @@ from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.learning.augment import photometric
+from crowdpilot.policy.checkpoint import write_atomically
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, stem_names
 from crowdpilot.sim.env import CampusEnv, resolve_regions
 from crowdpilot.sim.regions import get_region
@@ -230,7 +231,7 @@ def pretrain_stem(policy: PolicyConfig, episodes: Sequence[tuple[np.ndarray, np.
     ours = model.state_dict()
     state = {tv: ours[key].detach().clone() for key, tv in stem_names(policy).items()}
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(state, out)
+    write_atomically(out, lambda tmp: torch.save(state, tmp))
     record = {
         "format": FORMAT, "backbone": policy.backbone, "stages": policy.freeze_until,
         "image": [policy.image_height, policy.image_width], "crop_top": crop, "config": asdict(cfg),

@@ -5,12 +5,20 @@ A checkpoint (``torch.save`` of plain tensors, numbers and strings, loaded with
 :class:`~crowdpilot.policy.model.PolicyConfig` (backbone, image size and crop, action bins), the
 weights, the fingerprint of the dataset it was trained on, and a free ``training`` record (epochs,
 losses). :func:`check_compatible` refuses to use it with another image size, crop or bins.
+
+Checkpoints are written atomically (:func:`write_atomically`: a temporary file in the same folder,
+flushed, then ``os.replace``), so a crash or a full disk leaves the old file or the new one, never
+half of one; :func:`check_output_file` lets a command refuse a bad output path before long work.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
+import tempfile
+import uuid
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,16 +26,64 @@ import torch
 
 from crowdpilot import __version__
 from crowdpilot.config import from_mapping
-from crowdpilot.errors import CheckpointError, ConfigError
+from crowdpilot.errors import CheckpointError, ConfigError, OutputError
 from crowdpilot.policy.actions import ActionBins
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 
 CHECKPOINT_VERSION = 1
 
 
+def write_atomically(path: str | Path, write: Callable[[Path], None]) -> Path:
+    """Call ``write`` on a temporary file beside ``path``, flush it to disk and rename it over
+    ``path`` (``os.replace``, atomic on POSIX); on any failure the temporary file is removed and
+    ``path`` is as it was."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:12]}")
+    try:
+        write(tmp)
+        _fsync(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync(path.parent)  # the rename itself survives a power cut
+    return path
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def check_output_file(path: str | Path, flag: str = "--out", inputs: Sequence[str | Path] = ()) -> Path:
+    """OutputError (one line naming ``path``) unless a file can be written at ``path``: its folder
+    exists and takes a new file (tried with an empty one), ``path`` is no folder and none of
+    ``inputs``. Run before long work, so a bad path fails at once, not after an epoch."""
+    path = Path(path)
+    for source in inputs:
+        if path.exists() and Path(source).exists() and os.path.samefile(path, source):
+            raise OutputError(f"{flag} {path}: is the input {source} itself; write to another file")
+    if path.is_dir():
+        raise OutputError(f"{flag} {path}: is a folder; give a file name")
+    parent = path.parent
+    if not parent.exists():
+        raise OutputError(f"{flag} {path}: folder {parent} does not exist")
+    if not parent.is_dir():
+        raise OutputError(f"{flag} {path}: {parent} is not a folder")
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{path.name}.probe-"):
+            pass
+    except OSError as exc:
+        raise OutputError(f"{flag} {path}: cannot write in {parent} ({exc.strerror or exc})") from None
+    return path
+
+
 def save_checkpoint(path: str | Path, model: HierarchicalPolicy, dataset_fingerprint: str | None = None,
                     training: dict[str, Any] | None = None, optimizer: dict | None = None) -> Path:
-    """Write atomically (temporary file, then rename), so a crash never leaves half a checkpoint."""
+    """Write atomically (:func:`write_atomically`), so a crash never leaves half a checkpoint."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -39,10 +95,12 @@ def save_checkpoint(path: str | Path, model: HierarchicalPolicy, dataset_fingerp
         "training": training or {},
         "optimizer": optimizer,
     }
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
+    return write_atomically(path, lambda tmp: torch.save(payload, tmp))
+
+
+def copy_checkpoint(source: str | Path, path: str | Path) -> Path:
+    """Copy a checkpoint file to ``path`` atomically (a resumed run never finds half a copy)."""
+    return write_atomically(path, lambda tmp: shutil.copyfile(source, tmp))
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
