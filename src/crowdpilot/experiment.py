@@ -100,7 +100,10 @@ class ExperimentConfig:
     # samples, each iteration drives 5 minutes and fine-tunes on 10,240 samples, 3 attempts per road
     # and sub-task (48 per policy); on an AMX machine (bfloat16)
     # the 128x96 demo of 2 x 28,672, 7 minutes, 24,576 and 5 attempts took 17.5 min (docs/experiments.md)
-    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288))
+    # the meta-controller's logits corrected by its training prior (tau 1: on the validation roads
+    # behaviour cloning's confronting and crossing 8 and 9 of 24 -> 10 and 13; docs/experiments.md)
+    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288,
+                                                                meta_prior_correction=1.0))
     # each iteration the learner drives 5 minutes (episodes end at a takeover: with a number of
     # episodes instead, a better policy drove more frames and D_h grew with it). Then the last policy
     # is fine-tuned on everything so far (Algorithm 2's pi_i from pi_{i-1}). Taught D_h alone that
@@ -132,7 +135,7 @@ class ExperimentConfig:
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="previous",
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
         scenarios=("confronting", "pedestrian_following", "crossing", "mixed"),
-        train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1)))
+        train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1, meta_prior_correction=1.0)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=3))
     # the validation roads: the training regions with a layout no recorded episode has (checked,
     # :func:`check_validation_roads`); settings are chosen on them, never on the test roads

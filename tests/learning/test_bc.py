@@ -377,3 +377,66 @@ def test_an_epoch_trains_on_as_many_batches_as_it_draws():
         order = epoch_order(subtask, cfg, 0, np.ones(100) if weighted else None)
         assert epoch_batches(cfg, 100, weighted) == -(-len(order) // 16)
     assert epoch_batches(TrainConfig(batch_size=16, samples_per_epoch=400), 100) == 7  # cut to the 100 there are
+
+
+def test_the_meta_prior_offset_is_minus_tau_log_each_sub_tasks_share_of_the_meta_loss():
+    from crowdpilot.errors import ConfigError
+    from crowdpilot.learning.bc import meta_prior_offset
+
+    subtask = torch.tensor([0] * 60 + [1] * 10 + [2] * 30)  # no crossing frame
+    meta_w = torch.ones(100)
+    meta_w[60:65] = 0  # five confronting frames that do not teach mu: its share is 5 of 95
+    off = meta_prior_offset(subtask, meta_w, TrainConfig(meta_prior_correction=1.0))
+    assert float(off[3]) == 0.0  # absent from the loss: left alone
+    assert float(off[1] - off[0]) == pytest.approx(np.log(60 / 5), rel=1e-5)
+    assert float(off[2] - off[0]) == pytest.approx(np.log(60 / 30), rel=1e-5)
+    half = meta_prior_offset(subtask, meta_w, TrainConfig(meta_prior_correction=0.5))
+    assert float(half[1] - half[0]) == pytest.approx(0.5 * np.log(60 / 5), rel=1e-5)
+    # drawn with weights (DAgger's), the share is the drawn one: confronting drawn 12 times as often
+    draw = np.where(subtask.numpy() == 1, 12.0, 1.0)
+    drawn = meta_prior_offset(subtask, meta_w, TrainConfig(meta_prior_correction=1.0), draw)
+    assert float(drawn[1] - drawn[0]) == pytest.approx(np.log(60 / 60), abs=1e-5)
+    assert torch.equal(meta_prior_offset(subtask, meta_w, TrainConfig()), torch.zeros(4))
+    with pytest.raises(ConfigError, match="train.meta_prior_correction"):
+        TrainConfig(meta_prior_correction=-1.0)
+
+
+def test_the_prior_correction_names_a_rare_sub_task_in_eval_mode_only_and_survives_the_checkpoint(store, tmp_path):
+    model = new_policy(CFG, seed=3)
+    full = _samples(store, model)
+    rare = torch.nonzero(full.subtask == int(SubTask.CONFRONTING)).flatten()
+    keep = torch.cat([torch.nonzero(full.subtask != int(SubTask.CONFRONTING)).flatten(), rare[:8]])
+    samples = type(full)(*(getattr(full, f)[keep] for f in
+                           ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+    recall = {}
+    for tau in (0.0, 1.0):
+        m = new_policy(CFG, seed=3)
+        train_bc(m, samples, tmp_path / f"{tau}.pt", TrainConfig(epochs=5, lr=3e-3, bf16=False,
+                                                                   meta_prior_correction=tau))
+        loaded, _ = load_checkpoint(tmp_path / f"{tau}.pt")
+        assert torch.equal(loaded.meta_offset, m.meta_offset)
+        with torch.no_grad():
+            feats = full.features[rare].float()
+            loaded.train()  # training sees the raw logits
+            z = loaded.trunk(feats)
+            assert torch.equal(loaded.head_logits(z)[0], loaded.meta(z))
+            loaded.eval()  # driving sees them corrected
+            z = loaded.trunk(feats)
+            named = loaded.head_logits(z)[0]
+            assert torch.allclose(named - loaded.meta(z), loaded.meta_offset.expand_as(named), atol=1e-5)
+        recall[tau] = float((named.argmax(-1) == int(SubTask.CONFRONTING)).float().mean())
+    assert torch.equal(load_checkpoint(tmp_path / "0.0.pt")[0].meta_offset, torch.zeros(4))
+    assert recall[0.0] < 0.1 and recall[1.0] > recall[0.0] + 0.2, recall
+
+
+def test_a_checkpoint_from_before_the_prior_correction_loads_with_none(tmp_path):
+    from crowdpilot.policy.checkpoint import save_checkpoint
+
+    model = new_policy(CFG, seed=0)
+    save_checkpoint(tmp_path / "p.pt", model)
+    payload = torch.load(tmp_path / "p.pt", weights_only=True)
+    del payload["state_dict"]["meta_offset"]
+    torch.save(payload, tmp_path / "old.pt")
+    loaded, _ = load_checkpoint(tmp_path / "old.pt")
+    assert torch.equal(loaded.meta_offset, torch.zeros(4))
+    assert torch.equal(loaded.meta[3].weight, model.meta[3].weight)

@@ -216,3 +216,26 @@ def test_a_view_angle_out_of_range_is_refused():
 
     with pytest.raises(ConfigError, match="label_view_deg"):
         ScenarioConfig(label_view_deg=0.0)
+
+
+def test_a_waiting_leader_is_confronting_until_it_sets_off_and_the_expert_starts_to_pass_it():
+    from crowdpilot.expert import ScriptedExpert
+    from crowdpilot.sim.scenarios import Following
+
+    anywhere = WorldConfig(scenario=ScenarioConfig(n_background=0, label_view_deg=360.0))
+    w = World(Scenario.PEDESTRIAN_FOLLOWING, get_region("train-1"), 3, anywhere)
+    enc = next(e for e in w.encounters if isinstance(e, Following))
+    ex = ScriptedExpert()
+    rows = []  # (label, leader walking, the car's offset from the leader's line in metres)
+    while w.outcome is None:
+        rows.append((w.subtask, enc.t_start is not None, abs(w.car_d - enc.lane_d)))
+        w.step(*ex.act(w.privileged()))
+    assert w.outcome is Outcome.SUCCESS
+    waiting = [r for r in rows if not r[1] and r[0] is not SubTask.PATH_FOLLOWING]
+    walking = [r for r in rows if r[1]]
+    assert len(waiting) >= 10 and all(r[0] is SubTask.CONFRONTING for r in waiting)
+    assert sum(r[0] is SubTask.PEDESTRIAN_FOLLOWING for r in walking) >= 100
+    assert SubTask.CONFRONTING not in {r[0] for r in walking}
+    # by the step it set off the car had moved aside from the leader's line, as from an oncoming walker's
+    set_off = rows.index(walking[0])
+    assert rows[0][2] < 0.2 and rows[set_off - 1][2] > 0.6

@@ -31,8 +31,8 @@ from crowdpilot.errors import CheckpointError
 from crowdpilot.learning.conv_grad import matmul_weight_grads
 from crowdpilot.learning.dataset import CachedSamples
 from crowdpilot.policy.actions import ActionBins
-from crowdpilot.policy.checkpoint import policy_config, read_checkpoint, save_checkpoint
-from crowdpilot.policy.model import STATE_SCALES, HierarchicalPolicy, PolicyConfig
+from crowdpilot.policy.checkpoint import load_weights, policy_config, read_checkpoint, save_checkpoint
+from crowdpilot.policy.model import N_TASKS, STATE_SCALES, HierarchicalPolicy, PolicyConfig
 from crowdpilot.policy.runtime import cpu_has_bf16
 
 BALANCE = ("none", "subtask")
@@ -59,6 +59,10 @@ class TrainConfig:
     # the meta-controller's loss weighted per class of mu*: "balanced" (1 / the class's share of
     # the frames that teach it), "sqrt" (its square root) or "none"; the action heads unchanged
     meta_classes: str = "none"
+    # tau of the post-hoc logit adjustment (Menon et al. 2021): once trained, the meta-controller's
+    # logits get -tau log(the share of each sub-task in its loss) in eval mode, so it names a rare
+    # sub-task wherever the image favours it more than its share of the frames does; 0: off
+    meta_prior_correction: float = 0.0
     # "cosine": the learning rate falls from lr to 0 over the run (after warmup_frac of its steps
     # rising linearly), so the weights kept are not one draw of constant-rate SGD noise
     schedule: str = "cosine"
@@ -78,6 +82,8 @@ class TrainConfig:
         require(self.schedule in SCHEDULES, "train.schedule", self.schedule, f"one of {', '.join(SCHEDULES)}")
         require(0.0 <= self.warmup_frac < 1.0, "train.warmup_frac", self.warmup_frac, "within 0..1 (1 excluded)")
         require(self.state_weight >= 0, "train.state_weight", self.state_weight, "must not be negative")
+        require(0.0 <= self.meta_prior_correction <= 4.0, "train.meta_prior_correction", self.meta_prior_correction,
+                "within 0..4 (0: off, 1: the balanced-error adjustment)")
 
 
 def new_policy(cfg: PolicyConfig, seed: int = 0) -> HierarchicalPolicy:
@@ -161,11 +167,32 @@ def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int, draw: np.ndar
     if cfg.balance == "none" and draw is None:
         order = rng.permutation(n)
         return torch.from_numpy(order[:cfg.samples_per_epoch] if cfg.samples_per_epoch else order)
-    p = np.ones(n) if draw is None else np.asarray(draw, dtype=np.float64)
+    p = draw_probabilities(subtask, cfg, draw)
+    return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p))
+
+
+def draw_probabilities(subtask: np.ndarray, cfg: TrainConfig, draw: np.ndarray | None = None) -> np.ndarray:
+    """The chance (N,) that :func:`epoch_order` draws each sample at one draw (uniform without a
+    ``draw`` or a sub-task balance)."""
+    p = np.ones(len(subtask)) if draw is None else np.asarray(draw, dtype=np.float64)
     if cfg.balance == "subtask":
         counts = np.bincount(subtask, minlength=int(subtask.max(initial=0)) + 1)
         p = p / counts[subtask]
-    return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p / p.sum()))
+    return p / p.sum()
+
+
+def meta_prior_offset(subtask: torch.Tensor, meta_w: torch.Tensor, cfg: TrainConfig,
+                      draw: np.ndarray | None = None) -> torch.Tensor:
+    """-tau log(prior) (N_TASKS,): ``prior`` is each sub-task's share of the meta-controller's loss as
+    training drew it (draw chance times the meta weight); a sub-task absent from it gets 0."""
+    p = draw_probabilities(subtask.numpy(), cfg, draw) * meta_w.double().numpy()
+    prior = np.bincount(subtask.numpy(), weights=p, minlength=N_TASKS)[:N_TASKS]
+    offset = np.zeros(N_TASKS)
+    present = prior > 0
+    if cfg.meta_prior_correction and present.any():
+        logp = np.log(prior[present] / prior.sum())
+        offset[present] = -cfg.meta_prior_correction * (logp - logp.mean())
+    return torch.tensor(offset, dtype=torch.float32)
 
 
 def epoch_batches(cfg: TrainConfig, n: int, weighted: bool = False) -> int:
@@ -250,7 +277,7 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         training = payload.get("training", {})
         if policy_config(payload, out) != model.cfg or payload.get("dataset_fingerprint") != dataset_fingerprint:
             raise CheckpointError(f"{out}: exists for other data or another config; delete it or write elsewhere")
-        model.load_state_dict(payload["state_dict"])
+        load_weights(model, payload["state_dict"])
         if training.get("complete"):
             return training.get("log", [])
         opt.load_state_dict(payload["optimizer"])
@@ -297,6 +324,8 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
         rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
         _write_log(log_path, rows)
         complete = epoch + 1 == cfg.epochs
+        if complete:
+            model.meta_offset.copy_(meta_prior_offset(samples.subtask, meta_w, cfg, draw_np))
         save_checkpoint(out, model, dataset_fingerprint,
                         training={"epoch": epoch + 1, "complete": complete, "log": rows,
                                   "config": asdict(cfg), "samples": n},

@@ -124,9 +124,17 @@ def load_checkpoint(path: str | Path) -> tuple[HierarchicalPolicy, dict[str, Any
     payload = read_checkpoint(path)
     cfg = policy_config(payload, path)
     model = HierarchicalPolicy(dataclasses.replace(cfg, weights=None))  # the weights come from the file
-    model.load_state_dict(payload["state_dict"])
+    load_weights(model, payload["state_dict"])
     model.eval()
     return model, payload
+
+
+def load_weights(model: HierarchicalPolicy, state_dict: dict[str, torch.Tensor]) -> None:
+    """``model.load_state_dict``; a checkpoint from before the meta-controller's prior correction
+    (no ``meta_offset``) loads with none."""
+    state = dict(state_dict)
+    state.setdefault("meta_offset", torch.zeros_like(model.meta_offset))
+    model.load_state_dict(state)
 
 
 def policy_config(payload: dict[str, Any], path: str | Path = "") -> PolicyConfig:

@@ -190,6 +190,10 @@ class HierarchicalPolicy(nn.Module):
         bins = cfg.bins
         self.meta = nn.Sequential(nn.Dropout(cfg.dropout), nn.Linear(dim, cfg.hidden), nn.ReLU(),
                                   nn.Linear(cfg.hidden, N_TASKS))
+        # added to the meta-controller's logits in eval mode only: -tau log(prior), the post-hoc logit
+        # adjustment of Menon et al. 2021 that training sets (TrainConfig.meta_prior_correction), so
+        # a rare sub-task is named whenever the image favours it over its share of the frames
+        self.register_buffer("meta_offset", torch.zeros(N_TASKS))
         self.tasks = nn.Sequential(nn.Dropout(cfg.dropout), nn.Linear(dim, N_TASKS * cfg.hidden), nn.ReLU())
         # one block-diagonal layer: task g's hidden units feed only task g's outputs
         self.task_out = nn.Conv1d(N_TASKS * cfg.hidden, N_TASKS * (bins.n_steer + bins.n_speed), 1, groups=N_TASKS)
@@ -222,7 +226,8 @@ class HierarchicalPolicy(nn.Module):
         """Logits from the pooled trunk output (B, feature_dim)."""
         b, bins = z.shape[0], self.cfg.bins
         out = self.task_out(self.tasks(z).unsqueeze(-1)).view(b, N_TASKS, bins.n_steer + bins.n_speed)
-        return self.meta(z), out[..., : bins.n_steer], out[..., bins.n_steer:]
+        meta = self.meta(z) if self.training else self.meta(z) + self.meta_offset
+        return meta, out[..., : bins.n_steer], out[..., bins.n_steer:]
 
     def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.heads(self.stem_features(frames))

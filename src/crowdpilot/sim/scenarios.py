@@ -16,7 +16,10 @@ Success, per type (the episode must also reach the route end with no collision a
   ``confront_clearance_m`` (0.2 m, CrowdNav's danger distance) at every step;
 - pedestrian following: the car stays behind the leader (never overtakes), never closer than
   ``follow_min_gap_m`` (0.3 m surface distance) and never farther than ``follow_max_gap_m`` (6 m)
-  for more than ``follow_lost_s`` (5 s) while the leader is on the path;
+  for more than ``follow_lost_s`` (5 s) while the leader is on the path. The leader waits on the
+  path until the car is 4 m short of it; while it stands there its encounter is confronting (a
+  person standing on the path ahead, back turned, is in the image any person standing there, and
+  the expert begins to pass it), from when it sets off pedestrian following;
 - crossing: the crosser crosses with at least ``cross_clearance_m`` (0.5 m) surface clearance at
   every step; as the crosser is timed to conflict (reaching the car's lane ``crossing_lead_m``
   ahead of a car at cruise, so it walks within the centre camera's view) and does not look, this
@@ -172,10 +175,16 @@ class Following:
     min_gap_m: float
     max_gap_m: float
     lost_s: float
-    kind: SubTask = SubTask.PEDESTRIAN_FOLLOWING
     t_start: float | None = None
     far_since: float | None = None
     left_path: bool = False
+
+    @property
+    def kind(self) -> SubTask:
+        """Confronting while the leader still stands on the path ahead, pedestrian following from when it
+        sets off: a person standing 4-10 m ahead with its back turned is, in the image, any person
+        standing there, and the expert passes it as it passes an oncoming walker."""
+        return SubTask.CONFRONTING if self.t_start is None else SubTask.PEDESTRIAN_FOLLOWING
 
     def speed_at(self, t_s: float) -> float:
         if self.t_start is None:

@@ -305,8 +305,7 @@ class World:
     def _role(self, ped: int) -> str:
         for enc in self.encounters:
             if enc.ped == ped:
-                return {SubTask.CONFRONTING: "oncoming walker", SubTask.PEDESTRIAN_FOLLOWING: "leader",
-                        SubTask.CROSSING: "crosser"}[enc.kind]
+                return {Confronting: "oncoming walker", Following: "leader", Crossing: "crosser"}[type(enc)]
         return "background"
 
     # -- views ----------------------------------------------------------------------------------
