@@ -4,11 +4,13 @@ import torch
 
 from crowdpilot.errors import ConfigError
 from crowdpilot.learning.dagger import DaggerConfig
+from crowdpilot.policy import runtime
 from crowdpilot.policy.checkpoint import save_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, act
 from crowdpilot.policy.runtime import TorchPolicy, cpu_has_bf16, load_driver, prepacked_stem
 
 SMALL = PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32)
+NEEDS_BF16 = pytest.mark.skipif(not cpu_has_bf16(), reason="this CPU has no bfloat16 units (AVX512-BF16 or AMX)")
 
 
 def _model_with_batchnorm_statistics() -> HierarchicalPolicy:
@@ -29,13 +31,17 @@ def _reference(m, frames):
         return [t.softmax(-1) for t in m(frames)]
 
 
+def test_bf16_runtime_is_refused_where_the_cpu_emulates_bfloat16(monkeypatch):
+    """Emulated bfloat16 runs 18x slower than float32: the runtime says so instead (run everywhere)."""
+    monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: False)
+    with pytest.raises(ConfigError, match="needs a CPU with bfloat16 support"):
+        TorchPolicy(_model_with_batchnorm_statistics(), "torch-bf16")
+
+
+@NEEDS_BF16
 def test_bf16_runtime_folds_batchnorm_and_stays_close_to_float32():
     m = _model_with_batchnorm_statistics()
     frames = torch.randint(0, 256, (6, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
-    if not cpu_has_bf16():  # this CPU emulates bfloat16: the runtime says so instead of running 18x slower
-        with pytest.raises(ConfigError, match="needs a CPU with bfloat16 support"):
-            TorchPolicy(m, "torch-bf16")
-        return
     fast = TorchPolicy(m, "torch-bf16")
     assert not any(isinstance(mod, torch.nn.BatchNorm2d) for mod in fast.graph.modules())
     convs = [mod for mod in fast.graph.convs.modules() if hasattr(mod, "weight")]
@@ -50,14 +56,19 @@ def test_bf16_runtime_folds_batchnorm_and_stays_close_to_float32():
     assert next(m.parameters()).dtype == torch.float32
 
 
+def test_no_prepacked_stem_where_the_cpu_emulates_bfloat16(monkeypatch):
+    """No bfloat16 units: no prepacked stem, callers run the float32 one (run everywhere)."""
+    monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: False)
+    assert prepacked_stem(_model_with_batchnorm_statistics()) is None
+
+
+@NEEDS_BF16
 def test_prepacked_stem_gives_the_stems_features_and_leaves_the_model_as_it_was():
     m = _model_with_batchnorm_statistics().train()  # as a model is while training: the stem stays eval
     before = {k: v.clone() for k, v in m.state_dict().items()}
     frames = torch.randint(0, 256, (5, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(3))
     stem = prepacked_stem(m)
-    if not cpu_has_bf16():  # no bfloat16 units: no prepacked stem, callers run the float32 one
-        assert stem is None
-        return
+    assert stem is not None
     convs = [mod for mod in stem.modules() if hasattr(mod, "weight")]
     assert len(convs) == 15 and {c.weight.dtype for c in convs} == {torch.bfloat16}  # conv1, layer1..layer3
     with torch.no_grad():
@@ -73,17 +84,17 @@ def test_torch_runtime_decides_exactly_as_act():
     assert TorchPolicy(m, "torch")(frame) == act(m, frame)
 
 
-def test_load_driver_runs_every_runtime_but_the_compiled_one(tmp_path):
+@pytest.mark.parametrize("name", ["torch", "onnx", pytest.param("torch-bf16", marks=NEEDS_BF16)])
+def test_load_driver_runs_every_runtime_but_the_compiled_one(tmp_path, name):
     m = _model_with_batchnorm_statistics()
     save_checkpoint(tmp_path / "p.pt", m)
     frame = np.random.default_rng(4).integers(0, 256, (48, 64, 3), dtype=np.uint8)
     ref = act(m, frame)
-    for runtime in ("torch", "onnx", *(("torch-bf16",) if cpu_has_bf16() else ())):
-        learner, cfg = load_driver(tmp_path / "p.pt", runtime)
-        out = learner(frame, None)
-        assert cfg == SMALL
-        np.testing.assert_allclose(out.meta_probs, ref.meta_probs, atol=2e-2)
-        assert len(out.steer_probs) == SMALL.bins.n_steer and len(out.speed_probs) == SMALL.bins.n_speed
+    learner, cfg = load_driver(tmp_path / "p.pt", name)
+    out = learner(frame, None)
+    assert cfg == SMALL
+    np.testing.assert_allclose(out.meta_probs, ref.meta_probs, atol=2e-2)
+    assert len(out.steer_probs) == SMALL.bins.n_steer and len(out.speed_probs) == SMALL.bins.n_speed
 
 
 def test_unknown_runtime_is_refused_by_name():
