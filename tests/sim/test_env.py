@@ -12,12 +12,20 @@ from crowdpilot.sim.env import ENV_ID, CampusEnv
 from crowdpilot.sim.scene import CameraRig
 
 
+def _check_env_warning_only_of_the_action_box(env, **kwargs) -> None:
+    """gymnasium's ``check_env`` with every warning an error but the one the design accepts: the
+    action Box is in physical units (degrees, m/s), not normalised to [-1, 1]."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", message=r".*For Box action spaces, we recommend using a symmetric and "
+                                r"normalized space", category=UserWarning)
+        check_env(env, **kwargs)
+
+
 @pytest.mark.parametrize("cameras", [False, True])
 def test_check_env_passes(cameras):
     env = gym.make(ENV_ID, scenario="crossing", region="test-1", render_cameras=cameras).unwrapped
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the physical, non-normalised Box is deliberate
-        check_env(env, skip_render_check=False)
+    _check_env_warning_only_of_the_action_box(env, skip_render_check=False)
     env.close()
 
 
@@ -38,9 +46,7 @@ def test_centre_camera_only_env_observes_and_checks_as_a_gymnasium_env():
     env = CampusEnv(scenario="crossing", region="test-1", camera=CameraRig(width=64, height=48), cameras=("center",))
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"center", "speed"} and set(env.observation_space.spaces) == {"center", "speed"}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        check_env(env, skip_render_check=True)
+    _check_env_warning_only_of_the_action_box(env, skip_render_check=True)
     env.close()
     with pytest.raises(ValueError, match="cameras=\\(\\): distinct names"):
         CampusEnv(cameras=())
