@@ -11,16 +11,39 @@ SMALL = PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=32)
 
 
 def test_outputs_and_frozen_stem():
+    """Logits of the stated shapes; an optimiser step on every parameter moves the trunk and the
+    heads but leaves the frozen stem (weights and batch-norm statistics) as it was; ``act`` decides
+    from the eval-mode distributions, each summing to 1."""
+    torch.manual_seed(0)
     m = HierarchicalPolicy(SMALL)
-    frames = torch.randint(0, 256, (3, 48, 64, 3), dtype=torch.uint8)
-    meta, steer, speed = m(frames)
+    frames = torch.randint(0, 256, (3, 48, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
     bins = SMALL.bins
-    assert meta.shape == (3, 4) and steer.shape == (3, 4, bins.n_steer) and speed.shape == (3, 4, bins.n_speed)
+    assert m.stem_features(frames).shape == (3, 256, 3, 4)  # resnet18 cut after layer3: 40x64 / 16, rounded up
     assert all(not p.requires_grad for p in m.stem.parameters())
-    assert m.stem_features(frames).shape[1] == 256  # resnet18 cut after layer3
+    assert all(p.requires_grad for p in (*m.trunk.parameters(), *m.meta.parameters(), *m.tasks.parameters()))
+    stem_before = {k: v.clone() for k, v in m.stem.state_dict().items()}
+    trunk_before = {k: v.clone() for k, v in m.trunk.named_parameters()}
+    m.train()
+    meta, steer, speed = m(frames)
+    assert meta.shape == (3, 4) and steer.shape == (3, 4, bins.n_steer) and speed.shape == (3, 4, bins.n_speed)
+    loss = (torch.nn.functional.cross_entropy(meta, torch.tensor([0, 1, 3]))
+            + torch.nn.functional.cross_entropy(steer.flatten(0, 1), torch.arange(12) % bins.n_steer)
+            + torch.nn.functional.cross_entropy(speed.flatten(0, 1), torch.arange(12) % bins.n_speed))
+    optimiser = torch.optim.SGD(m.parameters(), lr=0.1)  # all of them: the stem must stay put by itself
+    loss.backward()
+    assert all(p.grad is None for p in m.stem.parameters())
+    optimiser.step()
+    assert all(torch.equal(v, stem_before[k]) for k, v in m.stem.state_dict().items())
+    assert all(not torch.equal(p, trunk_before[k]) for k, p in m.trunk.named_parameters())
     out = act(m, frames[0].numpy())
-    assert out.subtask in SubTask and -50 <= out.steer_deg <= 50 and 0 <= out.speed_mps <= 1.5
-    assert sum(out.meta_probs) == pytest.approx(1.0, abs=1e-5)
+    with torch.no_grad():
+        meta, steer, speed = (t[0].softmax(-1) for t in m.eval()(frames[:1]))
+    assert out.subtask == SubTask(int(meta.argmax()))
+    np.testing.assert_allclose(out.meta_probs, meta.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(out.steer_probs, steer[int(out.subtask)].numpy(), rtol=1e-6)
+    np.testing.assert_allclose(out.speed_probs, speed[int(out.subtask)].numpy(), rtol=1e-6)
+    for probs, n in ((out.meta_probs, 4), (out.steer_probs, bins.n_steer), (out.speed_probs, bins.n_speed)):
+        assert len(probs) == n and sum(probs) == pytest.approx(1.0, abs=1e-5)
 
 
 def test_backbone_by_name_and_freeze_choices():
