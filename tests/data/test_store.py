@@ -4,7 +4,9 @@ import signal
 import subprocess
 import sys
 import textwrap
+from dataclasses import asdict
 
+import av
 import numpy as np
 import pytest
 
@@ -26,16 +28,32 @@ def synthetic_images(k: int) -> dict[str, np.ndarray]:
     return out
 
 
+def episode_frames(n: int, driver=Driver.EXPERT) -> list[Frame]:
+    return [Frame(timestamp_s=0.1 * k, speed_mps=0.01 * k, expert_steer_deg=float(k), expert_speed_mps=1.0,
+                  driver=int(driver), subtask_expert=int(SubTask.CROSSING if k % 2 else SubTask.PATH_FOLLOWING),
+                  intervention=(k == n - 1)) for k in range(n)]
+
+
 def write_episode(store: EpisodeStore, n: int, seed: int, driver=Driver.EXPERT) -> str:
     with store.writer(source="expert", scenario="crossing", seed=seed, iteration=0) as w:
-        for k in range(n):
-            w.add(Frame(timestamp_s=0.1 * k, speed_mps=0.01 * k, expert_steer_deg=float(k), expert_speed_mps=1.0,
-                        driver=int(driver), subtask_expert=int(SubTask.CROSSING if k % 2 else SubTask.PATH_FOLLOWING),
-                        intervention=(k == n - 1)), synthetic_images(k))
+        for k, frame in enumerate(episode_frames(n, driver)):
+            w.add(frame, synthetic_images(k))
         return w.commit(outcome="success")
 
 
+def _rgb_to_yuv444(img: np.ndarray) -> np.ndarray:
+    """The conversion the encoder applies to an RGB frame (libswscale's, as PyAV calls it)."""
+    return av.VideoFrame.from_ndarray(img, format="rgb24").reformat(format="yuv444p").to_ndarray()
+
+
+def _yuv444_to_rgb(yuv: np.ndarray) -> np.ndarray:
+    return av.VideoFrame.from_ndarray(yuv, format="yuv444p").reformat(format="rgb24").to_ndarray()
+
+
 def test_round_trip_of_frames_images_and_meta(tmp_path):
+    """What reads back exactly: the frame table (at the schema's precision), the YUV 4:4:4 frames
+    the encoder was given (x264 at crf 0 is lossless), and so the RGB images up to the RGB to YUV
+    rounding alone, the same on every decode. What does not: the RGB images, by that rounding."""
     store = EpisodeStore.create(tmp_path / "s", W, H)
     ep = write_episode(store, 12, seed=4)
     assert ep == "ep-000000" and store.episode_ids() == [ep]
@@ -43,23 +61,40 @@ def test_round_trip_of_frames_images_and_meta(tmp_path):
     assert meta["n_frames"] == 12 and meta["seed"] == 4 and meta["format_version"] == FORMAT_VERSION
     table = store.frames(ep)
     assert table.column_names == list(FRAME_FIELDS)
-    assert table.column("expert_steer_deg").to_pylist() == [float(k) for k in range(12)]
+    rows = [{"frame_index": k, **asdict(f)} for k, f in enumerate(episode_frames(12))]
+    for name, dtype in FRAME_FIELDS.items():
+        written = np.array([r[name] for r in rows], dtype=dtype.to_pandas_dtype())
+        np.testing.assert_array_equal(table.column(name).to_numpy(zero_copy_only=False), written, err_msg=name)
     assert np.isnan(table.column("learner_steer_deg").to_numpy()).all()
-    assert table.column("subtask_learner").to_pylist() == [-1] * 12
     for cam in ("left", "center", "right"):
         imgs = store.images(ep, cam)
-        assert imgs.shape == (12, H, W, 3)
+        assert imgs.shape == (12, H, W, 3) and imgs.dtype == np.uint8
         want = np.stack([synthetic_images(k)[cam] for k in range(12)])
-        assert np.abs(imgs.astype(int) - want).mean() < 1.0  # lossless YUV 4:4:4; RGB<->YUV rounding only
+        with av.open(str(store.episodes_dir / ep / f"{cam}.mp4")) as video:
+            decoded_yuv = np.stack([f.to_ndarray(format="yuv444p") for f in video.decode(video=0)])
+        assert np.array_equal(decoded_yuv, np.stack([_rgb_to_yuv444(img) for img in want]))
+        assert np.array_equal(imgs, np.stack([_yuv444_to_rgb(_rgb_to_yuv444(img)) for img in want]))
+        error = np.abs(imgs.astype(np.int16) - want).reshape(-1, 3).max(0)
+        assert (error <= (1, 1, 2)).all() and error.any(), error  # not exact, by at most 1, 1 and 2 levels
+        assert np.array_equal(store.images(ep, cam), imgs)  # a second decode gives the same bytes
     info = summarize(store)
     assert info["frames"] == 12 and info["per_subtask"]["crossing"]["frames"] == 6
     assert info["per_source"] == {"expert": 12, "learner": 0, "intervention": 1}
     assert info["per_source_iteration"] == [{"source": "expert", "iteration": 0, "episodes": 1, "frames": 12}]
 
 
+def test_rgb_to_yuv444_and_back_moves_any_colour_by_at_most_1_1_and_2_levels():
+    """The store's only loss, over all 2**24 colours: red and green within 1 grey level, blue within 2."""
+    c = np.arange(1 << 24, dtype=np.uint32)
+    every = np.stack([c >> 16, (c >> 8) & 255, c & 255], -1).astype(np.uint8).reshape(4096, 4096, 3)
+    back = _yuv444_to_rgb(_rgb_to_yuv444(every))
+    error = np.abs(back.astype(np.int16) - every).reshape(-1, 3).max(0)
+    assert error.tolist() == [1, 1, 2]
+
+
 def test_the_same_images_read_back_the_same_however_many_episodes_came_before(tmp_path):
     # x264 at a lossy crf gave different pixels for the same input depending on the process's history;
-    # the store's lossless default must not
+    # the store's default, crf 0 (lossless on the YUV frames), must not
     store = EpisodeStore.create(tmp_path / "s", W, H)
     ids = [write_episode(store, 20, seed=k) for k in range(5)]
     first = store.images(ids[0], "center")

@@ -233,9 +233,10 @@ class EpisodeStore:
     def create(cls, root: str | Path, width: int, height: int, fps: int = 10, crf: int = 0) -> EpisodeStore:
         """A new store, or the existing one at ``root`` if it holds the same image size and rate.
 
-        ``crf`` 0 (the default) stores the images losslessly (after the RGB to YUV 4:4:4 step), so
-        the pixels read back are the same on every run; with a lossy crf x264's choices, and so the
-        decoded pixels, were seen to vary with the writing process's history (about 1 grey level).
+        ``crf`` 0 (the default) codes the YUV 4:4:4 frames losslessly, so the pixels read back are
+        the same on every run; they are not the written RGB, which the RGB to YUV step rounds by up
+        to 1 grey level in red and green and 2 in blue (docs/store.md). With a lossy crf x264's
+        choices, and so the decoded pixels, were seen to vary with the writing process's history.
         """
         root = Path(root)
         if (root / "store.json").exists():
