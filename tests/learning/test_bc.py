@@ -286,17 +286,24 @@ def test_lazy_features_are_the_eager_ones_computed_only_for_the_rows_drawn(store
 
 def test_the_demo_stem_gives_a_row_the_same_features_whatever_rows_beside_it(tmp_path):
     """What lazy caching relies on: at the demo's size (64x48, frozen to layer2) a sample's
-    features do not depend on the batch of two or more it is computed in; a lone row is computed
-    beside a copy of itself."""
+    features do not depend on which rows, or how many (two or more), it is computed beside; a
+    batch of one may run another kernel, equal only to float32 rounding, so caching computes a
+    lone row beside a copy of itself."""
     from crowdpilot.learning.dataset import LazyFeatures
 
     model = new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, freeze_until="layer2"), seed=0)
     frames = torch.from_numpy(np.random.default_rng(1).integers(0, 256, (200, 48, 64, 3), dtype=np.uint8))
+    others = torch.from_numpy(np.random.default_rng(2).integers(0, 256, (50, 48, 64, 3), dtype=np.uint8))
+    order = torch.randperm(200, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         full = model.stem_features(frames)
         parts = torch.cat([model.stem_features(frames[i:i + n]) for i, n in ((0, 2), (2, 37), (39, 128), (167, 33))])
         assert torch.equal(full, parts)
-        assert not torch.equal(model.stem_features(frames[:1]), full[:1])  # a batch of one is another kernel
+        assert torch.equal(model.stem_features(frames[order]), full[order])
+        assert torch.equal(model.stem_features(torch.cat([others, frames[:50]]))[50:], full[:50])
+        # features reach about 11; a lone row was 1.1e-5 off on an AVX512 CPU
+        for i in (0, 99, 199):
+            torch.testing.assert_close(model.stem_features(frames[i:i + 1]), full[i:i + 1], rtol=0, atol=1e-4)
     s = EpisodeStore.create(tmp_path / "one", 64, 48)
     with s.writer(source="expert", seed=0) as w:
         for k in range(3):
