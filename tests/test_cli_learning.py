@@ -1,16 +1,29 @@
 """collect -> train -> eval -> export from the command line, at a tiny size."""
 
+import os
 import subprocess
 import sys
 
 import numpy as np
+import torch
 
+from crowdpilot.evaluation.closed_loop import evaluate
 from crowdpilot.policy.checkpoint import load_checkpoint
 from crowdpilot.policy.export import onnx_session
+from crowdpilot.sim.env import resolve_regions
+from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+from crowdpilot.sim.world import WorldConfig
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "crowdpilot.cli", *args], capture_output=True, text=True, timeout=900)
+def _cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "crowdpilot.cli", *args], capture_output=True, text=True, timeout=900,
+                          env=env)
+
+
+def _table_rows(stdout: str) -> list[tuple[str, ...]]:
+    """The body rows of the table a command printed, cell by cell."""
+    return [tuple(cell.strip() for cell in line.strip().strip("│").split("│"))
+            for line in stdout.splitlines() if line.lstrip().startswith("│")]
 
 
 def test_behaviour_cloning_pipeline(tmp_path):
@@ -24,9 +37,18 @@ def test_behaviour_cloning_pipeline(tmp_path):
     model, payload = load_checkpoint(ckpt)
     assert (model.cfg.image_width, model.cfg.image_height, model.cfg.crop_top) == (64, 48, 8)  # a sixth cropped
     assert payload["training"]["complete"] and payload["dataset_fingerprint"]
-    res = _cli("eval", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1")
+    # as many torch threads as this process has: the rounding, and so a 1-epoch policy's path, depends on it
+    threads = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    res = _cli("eval", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1", env=threads)
     assert res.returncode == 0, res.stderr
-    assert "test-1" in res.stdout and "crossing" in res.stdout and "/1" in res.stdout
+    # one row, for the one crossing episode in test-1, and it is what evaluate() gives for that episode
+    [(split, scenario, success, outcomes, agreement)] = _table_rows(res.stdout)
+    assert (split, scenario) == ("test-1", "crossing")
+    outcome, count = outcomes.split()
+    assert count == "1" and success == f"{int(outcome == 'success')}/1" and 0.0 <= float(agreement) <= 1.0
+    [expected] = evaluate(model, [Scenario.CROSSING], resolve_regions("test-1"), 1,
+                          world=WorldConfig(scenario=ScenarioConfig(n_background=12))).values()
+    assert expected["outcomes"] == {outcome: 1} and agreement == f"{expected['meta_agreement']:.2f}"
     res = _cli("export", str(ckpt), "--out", str(onnx))
     assert res.returncode == 0, res.stderr
     diff = float(res.stdout.split("largest difference from PyTorch")[1].split()[0])
