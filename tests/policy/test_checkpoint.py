@@ -47,6 +47,7 @@ def test_mismatched_settings_and_foreign_files_are_refused(tmp_path):
 def test_onnx_runtime_agrees_with_pytorch(tmp_path):
     torch.manual_seed(1)
     m = HierarchicalPolicy(SMALL).eval()
+    m.meta_offset.copy_(torch.tensor([-1.0, 2.0, 0.5, 3.0]))  # the prior correction travels with the export
     path = export_onnx(m, tmp_path / "p.onnx")
     session = onnx_session(path)
     frame = torch.randint(0, 256, (48, 64, 3), dtype=torch.uint8)
@@ -56,6 +57,10 @@ def test_onnx_runtime_agrees_with_pytorch(tmp_path):
     for a, b in zip(ref, got, strict=True):
         assert a.shape == b.shape
         assert abs(a - b).max() < 1e-5
+    m.meta_offset.zero_()
+    with torch.no_grad():
+        raw = m(frame[None])[0].softmax(-1).numpy()
+    assert abs(raw - got[0]).max() > 0.05  # ONNX Runtime's meta probabilities are the corrected ones
 
 
 @pytest.mark.parametrize("motion_gap", [0, 2])
