@@ -1,9 +1,13 @@
 import itertools
 import multiprocessing
 import os
+import signal
+import subprocess
 import sys
+import textwrap
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 import torch
@@ -105,6 +109,55 @@ def test_interrupt_stops_the_pool():
         run_jobs(compute, [Job(0), Job(1, sleep_s=30.0)], LOCAL, on_result=interrupt)
     assert time.monotonic() - start < 15
     assert multiprocessing.active_children() == []
+
+
+_ORPHAN_SCRIPT = textwrap.dedent("""
+    import os, sys, time
+    from pathlib import Path
+
+    sys.modules["torch"] = None  # neither the caller nor its spawned workers import torch: they start in a second
+
+    from crowdpilot.drive.parallel import Backend, run_jobs
+
+    def report_and_sleep(folder):
+        Path(folder, str(os.getpid())).write_text("")
+        time.sleep(60)
+
+    if __name__ == "__main__":
+        run_jobs(report_and_sleep, [sys.argv[1]] * 2, Backend(kind="local", workers=2))
+""")
+
+
+def _alive(pid: int) -> bool:
+    try:  # a zombie (dead, not yet reaped by whoever adopted it) counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_workers_die_with_a_killed_caller(tmp_path, signum):
+    script, pids = tmp_path / "caller.py", tmp_path / "pids"
+    script.write_text(_ORPHAN_SCRIPT)
+    pids.mkdir()
+    caller = subprocess.Popen([sys.executable, str(script), str(pids)])
+    try:
+        deadline = time.monotonic() + 30
+        while len(list(pids.iterdir())) < 2:
+            assert caller.poll() is None and time.monotonic() < deadline, "the workers never started their jobs"
+            time.sleep(0.05)
+        workers = [int(p.name) for p in pids.iterdir()]
+        assert all(_alive(pid) for pid in workers)
+        caller.send_signal(signum)
+        assert caller.wait(timeout=10) == (-signal.SIGKILL if signum == signal.SIGKILL else 128 + signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [pid for pid in workers if _alive(pid)] == []
+    finally:
+        caller.kill()
+        caller.wait()
 
 
 def _check_until(backend, serial_values):

@@ -6,12 +6,15 @@ number of threads, so the results are identical whichever backend ran them; they
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import multiprocessing
 import os
 import pickle
 import signal
 import socket
 import sys
+import threading
 from collections.abc import Callable, Hashable, Iterable, Iterator, Sized
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
@@ -99,7 +102,9 @@ def run_jobs(fn: Callable[[J], R], jobs: Iterable[J], backend: Backend = Backend
     called in the caller's process as each job finishes (in completion order), e.g. to advance a progress bar or
     write the result to disk. A job's CrowdpilotError is re-raised as is (a note names the job); any other
     exception becomes ``RuntimeError("rollout job I (JOB) failed: ...")``. On an error or KeyboardInterrupt the
-    remaining jobs are cancelled and the workers stopped; no worker outlives the call.
+    remaining jobs are cancelled and the workers stopped; no worker outlives the call. A SIGTERM to the caller
+    (when run_jobs runs in its main thread) stops the workers and raises ``SystemExit(143)``; a local worker
+    whose caller is killed outright (SIGKILL) is killed by the kernel with it (Linux's parent-death signal).
 
     The local backend starts its workers with the spawn method (forking after torch, OpenMP or EGL have started
     threads is unsafe), which re-imports the caller's main script in each worker: a script calling run_jobs must
@@ -222,10 +227,50 @@ def _run_serial(fn: Callable, queue: _Queue, threads: int, finished: Callable[[i
         finished(index, result)
 
 
-def _init_worker(threads: int) -> None:
-    """Local pool worker start-up: the caller handles Ctrl-C (and stops the pool); fix the thread count."""
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux; elsewhere a no-op), so a killed
+    caller leaves no worker, holding its hundreds of MB, behind. (Strictly when the parent's thread that
+    started it ends: run_jobs's own thread, which outlives the pool.)"""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the parent died before the signal was set: nothing would send it
+        os._exit(1)
+
+
+def _init_worker(threads: int, parent_pid: int) -> None:
+    """Local pool worker start-up: die with the caller; the caller handles Ctrl-C (and stops the pool);
+    fix the thread count."""
+    _die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _set_threads(threads)
+
+
+def _terminated(signum: int, frame: Any) -> NoReturn:
+    raise SystemExit(128 + signum)
+
+
+@contextmanager
+def _sigterm_stops_pool() -> Iterator[None]:
+    """While the pool runs, SIGTERM raises SystemExit in the caller, whose clean-up stops the workers
+    (the default action would end the caller at once and leave them running). Only the main thread can
+    set a handler; one the caller set itself (not the default) is kept."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) not in (
+            signal.SIG_DFL, None):
+        yield
+        return
+    before = signal.signal(signal.SIGTERM, _terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def _stop_pool(pool: ProcessPoolExecutor, futures: dict[Future, int]) -> None:
@@ -242,8 +287,14 @@ def _stop_pool(pool: ProcessPoolExecutor, futures: dict[Future, int]) -> None:
 
 def _run_local(fn: Callable, queue: _Queue, workers: int, threads: int,
                finished: Callable[[int, Any], None]) -> None:
+    with _sigterm_stops_pool():
+        _pool_loop(fn, queue, workers, threads, finished)
+
+
+def _pool_loop(fn: Callable, queue: _Queue, workers: int, threads: int,
+               finished: Callable[[int, Any], None]) -> None:
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
-                               initargs=(threads,))
+                               initargs=(threads, os.getpid()))
     futures: dict[Future, int] = {}
 
     def submit() -> None:
