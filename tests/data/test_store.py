@@ -162,6 +162,26 @@ def test_writer_killed_mid_episode_leaves_earlier_episodes_intact(tmp_path):
     assert store.remove_unfinished() == 1 and store.unfinished() == []
 
 
+def test_clean_leaves_a_live_writers_folder_and_removes_a_dead_ones(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    writer = store.writer(source="expert", seed=0)
+    writer.add(Frame(0.0, 0.0), synthetic_images(0))
+    cleaner = EpisodeStore.open(tmp_path / "s")  # another open, as `crowdpilot data clean` makes
+    assert cleaner.remove_unfinished() == 0 and cleaner.unfinished() == []
+    assert writer.tmp.is_dir()
+    writer.add(Frame(0.1, 0.0), synthetic_images(1))
+    assert writer.commit() == "ep-000000"
+    store.verify("ep-000000")
+    assert sorted(os.listdir(store.episodes_dir / "ep-000000")) == [
+        "center.mp4", "frames.parquet", "left.mp4", "meta.json", "right.mp4"]  # no lock file committed
+    dead = store.writer(source="expert", seed=1)
+    dead.add(Frame(0.0, 0.0), synthetic_images(0))
+    dead._unlock()  # closes its lock file, as the kernel does when the writer's process dies
+    assert cleaner.unfinished() == [dead.tmp]
+    assert cleaner.remove_unfinished() == 1 and not dead.tmp.exists()
+    assert store.episode_ids() == ["ep-000000"]
+
+
 def test_corrupt_files_are_named_and_skipped_only_on_request(tmp_path):
     store = EpisodeStore.create(tmp_path / "s", W, H)
     good = write_episode(store, 4, 0)

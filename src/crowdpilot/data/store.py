@@ -13,14 +13,17 @@ Layout (``format_version`` 1)::
           state.parquet           optional, simulator episodes only: one row per frame of what the
                                   simulator knew (sim.privileged.SceneTargets), for auxiliary training
           left.mp4 center.mp4 right.mp4   the camera images, H.264 4:4:4, one frame per row
-        .tmp-<uuid>/              an episode being written: never read
+        .tmp-<uuid>/              an episode being written: never read; its ``.writer.lock`` is
+                                  flocked by its writer for as long as the writer lives
 
 Crash safety: an episode is written into a ``.tmp-*`` folder, its files are flushed and hashed,
 and only then is the folder renamed to its ``ep-NNNNNN`` name (atomic on POSIX; the index is taken
 under a file lock, so parallel writers never collide). A writer killed mid-episode leaves a
 ``.tmp-*`` folder that readers ignore (``EpisodeStore.unfinished`` lists it); every earlier episode
-is untouched. A complete episode whose file no longer matches its recorded hash is corrupt and
-named in the error.
+is untouched. A writer holds an flock on its folder's ``.writer.lock`` from creation to commit or
+abort (the kernel drops it when the process dies), so ``remove_unfinished`` (``data clean``)
+removes only the folders of writers that are gone, never a running collection's. A complete
+episode whose file no longer matches its recorded hash is corrupt and named in the error.
 
 Verified reads: ``frames``, ``images`` and ``scene_targets`` check the file they read against its
 size and SHA-256 in ``meta.json`` before decoding it, and the training readers ``verify_episodes``
@@ -45,7 +48,7 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -63,6 +66,7 @@ FORMAT_VERSION = 1
 CAMERAS = ("left", "center", "right")
 NAN = float("nan")
 HASH_CACHE = ".sha256-cache.json"
+WRITER_LOCK = ".writer.lock"  # in a .tmp-* folder: flocked while its writer lives (never an episode file)
 # A hash is cached only for a file last changed this long (ns) before: a later change within the
 # file system's timestamp granularity (2 s on FAT, ms on ext4) could leave its size and times as they were.
 RACY_NS = 2_000_000_000
@@ -128,6 +132,34 @@ def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=True) + "\n")
 
 
+def _locked_fd(path: Path) -> int:
+    """A new file at ``path``, opened and exclusively flocked; the lock lasts while the descriptor is open."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd
+
+
+@contextlib.contextmanager
+def _writer_gone(folder: Path) -> Iterator[bool]:
+    """Whether the writer of a ``.tmp-*`` folder is gone: its lock free (the lock is then held until
+    the block ends), or no lock file (a writer of an older crowdpilot)."""
+    try:
+        fd = os.open(folder / WRITER_LOCK, os.O_RDWR)
+    except (FileNotFoundError, NotADirectoryError):
+        yield True
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:  # a live writer holds it
+            gone = False
+        else:
+            gone = True
+        yield gone
+    finally:
+        os.close(fd)
+
+
 def _read_hash_cache(path: Path) -> dict[str, dict[str, Any]]:
     """The entries of a hash cache file, {path in the store: {"stat": [bytes, mtime_ns, ctime_ns],
     "sha256": hex}}; a missing or damaged cache, or a damaged entry, is simply not there."""
@@ -151,10 +183,17 @@ class EpisodeWriter:
         self.store = store
         self.meta = dict(meta)
         self.tmp = store.episodes_dir / f".tmp-{uuid.uuid4().hex}"
-        self.tmp.mkdir(parents=True)
+        with store.lock():  # a cleaner holds the store lock too, so it never sees the folder unlocked
+            self.tmp.mkdir(parents=True)
+            self._lock_fd: int | None = _locked_fd(self.tmp / WRITER_LOCK)
         info = store.info
-        self._videos = {c: Mp4Writer(self.tmp / f"{c}.mp4", fps=info["fps"], crf=info["crf"], pix_fmt="yuv444p")
-                        for c in CAMERAS}
+        self._videos: dict[str, Mp4Writer] = {}
+        try:
+            for c in CAMERAS:
+                self._videos[c] = Mp4Writer(self.tmp / f"{c}.mp4", fps=info["fps"], crf=info["crf"], pix_fmt="yuv444p")
+        except BaseException:
+            self.abort()
+            raise
         self._rows: list[dict[str, Any]] = []
         self._state: list[dict[str, float]] = []
         self.episode_id: str | None = None
@@ -188,7 +227,7 @@ class EpisodeWriter:
             pq.write_table(pa.Table.from_pylist(self._state, schema=STATE_SCHEMA), self.tmp / "state.parquet",
                            compression="zstd")
         files = {}
-        for path in sorted(self.tmp.iterdir()):
+        for path in sorted(p for p in self.tmp.iterdir() if p.name != WRITER_LOCK):
             _fsync(path)
             files[path.name] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
         meta = {**self.meta, **final_meta, "n_frames": len(self._rows), "files": files,
@@ -199,8 +238,10 @@ class EpisodeWriter:
             meta["episode_id"], meta["episode_index"] = episode_id, index
             _write_json(self.tmp / "meta.json", meta)
             _fsync(self.tmp / "meta.json")
+            (self.tmp / WRITER_LOCK).unlink()  # under the store lock: no cleaner looks in between
             os.rename(self.tmp, self.store.episodes_dir / episode_id)
             _fsync(self.store.episodes_dir)
+        self._unlock()
         self.episode_id = episode_id
         return episode_id
 
@@ -209,6 +250,12 @@ class EpisodeWriter:
             with contextlib.suppress(Exception):
                 v.close()
         shutil.rmtree(self.tmp, ignore_errors=True)
+        self._unlock()
+
+    def _unlock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the only descriptor releases the flock
+            self._lock_fd = None
 
     def __enter__(self) -> EpisodeWriter:
         return self
@@ -296,14 +343,26 @@ class EpisodeStore:
         return sorted(p.name for p in self.episodes_dir.iterdir() if p.name.startswith("ep-") and p.is_dir())
 
     def unfinished(self) -> list[Path]:
-        """Folders left by writers that stopped before committing (safe to delete)."""
-        return sorted(p for p in self.episodes_dir.glob(".tmp-*"))
+        """Folders left by writers that stopped before committing (safe to delete); a running
+        writer's folder is not one of them."""
+        out = []
+        for p in sorted(self.episodes_dir.glob(".tmp-*")):
+            with _writer_gone(p) as gone:
+                if gone:
+                    out.append(p)
+        return out
 
     def remove_unfinished(self) -> int:
-        paths = self.unfinished()
-        for p in paths:
-            shutil.rmtree(p, ignore_errors=True)
-        return len(paths)
+        """Delete the folders of writers that stopped before committing; returns how many. A folder
+        whose writer still holds its lock is left alone."""
+        removed = 0
+        with self.lock():  # writers create (and lock) and commit their folders under it
+            for p in sorted(self.episodes_dir.glob(".tmp-*")):
+                with _writer_gone(p) as gone:
+                    if gone:
+                        shutil.rmtree(p, ignore_errors=True)
+                        removed += 1
+        return removed
 
     def meta(self, episode_id: str) -> dict[str, Any]:
         path = self.episodes_dir / episode_id / "meta.json"
