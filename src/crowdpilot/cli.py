@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -21,6 +22,24 @@ METRIC_ROWS = (("outcome", "{}"), ("time_s", "{:.1f}"), ("path_length_m", "{:.2f
                ("mean_speed_mps", "{:.2f}"), ("min_surface_distance_m", "{:.2f}"), ("intimate_fraction", "{:.3f}"),
                ("personal_fraction", "{:.3f}"), ("mean_lateral_deviation_m", "{:.3f}"),
                ("mean_abs_jerk_mps3", "{:.2f}"), ("max_abs_jerk_mps3", "{:.2f}"))
+
+
+def _check_seed(seed: int) -> None:
+    if seed < 0:
+        raise CrowdpilotError(f"--seed {seed}: a seed is a non-negative integer")
+
+
+def _check_finite(option: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise CrowdpilotError(f"{option} {value}: expected a finite number")
+
+
+def _names(option: str, value: str) -> list[str]:
+    """The comma-separated names of an option; at least one."""
+    names = [n.strip() for n in value.split(",") if n.strip()]
+    if not names:
+        raise CrowdpilotError(f"{option} {value!r}: name at least one")
+    return names
 
 
 def _metrics_table(rows: list[tuple[str, dict]]) -> Table:
@@ -86,6 +105,7 @@ def sim(
     cameras: bool = typer.Option(True, help="render the three cameras (off: state only, map-only video)"),
 ) -> None:
     """The expert drives one episode; prints its metrics and optionally writes a video."""
+    _check_seed(seed)
     metrics = _run_sim(scenario, region, seed, out, pedestrians, width, height, cameras)
     console.print(_metrics_table([(f"{scenario} / {region} / seed {seed}", metrics)]))
     if out is not None:
@@ -110,6 +130,7 @@ def tour(out: Path = typer.Option(Path("crowdpilot-tour"), help="folder for the 
     """The expert drives one episode of each encounter type and of a mixed route, with videos."""
     from crowdpilot.sim.scenarios import Scenario
 
+    _check_seed(seed)
     rows = []
     for scenario in Scenario:
         path = out / f"{scenario.value}.mp4"
@@ -145,9 +166,11 @@ def collect(
 
     if episodes < 1:
         raise CrowdpilotError(f"--episodes {episodes}: must be at least 1")
+    _check_seed(seed)
+    _check_finite("--noise-rate", noise_rate)
     noise = SteeringNoise(rate_per_s=noise_rate)
-    chosen = [Scenario.parse(name.strip()) for name in scenarios.split(",") if name.strip()]
-    region_list = resolve_regions([r.strip() for r in regions.split(",") if r.strip()])
+    chosen = [Scenario.parse(name) for name in _names("--scenarios", scenarios)]
+    region_list = resolve_regions(_names("--regions", regions))
     world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
     rig = CameraRig(width=width, height=height)
     store = EpisodeStore.create(out, rig.width, rig.height)
@@ -233,6 +256,7 @@ def train(
     from crowdpilot.policy.checkpoint import check_output_file
     from crowdpilot.policy.model import PolicyConfig
 
+    _check_seed(seed)
     check_output_file(out)  # the checkpoint and its log: refused now, not after an epoch
     check_output_file(out.with_suffix(out.suffix + ".csv"), flag="--out log")
     store = EpisodeStore.open(data)
@@ -326,11 +350,14 @@ def evaluate_cmd(
     from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
     from crowdpilot.sim.world import WorldConfig
 
+    if episodes < 1:
+        raise CrowdpilotError(f"--episodes {episodes}: must be at least 1")
+    chosen = [Scenario.parse(n) for n in _names("--scenarios", scenarios)]
+    split_names = _names("--splits", splits)
     model, _ = load_checkpoint(checkpoint)
-    chosen = [Scenario.parse(n.strip()) for n in scenarios.split(",") if n.strip()]
     world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
     table = Table("split", "scenario", "success", "outcomes", "meta agreement")
-    for split in [x.strip() for x in splits.split(",") if x.strip()]:
+    for split in split_names:
         regions = resolve_regions(split)
         with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=err,
                       transient=True) as progress:
@@ -397,6 +424,7 @@ def pretrain(
     from crowdpilot.sim.scene import CameraRig
     from crowdpilot.sim.world import WorldConfig
 
+    _check_seed(seed)
     cfg = PretrainConfig(episodes=episodes, every=every, steps=steps, seed=seed, held_out=min(4, episodes // 10))
     policy = PolicyConfig(backbone=backbone, freeze_until=freeze_until, image_height=height, image_width=width,
                           crop_top=crop_top)

@@ -2,12 +2,16 @@
 
 ``from_mapping`` checks that every key names a field and that every value has the field's type, and
 fails with a :class:`~crowdpilot.errors.ConfigError` naming the source, the dotted field and the value.
+Two checks hold for every config: a float is finite (TOML writes ``inf`` and ``nan``; no field
+means them, and ``inf`` passes range checks such as ``>= 0``), and a field named ``seed`` or
+``*_seed`` is not negative (NumPy and Gymnasium refuse negative seeds).
 Range checks live in each dataclass's ``__post_init__`` and call :func:`require`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -55,6 +59,8 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}={value!r}: expected a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}={value!r}: expected a finite number")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -79,7 +85,10 @@ def _build(cls: type[T], data: Mapping[str, Any], where: str) -> T:
         raise ConfigError(f"{where}: unknown field {unknown[0]!r} (known: {', '.join(sorted(fields))})")
     kwargs = {}
     for name, value in data.items():
-        kwargs[name] = _convert(hints[name], value, f"{where}.{name}" if where else name)
+        field = f"{where}.{name}" if where else name
+        kwargs[name] = _convert(hints[name], value, field)
+        if (name == "seed" or name.endswith("_seed")) and isinstance(kwargs[name], int):
+            require(kwargs[name] >= 0, field, kwargs[name], "a seed is a non-negative integer")
     try:
         return cls(**kwargs)
     except ConfigError as exc:

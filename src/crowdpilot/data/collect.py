@@ -19,6 +19,7 @@ import numpy as np
 
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
+from crowdpilot.errors import ConfigError
 from crowdpilot.expert.noise import SteeringNoise
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
@@ -84,6 +85,10 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
     episodes are driven on ``backend`` and stored in episode order as they finish (the same store
     whichever backend drove them); ``on_frame`` is called once per stored frame.
     """
+    if not scenarios:
+        raise ConfigError("no scenario given: name at least one of " + ", ".join(s.value for s in Scenario))
+    if seed < 0:
+        raise ConfigError(f"seed={seed}: a seed is a non-negative integer")
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
     # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
     tag = dataclasses.asdict(noise) if noise.active else None

@@ -30,7 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from crowdpilot.errors import ActionError
+from crowdpilot.errors import ActionError, ConfigError
 from crowdpilot.sim.regions import SPLITS, get_region, region_names
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CAMERAS, CameraRig, camera_subset
@@ -40,8 +40,10 @@ ENV_ID = "crowdpilot/Campus-v0"
 
 
 def resolve_regions(region: str | Sequence[str]) -> tuple[str, ...]:
-    """Region names from one name, a split name ("train", "test") or a list of names."""
+    """Region names from one name, a split name ("train", "test") or a list of names (at least one)."""
     names = [region] if isinstance(region, str) else list(region)
+    if not names:
+        raise ConfigError(f"no region given: name at least one region or a split ({', '.join(SPLITS)})")
     out: list[str] = []
     for name in names:
         out.extend(region_names(name) if name in SPLITS else [get_region(name).name])

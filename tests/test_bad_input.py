@@ -1,0 +1,75 @@
+"""The bad-input table: a user mistake on the command line, in a config or in a region file exits 2
+with one line naming the culprit, and writes nothing (issue 28)."""
+
+import sys
+
+import pytest
+
+EVAL = ("eval", "missing.pt")  # checked before the checkpoint is read
+
+# (how the input is given, the input, the words the one line must hold)
+CASES = [
+    # command-line options
+    ("argv", (*EVAL, "--episodes", "0"), "--episodes 0: must be at least 1"),
+    ("argv", (*EVAL, "--episodes", "-2"), "--episodes -2: must be at least 1"),
+    ("argv", (*EVAL, "--scenarios", " , "), "--scenarios ' , ': name at least one"),
+    ("argv", (*EVAL, "--splits", ""), "--splits '': name at least one"),
+    ("argv", ("sim", "--seed", "-3"), "--seed -3: a seed is a non-negative integer"),
+    ("argv", ("tour", "--seed", "-1"), "--seed -1: a seed is a non-negative integer"),
+    ("argv", ("collect", "--out", "{tmp}/store", "--seed", "-1"), "--seed -1: a seed is a non-negative integer"),
+    ("argv", ("collect", "--out", "{tmp}/store", "--noise-rate", "inf"), "--noise-rate inf: expected a finite"),
+    ("argv", ("collect", "--out", "{tmp}/store", "--noise-rate", "nan"), "--noise-rate nan: expected a finite"),
+    ("argv", ("collect", "--out", "{tmp}/store", "--scenarios", ","), "--scenarios ',': name at least one"),
+    ("argv", ("collect", "--out", "{tmp}/store", "--regions", ""), "--regions '': name at least one"),
+    ("argv", ("train", "{tmp}/store", "--out", "{tmp}/p.pt", "--seed", "-4"), "--seed -4: a seed is a non-negative"),
+    ("argv", ("pretrain", "{tmp}/w.pth", "--seed", "-1"), "--seed -1: a seed is a non-negative integer"),
+    # `crowdpilot demo --config FILE`: refused before the run folder is made
+    ("config", "seed = -1", "seed=-1: a seed is a non-negative integer"),
+    ("config", "[dagger]\nseed = -5", "dagger.seed=-5: a seed is a non-negative integer"),
+    ("config", "[bc]\nseed = -1", "bc.seed=-1: a seed is a non-negative integer"),
+    ("config", "[evaluation]\nlayout_seed = -7", "evaluation.layout_seed=-7: a seed is a non-negative integer"),
+    ("config", "[demo_noise]\nrate_per_s = inf", "demo_noise.rate_per_s=inf: expected a finite number"),
+    ("config", "[demo_noise]\nrate_per_s = nan", "demo_noise.rate_per_s=nan: expected a finite number"),
+    ("config", "[dagger]\nseconds_per_iteration = inf", "dagger.seconds_per_iteration=inf: expected a finite"),
+    ("config", "demo_regions = []", "demo_regions: no region given"),
+    ("config", "[dagger]\nregions = []", "dagger.regions: no region given"),
+    ("config", "[evaluation]\nroads = []", "evaluation.roads: no region given"),
+    ("config", "[evaluation]\nscenarios = []", "evaluation.scenarios=(): at least one scenario"),
+    # a region file in $CROWDPILOT_REGIONS, read by `crowdpilot regions`
+    ("region", "[layout]\ntree_spacing_m = inf", "layout.tree_spacing_m=inf: expected a finite number"),
+    ("region", "[layout]\ntree_spacing_m = nan", "layout.tree_spacing_m=nan: expected a finite number"),
+    ("region", "[lighting]\nazimuth_deg = inf", "lighting.azimuth_deg=inf: expected a finite number"),
+    ("region", "[lighting]\nazimuth_deg = -nan", "lighting.azimuth_deg=nan: expected a finite number"),
+]
+
+
+def _main(monkeypatch, capsys, *args) -> tuple[int, str]:
+    """Run the CLI in this process: its exit code and stderr."""
+    from crowdpilot import cli
+
+    monkeypatch.setattr(sys, "argv", ["crowdpilot", *args])
+    with pytest.raises(SystemExit) as exc:
+        cli.main()
+    return exc.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind, given, words", CASES, ids=[f"{c[0]}:{c[1]!r}"[:60] for c in CASES])
+def test_a_user_mistake_is_one_line_naming_it_and_exit_2(tmp_path, monkeypatch, capsys, kind, given, words):
+    monkeypatch.chdir(tmp_path)
+    if kind == "argv":
+        args = [a.replace("{tmp}", str(tmp_path)) for a in given]
+    elif kind == "config":
+        (tmp_path / "bad.toml").write_text(given + "\n")
+        args = ["demo", str(tmp_path / "run"), "--config", str(tmp_path / "bad.toml")]
+    else:
+        regions = tmp_path / "regions"
+        regions.mkdir()
+        (regions / "odd-1.toml").write_text('split = "train"\n' + given + "\n")
+        monkeypatch.setenv("CROWDPILOT_REGIONS", str(regions))
+        args = ["regions"]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code, stderr = _main(monkeypatch, capsys, *args)
+    assert code == 2, stderr
+    assert stderr.startswith("error: ") and words in stderr, stderr
+    assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # no store, run folder or file made
