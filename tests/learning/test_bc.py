@@ -181,13 +181,20 @@ def test_balanced_meta_classes_make_every_sub_task_teach_equally(store):
         TrainConfig(meta_classes="inverse")
 
 
+def _rare_confronting(full, kept: int = 8):
+    """``full`` with all but ``kept`` of its confronting samples left out, and the indices (in
+    ``full``) of every confronting sample."""
+    rare = torch.nonzero(full.subtask == int(SubTask.CONFRONTING)).flatten()
+    keep = torch.cat([torch.nonzero(full.subtask != int(SubTask.CONFRONTING)).flatten(), rare[:kept]])
+    samples = type(full)(*(getattr(full, f)[keep] for f in
+                           ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+    return samples, rare
+
+
 def test_balanced_meta_classes_raise_a_rare_sub_tasks_recall(store, tmp_path):
     model = new_policy(CFG, seed=3)
     full = _samples(store, model)
-    rare = torch.nonzero(full.subtask == int(SubTask.CONFRONTING)).flatten()
-    keep = torch.cat([torch.nonzero(full.subtask != int(SubTask.CONFRONTING)).flatten(), rare[:8]])
-    samples = type(full)(*(getattr(full, f)[keep] for f in
-                           ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+    samples, rare = _rare_confronting(full)
     recall = {}
     for mode in ("none", "balanced"):
         m = new_policy(CFG, seed=3)
@@ -411,10 +418,7 @@ def test_the_meta_prior_offset_is_minus_tau_log_each_sub_tasks_share_of_the_meta
 def test_the_prior_correction_names_a_rare_sub_task_in_eval_mode_only_and_survives_the_checkpoint(store, tmp_path):
     model = new_policy(CFG, seed=3)
     full = _samples(store, model)
-    rare = torch.nonzero(full.subtask == int(SubTask.CONFRONTING)).flatten()
-    keep = torch.cat([torch.nonzero(full.subtask != int(SubTask.CONFRONTING)).flatten(), rare[:8]])
-    samples = type(full)(*(getattr(full, f)[keep] for f in
-                           ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
+    samples, rare = _rare_confronting(full)
     recall = {}
     for tau in (0.0, 1.0):
         m = new_policy(CFG, seed=3)

@@ -57,6 +57,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from crowdpilot.data.files import fsync_path, write_atomically
 from crowdpilot.data.video import Mp4Writer, read_mp4
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver
@@ -118,14 +119,6 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -228,7 +221,7 @@ class EpisodeWriter:
                            compression="zstd")
         files = {}
         for path in sorted(p for p in self.tmp.iterdir() if p.name != WRITER_LOCK):
-            _fsync(path)
+            fsync_path(path)
             files[path.name] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
         meta = {**self.meta, **final_meta, "n_frames": len(self._rows), "files": files,
                 "format_version": FORMAT_VERSION, "created_unix_s": time.time()}
@@ -237,10 +230,10 @@ class EpisodeWriter:
             episode_id = f"ep-{index:06d}"
             meta["episode_id"], meta["episode_index"] = episode_id, index
             _write_json(self.tmp / "meta.json", meta)
-            _fsync(self.tmp / "meta.json")
+            fsync_path(self.tmp / "meta.json")
             (self.tmp / WRITER_LOCK).unlink()  # under the store lock: no cleaner looks in between
             os.rename(self.tmp, self.store.episodes_dir / episode_id)
-            _fsync(self.store.episodes_dir)
+            fsync_path(self.store.episodes_dir)
         self._unlock()
         self.episode_id = episode_id
         return episode_id
@@ -439,12 +432,9 @@ class EpisodeStore:
             return
         path = self.root / HASH_CACHE
         merged = {k: v for k, v in (_read_hash_cache(path) | self._hashes).items() if (self.root / k).exists()}
-        tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex}")
         try:
-            tmp.write_text(json.dumps({"files": merged}, sort_keys=True) + "\n")
-            os.replace(tmp, path)
+            write_atomically(path, lambda tmp: tmp.write_text(json.dumps({"files": merged}, sort_keys=True) + "\n"))
         except OSError:
-            tmp.unlink(missing_ok=True)
             return
         self._hashes, self._hashes_changed = merged, False
 

@@ -31,11 +31,11 @@ from torch import nn
 
 from crowdpilot import library_versions
 from crowdpilot.config import require, require_positive
+from crowdpilot.data.files import write_atomically
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.learning.augment import photometric
-from crowdpilot.policy.checkpoint import write_atomically
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, stem_names
 from crowdpilot.sim.env import CampusEnv, resolve_regions
 from crowdpilot.sim.regions import get_region

@@ -6,7 +6,7 @@ A checkpoint (``torch.save`` of plain tensors, numbers and strings, loaded with
 weights, the fingerprint of the dataset it was trained on, and a free ``training`` record (epochs,
 losses). :func:`check_compatible` refuses to use it with another image size, crop or bins.
 
-Checkpoints are written atomically (:func:`write_atomically`: a temporary file in the same folder,
+Checkpoints are written atomically (:func:`crowdpilot.data.files.write_atomically`: a temporary file in the same folder,
 flushed, then ``os.replace``), so a crash or a full disk leaves the old file or the new one, never
 half of one; :func:`check_output_file` lets a command refuse a bad output path before long work.
 """
@@ -17,8 +17,7 @@ import dataclasses
 import os
 import shutil
 import tempfile
-import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,36 +25,12 @@ import torch
 
 from crowdpilot import __version__
 from crowdpilot.config import from_mapping
+from crowdpilot.data.files import write_atomically
 from crowdpilot.errors import CheckpointError, ConfigError, OutputError
 from crowdpilot.policy.actions import ActionBins
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 
 CHECKPOINT_VERSION = 1
-
-
-def write_atomically(path: str | Path, write: Callable[[Path], None]) -> Path:
-    """Call ``write`` on a temporary file beside ``path``, flush it to disk and rename it over
-    ``path`` (``os.replace``, atomic on POSIX); on any failure the temporary file is removed and
-    ``path`` is as it was."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:12]}")
-    try:
-        write(tmp)
-        _fsync(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync(path.parent)  # the rename itself survives a power cut
-    return path
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def check_output_file(path: str | Path, flag: str = "--out", inputs: Sequence[str | Path] = ()) -> Path:
