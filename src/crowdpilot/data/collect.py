@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crowdpilot.config import require
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import ConfigError
@@ -87,8 +88,7 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
     """
     if not scenarios:
         raise ConfigError("no scenario given: name at least one of " + ", ".join(s.value for s in Scenario))
-    if seed < 0:
-        raise ConfigError(f"seed={seed}: a seed is a non-negative integer")
+    require(seed >= 0, "seed", seed, "a seed is a non-negative integer")
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
     # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
     tag = dataclasses.asdict(noise) if noise.active else None
