@@ -23,6 +23,7 @@ CASES = [
     ("argv", ("collect", "--out", "{tmp}/store", "--regions", ""), "--regions '': name at least one"),
     ("argv", ("train", "{tmp}/store", "--out", "{tmp}/p.pt", "--seed", "-4"), "--seed -4: a seed is a non-negative"),
     ("argv", ("pretrain", "{tmp}/w.pth", "--seed", "-1"), "--seed -1: a seed is a non-negative integer"),
+    ("argv", ("evaluate", "{tmp}/run", "--oracle-subtask"), "--oracle-subtask: a diagnostic of the validation roads"),
     # `crowdpilot demo --config FILE`: refused before the run folder is made
     ("config", "seed = -1", "seed=-1: a seed is a non-negative integer"),
     ("config", "[dagger]\nseed = -5", "dagger.seed=-5: a seed is a non-negative integer"),

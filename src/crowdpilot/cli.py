@@ -524,6 +524,8 @@ def evaluate_run(
                               "training regions at a held-out layout, where settings are chosen)"),
     workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
     ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    oracle_subtask: bool = typer.Option(False, help="with --roads validation: a diagnostic where the head of "
+                                        "mu* acts at every step, the sub-task policies alone (validation-oracle/)"),
 ) -> None:
     """(Re)run the evaluation protocol of a run (finished attempts are reused) and rebuild its report;
     with ``--roads validation``, the protocol on the validation roads instead (``validation/``)."""
@@ -531,6 +533,8 @@ def evaluate_run(
 
     if roads not in ("test", "validation"):
         raise CrowdpilotError(f"--roads {roads!r}: 'test' or 'validation'")
+    if oracle_subtask and roads != "validation":
+        raise CrowdpilotError("--oracle-subtask: a diagnostic of the validation roads only (add --roads validation)")
     run = open_run(run_dir)
     if roads == "validation":
         if not run.done("dagger"):
@@ -539,8 +543,8 @@ def evaluate_run(
                    TimeElapsedColumn())
         with Progress(*columns, console=err) as progress:
             log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
-            validate(Context(run, log, _StageProgress(progress), _backend(workers, ray)))
-        console.print(f"validation/evaluation.json in {run_dir}/")
+            validate(Context(run, log, _StageProgress(progress), _backend(workers, ray)), oracle_subtask)
+        console.print(f"{'validation-oracle' if oracle_subtask else 'validation'}/evaluation.json in {run_dir}/")
         return
     run.reopen("evaluate")
     _experiment(run_dir, run.cfg, ("evaluate", "report"), workers, ray)

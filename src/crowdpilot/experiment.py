@@ -483,15 +483,21 @@ def check_validation_roads(store, cfg: ExperimentConfig) -> None:
                            f"(validation.layout_seed = {layout}); choose another layout_seed")
 
 
-def validate(ctx: Context) -> dict:
+def validate(ctx: Context, oracle_subtask: bool = False) -> dict:
     """The protocol on the validation roads for every policy of the run and for the expert
-    (``validation/evaluation.json`` and ``validation/expert/``); returns the policies' evaluation."""
+    (``validation/evaluation.json`` and ``validation/expert/``); returns the policies' evaluation.
+    With ``oracle_subtask``, the diagnostic where the head of mu* acts at every step, the sub-task
+    policies alone (``validation-oracle/``; the expert's ceiling is the same and not driven again)."""
     run = ctx.run
     cfg = run.cfg
     check_validation_roads(_store(run), cfg)
-    out = run.root / "validation"
+    out = run.root / ("validation-oracle" if oracle_subtask else "validation")
     ev = evaluate_policies(_policies(run.root / "dagger", cfg.dagger.iterations), out, cfg.validation, cfg.world,
-                           ctx.backend, clips=False, on_attempt=lambda d, n: ctx.progress("validation attempts", d, n))
+                           ctx.backend, clips=False, on_attempt=lambda d, n: ctx.progress("validation attempts", d, n),
+                           oracle_subtask=oracle_subtask)
+    if oracle_subtask:
+        _log_success(ctx, "validation, mu*'s head acting", ev)
+        return ev
     ceiling = evaluate_policies([("expert", None, EXPERT)], out / "expert", cfg.validation, cfg.world, ctx.backend,
                                 clips=False, on_attempt=lambda d, n: ctx.progress("expert attempts", d, n))
     _log_success(ctx, "validation", ev)

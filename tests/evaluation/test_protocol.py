@@ -61,6 +61,26 @@ def test_in_an_attempt_the_meta_controller_picks_the_head_that_acts(straight_reg
     assert len(given) > 40 and set(given) == {None}
 
 
+def test_with_the_oracle_sub_task_the_head_of_mu_star_acts_and_the_meta_controller_is_still_counted(
+        straight_region):
+    """The diagnostic that measures the sub-task policies alone: every query carries mu*."""
+    from crowdpilot.labels import SubTask
+
+    env = _env(straight_region)
+    given = []
+    learner = StraightLearner()
+    rec = drive_attempt(env, lambda frame, g: given.append(g) or learner(frame, g),
+                        _attempt(straight_region, "confronting", oracle_subtask=True))
+    env.close()
+    assert len(given) > 40 and None not in given
+    assert set(given) == {SubTask.PATH_FOLLOWING, SubTask.CONFRONTING}  # mu* as the walker comes within range
+    frames, named = rec["metrics"]["encounter_frames"], rec["metrics"]["encounter_frames_named"]
+    assert frames > 0 and named == 0  # the straight learner's meta-controller never names the encounter
+    jobs = plan_attempts([("p", 0, "p.pt")], ProtocolConfig(roads=("train-1",), attempts=1,
+                                                            scenarios=("confronting",)), oracle_subtask=True)
+    assert [j.oracle_subtask for j in jobs] == [True]
+
+
 def test_attempts_are_planned_with_the_same_people_for_every_policy():
     cfg = ProtocolConfig(roads=("test-1", "test-2"), attempts=3, scenarios=("crossing", "path_following"))
     jobs = plan_attempts([("policy-000", 0, "a.pt"), ("policy-001", 1, "b.pt")], cfg)

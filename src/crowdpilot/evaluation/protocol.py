@@ -108,6 +108,9 @@ class Attempt:
     world: WorldConfig = WorldConfig()
     clip: str | None = None  # write an MP4 of the attempt here
     inference: str = "onnx"
+    # a diagnostic, never the protocol's figure: the head of mu* acts at every step (the
+    # meta-controller's choice is still counted), so the sub-task policies are measured alone
+    oracle_subtask: bool = False
 
     @property
     def key(self) -> tuple[str, str, str, int]:
@@ -148,6 +151,7 @@ class _ClipRecorder:
 
 
 UNASSISTED = DriveConfig(takeover="restart", assist_subtask=False)
+ORACLE_SUBTASK = DriveConfig(takeover="restart", assist_subtask=True)
 
 
 def run_attempts(jobs: tuple[Attempt, ...]) -> list[dict]:
@@ -201,7 +205,8 @@ def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
             clip(tick)
 
     try:
-        final = yield from drive_steps(env, job.seed, expert, job.checkpoint != EXPERT, UNASSISTED, on_tick, options={
+        drive = ORACLE_SUBTASK if job.oracle_subtask else UNASSISTED
+        final = yield from drive_steps(env, job.seed, expert, job.checkpoint != EXPERT, drive, on_tick, options={
             "scenario": job.scenario, "region": job.road, "layout_seed": job.layout_seed})
     finally:
         if clip:
@@ -228,8 +233,10 @@ def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None,
 
 
 def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: ProtocolConfig,
-                  world: WorldConfig = WorldConfig(), clips_dir: Path | None = None) -> list[Attempt]:
-    """Every attempt of the protocol for ``policies`` (name, iteration, checkpoint path), in a fixed order."""
+                  world: WorldConfig = WorldConfig(), clips_dir: Path | None = None,
+                  oracle_subtask: bool = False) -> list[Attempt]:
+    """Every attempt of the protocol for ``policies`` (name, iteration, checkpoint path), in a fixed
+    order (with ``oracle_subtask``, the diagnostic where mu*'s head acts, see :class:`Attempt`)."""
     roads = cfg.resolved_roads()
     jobs = []
     for name, iteration, ckpt in policies:
@@ -240,19 +247,22 @@ def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: Protocol
                     if clips_dir is not None and r == 0 and scenario == cfg.scenarios[0] and k < cfg.clips_per_policy:
                         clip = str(clips_dir / f"{name}-{road}-{scenario}-{k}.mp4")
                     jobs.append(Attempt(str(ckpt), name, iteration, road, scenario, k, cfg.seed + 1000 * r + k,
-                                        cfg.layout_seed, cfg.walking_speed_mps, world, clip, cfg.inference))
+                                        cfg.layout_seed, cfg.walking_speed_mps, world, clip, cfg.inference,
+                                        oracle_subtask))
     return jobs
 
 
 def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | Path,
                       cfg: ProtocolConfig = ProtocolConfig(), world: WorldConfig = WorldConfig(),
                       backend: Backend = Backend(), clips: bool = True,
-                      on_attempt: Callable[[int, int], None] | None = None) -> dict:
+                      on_attempt: Callable[[int, int], None] | None = None, oracle_subtask: bool = False) -> dict:
     """Run (or finish) the protocol; writes ``evaluation.json`` (and ``clips.json`` with the clips) in
-    ``out_dir`` and returns the evaluation. ``on_attempt(done, total)`` reports progress."""
+    ``out_dir`` and returns the evaluation. ``on_attempt(done, total)`` reports progress. With
+    ``oracle_subtask`` the head of mu* acts at every step (a diagnostic of the sub-task policies
+    alone; give it its own ``out_dir``)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = plan_attempts(policies, cfg, world, out_dir / "clips" if clips else None)
+    jobs = plan_attempts(policies, cfg, world, out_dir / "clips" if clips else None, oracle_subtask)
     if cfg.inference == "onnx":
         for _, _, ckpt in policies:
             if ckpt != EXPERT:
@@ -288,7 +298,7 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
         run_jobs(run_attempts, groups, backend, on_result=record)
     evaluation = {"format_version": FORMAT_VERSION, "policies": [p[0] for p in policies],
                   "roads": list(cfg.resolved_roads()), "walking_speed_mps": cfg.walking_speed_mps,
-                  "config": asdict(cfg), "attempts": [done[j.key] for j in jobs]}
+                  "config": asdict(cfg), "oracle_subtask": oracle_subtask, "attempts": [done[j.key] for j in jobs]}
     (out_dir / "evaluation.json").write_text(json.dumps(evaluation, indent=1))
     if clips:
         (out_dir / "clips.json").write_text(json.dumps({"clips": [
