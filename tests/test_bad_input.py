@@ -36,6 +36,8 @@ CASES = [
     ("config", "[dagger]\nregions = []", "dagger.regions: no region given"),
     ("config", "[evaluation]\nroads = []", "evaluation.roads: no region given"),
     ("config", "[evaluation]\nscenarios = []", "evaluation.scenarios=(): at least one scenario"),
+    ("config", "demo_scenarios = []", "demo_scenarios=(): name at least one scenario"),
+    ("config", "[dagger]\nscenarios = []", "dagger.scenarios=(): name at least one scenario"),
     # a region file in $CROWDPILOT_REGIONS, read by `crowdpilot regions`
     ("region", "[layout]\ntree_spacing_m = inf", "layout.tree_spacing_m=inf: expected a finite number"),
     ("region", "[layout]\ntree_spacing_m = nan", "layout.tree_spacing_m=nan: expected a finite number"),

@@ -165,6 +165,7 @@ class ExperimentConfig:
                 require(get_region(region).split == split, name, region,
                         f"a {split} region (the test roads are never used for data; the validation roads are "
                         "training regions at a held-out layout)")
+        require(len(self.demo_scenarios) >= 1, "demo_scenarios", self.demo_scenarios, "name at least one scenario")
         for s in self.demo_scenarios:
             Scenario.parse(s)
         others = [k for k in METHODS if k != "lfi"]

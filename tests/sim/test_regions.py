@@ -60,6 +60,18 @@ def test_training_roads_cross_paths_where_nobody_crosses():
         assert _crossings(generate_campus(get_region(name), np.random.default_rng(0), 60.0))[0] == 0
 
 
+def test_side_paths_closer_than_4_m_are_laid_from_the_first_spacing():
+    import dataclasses
+
+    base = get_region("train-1")
+    region = dataclasses.replace(base, layout=dataclasses.replace(base.layout, side_path_spacing_m=2.0))
+    c = generate_campus(region, np.random.default_rng(0), 40.0)
+    starts = sorted({round(p.s_m, 6) for p in c.side_paths})
+    assert len(starts) >= 5 and starts[0] >= 2.0
+    gaps = np.diff(starts)
+    assert gaps.min() >= 0.7 * 2.0 - 1e-9  # 0.7..1.3 spacings apart where nothing keeps them clear
+
+
 def test_test_road_layouts_are_pinned():
     # a test road's layout depends on its seed alone, so evaluations stay comparable across versions
     c = generate_campus(get_region("test-3"), np.random.default_rng(7))

@@ -124,6 +124,7 @@ class DaggerConfig:
         require(self.fine_tune_from in FINE_TUNE_FROM, "dagger.fine_tune_from", self.fine_tune_from,
                 f"one of {', '.join(FINE_TUNE_FROM)}")
         require(self.backtrack_length >= 1, "dagger.backtrack_length", self.backtrack_length, "at least 1")
+        require(len(self.scenarios) >= 1, "dagger.scenarios", self.scenarios, "name at least one scenario")
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
                 "within 0..1 (1 excluded)")

@@ -99,7 +99,8 @@ def generate_campus(
 
     side_paths: list[SidePath] = []
     if lay.side_path_spacing_m:
-        s = float(rng.uniform(4.0, lay.side_path_spacing_m))
+        # the first from 4 m on (at the spacing when that is shorter)
+        s = float(rng.uniform(min(4.0, lay.side_path_spacing_m), lay.side_path_spacing_m))
         while s < length + 8:
             if free(s, 3.0):
                 side, branch_w = int(rng.choice([-1, 1])), float(rng.uniform(1.4, 2.0))
