@@ -198,3 +198,17 @@ def test_caching_episodes_verifies_them_first(tmp_path):
     with pytest.raises(StoreError, match="ep-000001/center.mp4: contents changed.*episode ep-000001 is corrupt"):
         cache_episodes(store, store.episode_ids(), model, AugmentConfig(side_cameras=False, flip=False), 0, cache)
     assert list(cache) == ["ep-000000"]
+
+
+def test_a_warm_start_of_another_image_size_is_refused_before_anything_runs(tmp_path):
+    from crowdpilot.errors import CheckpointError
+    from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.policy.checkpoint import save_checkpoint
+    from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+
+    store = EpisodeStore.create(tmp_path / "store", 64, 48)
+    save_checkpoint(tmp_path / "small.pt", HierarchicalPolicy(PolicyConfig(image_height=24, image_width=32,
+                                                                           crop_top=4, hidden=8)))
+    with pytest.raises(CheckpointError, match=r"small.pt: a policy of 32x24 images, and the store .* holds 64x48"):
+        run_dagger(store, tmp_path / "small.pt", tmp_path / "run", DaggerConfig(iterations=1), log=lambda _: None)
+    assert not (tmp_path / "run" / "policy-000.pt").exists()

@@ -45,6 +45,7 @@ from crowdpilot.config import require
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.loop import Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
+from crowdpilot.errors import CheckpointError
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.augment import AugmentConfig
@@ -52,7 +53,7 @@ from crowdpilot.learning.backtrack import WEIGHTS
 from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
 from crowdpilot.learning.dataset import CachedSamples, cache_samples
 from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_method, meta_mask
-from crowdpilot.policy.checkpoint import copy_checkpoint, load_checkpoint, read_checkpoint
+from crowdpilot.policy.checkpoint import copy_checkpoint, load_checkpoint, policy_config, read_checkpoint
 from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.policy.runtime import INFERENCE, load_driver, prepacked_stem
@@ -485,7 +486,11 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
     out.mkdir(parents=True, exist_ok=True)
     first = out / "policy-000.pt"
     if not first.exists():
-        read_checkpoint(init_checkpoint)  # a clear error if it is not a checkpoint
+        cfg_init = policy_config(read_checkpoint(init_checkpoint), init_checkpoint)  # a clear error if not one
+        size, held = (cfg_init.image_width, cfg_init.image_height), (store.info["width"], store.info["height"])
+        if size != held:
+            raise CheckpointError(f"{init_checkpoint}: a policy of {size[0]}x{size[1]} images, and the store "
+                                  f"{store.root} holds {held[0]}x{held[1]}; train the warm start on this store")
         copy_checkpoint(init_checkpoint, first)
     model, _ = load_checkpoint(first)
     cache = {} if cache is None else cache
