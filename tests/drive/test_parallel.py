@@ -128,6 +128,40 @@ _ORPHAN_SCRIPT = textwrap.dedent("""
 """)
 
 
+_HANDBACK_SCRIPT = textwrap.dedent("""
+    import sys, time
+    sys.modules["torch"] = None
+
+    from crowdpilot.drive.parallel import Backend, run_jobs
+
+    def handback(job):
+        time.sleep(job[1])
+        return bytes(8 << 20)  # megabytes, as an episode's images are
+
+    if __name__ == "__main__":
+        for round_ in range(int(sys.argv[1])):
+            got = []
+            # the budget is met by the first result, while the other worker hands back its own
+            jobs = [(0, 0.0), (1, 0.001 * round_), (2, 0.0), (3, 0.0)]
+            run_jobs(handback, jobs, Backend(kind="local", workers=2), on_result=lambda i, r: got.append(i),
+                     until=lambda: bool(got))
+            print("round", round_, flush=True)
+""")
+
+
+def test_workers_stopped_while_they_hand_back_big_results_do_not_hang_the_caller(tmp_path):
+    # results used to come back through the pool's pipe: a worker stopped mid-message left the
+    # caller's reader waiting for the rest for ever (this script hung in its first or second round)
+    script = tmp_path / "caller.py"
+    script.write_text(_HANDBACK_SCRIPT)
+    (tmp_path / "tmp").mkdir()
+    done = subprocess.run([sys.executable, str(script), "8"], capture_output=True, text=True, timeout=90,
+                          env={**os.environ, "TMPDIR": str(tmp_path / "tmp")})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split("\n")[:8] == [f"round {k}" for k in range(8)]
+    assert list((tmp_path / "tmp").iterdir()) == []  # the results of the stopped jobs removed with their folder
+
+
 def _alive(pid: int) -> bool:
     try:  # a zombie (dead, not yet reaped by whoever adopted it) counts as gone
         return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"

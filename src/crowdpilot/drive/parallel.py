@@ -11,9 +11,11 @@ import ctypes.util
 import multiprocessing
 import os
 import pickle
+import shutil
 import signal
 import socket
 import sys
+import tempfile
 import threading
 from collections.abc import Callable, Hashable, Iterable, Iterator, Sized
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -291,15 +293,36 @@ def _run_local(fn: Callable, queue: _Queue, workers: int, threads: int,
         _pool_loop(fn, queue, workers, threads, finished)
 
 
+def _via_file(fn: Callable, folder: str, job: Any) -> str:
+    """``fn(job)`` in a pool worker, its result handed back as a pickle file in ``folder``: the pipe to
+    the caller then carries only the file's name, one write short enough to be atomic. A worker
+    stopped while it handed back a result of megabytes (the episodes) left the pool's reader waiting
+    for the rest of the message for ever, and ``run_jobs`` with it."""
+    result = fn(job)
+    fd, path = tempfile.mkstemp(dir=folder, suffix=".pickle")
+    with os.fdopen(fd, "wb") as f:
+        pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
+    return path
+
+
+def _from_file(path: str) -> Any:
+    try:
+        with open(path, "rb") as f:
+            return pickle.load(f)
+    finally:
+        os.unlink(path)
+
+
 def _pool_loop(fn: Callable, queue: _Queue, workers: int, threads: int,
                finished: Callable[[int, Any], None]) -> None:
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
                                initargs=(threads, os.getpid()))
+    folder = tempfile.mkdtemp(prefix="crowdpilot-results-")
     futures: dict[Future, int] = {}
 
     def submit() -> None:
         if (item := queue.next()) is not None:
-            futures[pool.submit(fn, item[1])] = item[0]
+            futures[pool.submit(_via_file, fn, folder, item[1])] = item[0]
 
     try:
         for _ in range(workers + 1):  # one queued beyond the workers, so none waits for the next job
@@ -309,7 +332,7 @@ def _pool_loop(fn: Callable, queue: _Queue, workers: int, threads: int,
             for future in sorted(done, key=futures.__getitem__):
                 index = futures.pop(future)
                 try:
-                    result = future.result()
+                    result = _from_file(future.result())
                 except Exception as exc:
                     _reraise(index, queue.job(index), exc)
                 submit()  # before the caller handles the result (e.g. writes an episode), so the worker goes on
@@ -322,6 +345,7 @@ def _pool_loop(fn: Callable, queue: _Queue, workers: int, threads: int,
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+        shutil.rmtree(folder, ignore_errors=True)  # the results of jobs stopped or dropped
 
 
 class _RayWorker:
