@@ -76,9 +76,21 @@ def test_with_the_oracle_sub_task_the_head_of_mu_star_acts_and_the_meta_controll
     assert set(given) == {SubTask.PATH_FOLLOWING, SubTask.CONFRONTING}  # mu* as the walker comes within range
     frames, named = rec["metrics"]["encounter_frames"], rec["metrics"]["encounter_frames_named"]
     assert frames > 0 and named == 0  # the straight learner's meta-controller never names the encounter
-    jobs = plan_attempts([("p", 0, "p.pt")], ProtocolConfig(roads=("train-1",), attempts=1,
-                                                            scenarios=("confronting",)), oracle_subtask=True)
-    assert [j.oracle_subtask for j in jobs] == [True]
+    assert rec["oracle_subtask"] is True
+    assert "oracle_subtask" not in drive_attempt(_env(straight_region), StraightLearner(), _attempt(straight_region))
+    cfg = ProtocolConfig(roads=("train-1",), attempts=1, scenarios=("confronting",), inference="torch")
+    assert [j.oracle_subtask for j in plan_attempts([("p", 0, "p.pt")], cfg, oracle_subtask=True)] == [True]
+
+
+def test_an_evaluation_folder_holds_one_kind_of_attempt(tmp_path):
+    from crowdpilot.errors import RunError
+    from crowdpilot.evaluation.protocol import evaluate_policies
+
+    cfg = ProtocolConfig(roads=("train-1",), attempts=1, scenarios=("confronting",), inference="torch")
+    (tmp_path / "attempts.jsonl").write_text(json.dumps(
+        {"policy": "p", "road": "train-1", "scenario": "confronting", "attempt": 0}) + "\n")
+    with pytest.raises(RunError, match=r"line 1 is an attempt without mu\*'s head acting"):
+        evaluate_policies([("p", 0, "p.pt")], tmp_path, cfg, WORLD, clips=False, oracle_subtask=True)
 
 
 def test_attempts_are_planned_with_the_same_people_for_every_policy():

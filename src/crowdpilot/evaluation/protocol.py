@@ -223,13 +223,16 @@ def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None,
     outcome = "intervention" if final["ended_by_takeover"] else final["outcome"]
     metrics["collision"] = outcome == "collision"
     length = float(world.route.length_m)
-    return {"policy": job.policy, "iteration": job.iteration, "road": job.road, "scenario": job.scenario,
-            "attempt": job.attempt, "seed": job.seed, "outcome": outcome, "success": outcome == "success",
-            "interventions": int(final["interventions"]),
-            "takeover_reason": final["takeover_reasons"][0] if final.get("takeover_reasons") else None,
-            "twi_s": float(metrics["time_s"]) if takeover_s is None else float(takeover_s),
-            "censored": takeover_s is None, "duration_s": float(metrics["time_s"]), "route_length_m": length,
-            "walk_time_s": length / job.walking_speed_mps, "metrics": metrics}
+    record = {"policy": job.policy, "iteration": job.iteration, "road": job.road, "scenario": job.scenario,
+              "attempt": job.attempt, "seed": job.seed, "outcome": outcome, "success": outcome == "success",
+              "interventions": int(final["interventions"]),
+              "takeover_reason": final["takeover_reasons"][0] if final.get("takeover_reasons") else None,
+              "twi_s": float(metrics["time_s"]) if takeover_s is None else float(takeover_s),
+              "censored": takeover_s is None, "duration_s": float(metrics["time_s"]), "route_length_m": length,
+              "walk_time_s": length / job.walking_speed_mps, "metrics": metrics}
+    if job.oracle_subtask:  # marked, so it is never reused as (or mixed with) a protocol attempt
+        record["oracle_subtask"] = True
+    return record
 
 
 def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: ProtocolConfig,
@@ -259,7 +262,7 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
     """Run (or finish) the protocol; writes ``evaluation.json`` (and ``clips.json`` with the clips) in
     ``out_dir`` and returns the evaluation. ``on_attempt(done, total)`` reports progress. With
     ``oracle_subtask`` the head of mu* acts at every step (a diagnostic of the sub-task policies
-    alone; give it its own ``out_dir``)."""
+    alone; its attempts are marked, and a folder holding the other kind is refused)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = plan_attempts(policies, cfg, world, out_dir / "clips" if clips else None, oracle_subtask)
@@ -278,6 +281,9 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
                 if n == len(lines):
                     break  # a line cut by a kill: that attempt runs again
                 raise RunError(f"{log}: line {n} is not valid JSON") from None
+            if rec.get("oracle_subtask", False) != oracle_subtask:
+                raise RunError(f"{log}: line {n} is an attempt {'without' if oracle_subtask else 'with'} mu*'s head "
+                               "acting (oracle_subtask); give this evaluation its own folder")
             done[(rec["policy"], rec["road"], rec["scenario"], rec["attempt"])] = rec
     todo = [j for j in jobs if j.key not in done or (j.clip and not Path(j.clip).exists())]
     groups = attempt_groups(todo, cfg.side_by_side)
