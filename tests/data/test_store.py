@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -263,6 +264,32 @@ def test_every_read_is_verified_and_names_the_episode_and_file(tmp_path, name):
     with pytest.raises(StoreError, match=f"{bad}/{name}"):  # a dataset version names verified data only
         store.fingerprint()
     assert store.fingerprint([good])
+
+
+@pytest.mark.parametrize(("edit", "words"), [
+    (lambda m: [], "holds a list, not an object"),
+    (lambda m: {}, "n_frames=None, not a count of frames"),
+    (lambda m: {**m, "n_frames": "4"}, "n_frames='4', not a count of frames"),
+    (lambda m: {k: v for k, v in m.items() if k != "files"}, "no files table"),
+    (lambda m: {**m, "files": {}}, "no entry for frames.parquet in its files table"),
+    (lambda m: {**m, "files": {k: v for k, v in m["files"].items() if k != "left.mp4"}},
+     "no entry for left.mp4 in its files table"),
+    (lambda m: {**m, "files": {**m["files"], "center.mp4": "abc"}},
+     "files table entry 'center.mp4' is not its bytes and sha256"),
+], ids=["list", "empty", "n_frames", "no-files", "empty-files", "a-camera-missing", "bad-entry"])
+def test_a_malformed_meta_json_is_a_corrupt_episode_never_an_unchecked_one(tmp_path, edit, words):
+    import json
+
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    good, bad = write_episode(store, 4, 0), write_episode(store, 4, 1)
+    path = store.episodes_dir / bad / "meta.json"
+    path.write_text(json.dumps(edit(json.loads(path.read_text()))))
+    for read in (store.meta, store.verify, store.frames, lambda ep: store.images(ep, "left")):
+        with pytest.raises(StoreError, match=f"{bad}/meta.json: {re.escape(words)}.*episode {bad} is corrupt"):
+            read(bad)
+    info = summarize(store, skip_corrupt=True)
+    assert info["episodes"] == 1 and len(info["corrupt"]) == 1 and bad in info["corrupt"][0]
+    assert store.verify(good)["n_frames"] == 4
 
 
 def _count_hashes(monkeypatch) -> list:

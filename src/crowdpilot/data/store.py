@@ -168,6 +168,26 @@ def _read_hash_cache(path: Path) -> dict[str, dict[str, Any]]:
             and len(v["stat"]) == 3 and all(type(x) is int for x in v["stat"])}
 
 
+def _meta_problem(meta: Any) -> str | None:
+    """What is wrong with an episode's meta.json (parsed), or None."""
+    if not isinstance(meta, dict):
+        return f"holds a {type(meta).__name__}, not an object"
+    n = meta.get("n_frames")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        return f"n_frames={n!r}, not a count of frames"
+    files = meta.get("files")
+    if not isinstance(files, dict):
+        return "no files table"
+    for name in ("frames.parquet", *(f"{c}.mp4" for c in CAMERAS)):
+        if name not in files:
+            return f"no entry for {name} in its files table"
+    for name, entry in files.items():
+        size = entry.get("bytes") if isinstance(entry, dict) else None
+        if isinstance(size, bool) or not isinstance(size, int) or not isinstance(entry.get("sha256"), str):
+            return f"files table entry {name!r} is not its bytes and sha256"
+    return None
+
+
 class EpisodeWriter:
     """Writes one episode; ``add`` frames, then ``commit``. Leaving the ``with`` block without a
     commit (an exception, say) removes the partial episode."""
@@ -358,13 +378,20 @@ class EpisodeStore:
         return removed
 
     def meta(self, episode_id: str) -> dict[str, Any]:
+        """The episode's ``meta.json``, once its shape is what the writer gives: an object with
+        ``n_frames`` and a ``files`` table holding the frames and every camera's video (each with
+        its bytes and SHA-256), so no file goes unchecked for want of an entry."""
         path = self.episodes_dir / episode_id / "meta.json"
         try:
-            return json.loads(path.read_text())
+            meta = json.loads(path.read_text())
         except FileNotFoundError:
             raise StoreError(f"{path}: missing; episode {episode_id} is corrupt") from None
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise StoreError(f"{path}: not valid JSON ({exc}); episode {episode_id} is corrupt") from None
+        problem = _meta_problem(meta)
+        if problem:
+            raise StoreError(f"{path}: {problem}; episode {episode_id} is corrupt")
+        return meta
 
     def verify(self, episode_id: str, save: bool = True) -> dict[str, Any]:
         """The episode's meta after checking every file's size and hash; StoreError names the culprit.
@@ -389,9 +416,10 @@ class EpisodeStore:
     def _checked(self, episode_id: str, name: str, meta: dict[str, Any]) -> Path:
         """The path of the episode's file ``name`` once its size and SHA-256 match ``meta``."""
         path = self.episodes_dir / episode_id / name
-        want = meta.get("files", {}).get(name)
-        if want is None:  # not in the table: nothing to check it against
-            return path
+        want = meta["files"].get(name)
+        if want is None:
+            raise StoreError(f"{path}: not in meta.json's files table, nothing to check it against; "
+                             f"episode {episode_id} is corrupt")
         if not path.exists():
             raise StoreError(f"{path}: missing; episode {episode_id} is corrupt")
         size = path.stat().st_size
