@@ -292,6 +292,24 @@ def test_a_malformed_meta_json_is_a_corrupt_episode_never_an_unchecked_one(tmp_p
     assert store.verify(good)["n_frames"] == 4
 
 
+def test_a_damaged_store_json_or_a_missing_episodes_folder_is_one_line(tmp_path):
+    import json
+    import shutil
+
+    root = tmp_path / "s"
+    EpisodeStore.create(root, W, H)
+    info = json.loads((root / "store.json").read_text())
+    for body, words in (([], "holds a list, not an object"), ({**info, "width": "64"}, "width='64', not a positive"),
+                        ({**info, "fps": 0}, "fps=0, not a positive integer")):
+        (root / "store.json").write_text(json.dumps(body))
+        with pytest.raises(StoreError, match=re.escape(words)):
+            EpisodeStore.open(root)
+    (root / "store.json").write_text(json.dumps(info))
+    shutil.rmtree(root / "episodes")
+    with pytest.raises(StoreError, match="no episodes/ folder beside store.json; the store is damaged"):
+        EpisodeStore.open(root)
+
+
 def _count_hashes(monkeypatch) -> list:
     from crowdpilot.data import store as store_mod
 

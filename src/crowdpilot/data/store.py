@@ -323,11 +323,19 @@ class EpisodeStore:
             raise StoreError(f"{root}: not an episode store (no store.json)")
         try:
             info = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise StoreError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(info, dict):
+            raise StoreError(f"{path}: holds a {type(info).__name__}, not an object; the store is damaged")
         version = info.get("format_version")
         if version != FORMAT_VERSION:
             raise StoreError(f"{path}: format_version={version!r}, this crowdpilot reads {FORMAT_VERSION}")
+        for key in ("width", "height", "fps"):
+            value = info.get(key)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise StoreError(f"{path}: {key}={value!r}, not a positive integer; the store is damaged")
+        if not (root / "episodes").is_dir():
+            raise StoreError(f"{root}: no episodes/ folder beside store.json; the store is damaged")
         return cls(root, info)
 
     @contextlib.contextmanager
