@@ -37,6 +37,9 @@ CASES = [
     ("config", "[evaluation]\nroads = []", "evaluation.roads: no region given"),
     ("config", "[evaluation]\nscenarios = []", "evaluation.scenarios=(): at least one scenario"),
     ("config", "demo_scenarios = []", "demo_scenarios=(): name at least one scenario"),
+    ("config", "[policy]\nbackbone = \"resnet9000\"", "policy.backbone='resnet9000': not a torchvision"),
+    ("config", "[policy]\nweights = \"missing.pth\"", "policy.weights='missing.pth': no such file"),
+    ("config", "[policy]\nfreeze_until = \"layer3\"", "policy.weights='campus': none shipped for resnet18 up to"),
     ("config", "[dagger]\nscenarios = []", "dagger.scenarios=(): name at least one scenario"),
     # a region file in $CROWDPILOT_REGIONS, read by `crowdpilot regions`
     ("region", "[layout]\ntree_spacing_m = inf", "layout.tree_spacing_m=inf: expected a finite number"),

@@ -489,8 +489,9 @@ class _StageProgress:
 
 
 def _experiment(run_dir: Path, config, stages, workers: int, ray: str | None):
-    from crowdpilot.experiment import run_experiment
+    from crowdpilot.experiment import check_before_run, run_experiment
 
+    check_before_run(run_dir, config, stages)  # a mistake is one line, before any progress is drawn
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
                TimeElapsedColumn())
     with Progress(*columns, console=err) as progress:

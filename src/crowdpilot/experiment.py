@@ -556,10 +556,29 @@ STAGE_FUNCTIONS = {"collect": stage_collect, "bc": stage_bc, "dagger": stage_dag
                    "baselines": stage_baselines, "report": stage_report}
 
 
+def check_before_run(root: str | Path, cfg: ExperimentConfig, stages: tuple[str, ...] = STAGES) -> None:
+    """ConfigError for what the dataclass checks cannot see (the policy's backbone and weights file),
+    before the run folder holds the config: not once collection is done. A run whose behaviour
+    cloning is recorded done needs neither again."""
+    from crowdpilot.policy.model import check_policy_config
+
+    if "bc" in stages and not _recorded_done(Path(root), "bc"):
+        check_policy_config(cfg.policy)
+
+
+def _recorded_done(root: Path, stage: str) -> bool:
+    """Whether ``root/run.json`` already records ``stage`` as done (False when there is none to read)."""
+    try:
+        return bool(json.loads((root / "run.json").read_text())["stages"][stage]["done"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
 def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = Backend(),
                    log: Log = print, progress: Progress = lambda what, done, total: None,
                    stages: tuple[str, ...] = STAGES) -> Run:
     """Run (or finish) the named stages of the experiment in ``root``; returns the run."""
+    check_before_run(root, cfg, stages)
     run = Run(root, cfg)
     ctx = Context(run, log, progress, backend)
     for stage in STAGES:

@@ -114,6 +114,19 @@ def campus_weights(cfg: PolicyConfig) -> Path:
     return path
 
 
+def check_policy_config(cfg: PolicyConfig) -> None:
+    """ConfigError unless ``cfg``'s backbone is a torchvision classification model and its weights
+    can be found, without building the network: what a run checks before it writes anything."""
+    import torchvision
+
+    if cfg.backbone not in torchvision.models.list_models(module=torchvision.models):
+        raise ConfigError(f"policy.backbone={cfg.backbone!r}: not a torchvision classification model")
+    if cfg.weights == "campus":
+        campus_weights(cfg)
+    elif cfg.weights not in (None, "imagenet") and not Path(cfg.weights).is_file():
+        raise ConfigError(f"policy.weights={cfg.weights!r}: no such file")
+
+
 def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
     """(stem, trunk): the frozen stages and the trainable ones (with global average pooling)."""
     import torchvision
