@@ -79,7 +79,8 @@ def _one_line_error(res, *fragments):
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("demo")
     (root / "tiny.toml").write_text(TINY)
-    res = _cli("demo", str(root / "run"), "--config", str(root / "tiny.toml"), "--workers", "2")
+    # one worker: the stages run in this process (the pools are tested on their own), a quarter less CPU
+    res = _cli("demo", str(root / "run"), "--config", str(root / "tiny.toml"), "--workers", "1")
     assert res.returncode == 0, res.stderr[-3000:]
     return root, res
 
