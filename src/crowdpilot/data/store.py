@@ -405,7 +405,7 @@ class EpisodeStore:
         """The episode's meta after checking every file's size and hash; StoreError names the culprit.
         ``save``: write the hashes found to the cache now (off: ``save_hashes`` later, once for many)."""
         meta = self.meta(episode_id)
-        for name in meta.get("files", {}):
+        for name in meta["files"]:
             self._checked(episode_id, name, meta)
         if save:
             self.save_hashes()
@@ -485,7 +485,7 @@ class EpisodeStore:
         """(N, 6) float32 privileged rows (columns ``sim.privileged.TARGET_FIELDS``), or None when the
         episode has none (a robot's, or one recorded before they were kept)."""
         meta = self.meta(episode_id)
-        if "state.parquet" not in meta.get("files", {}):
+        if "state.parquet" not in meta["files"]:
             return None
         path = self._checked(episode_id, "state.parquet", meta)
         try:
@@ -519,7 +519,7 @@ class EpisodeStore:
         self.verify_episodes(episode_ids)
         h = hashlib.sha256()
         for ep in episode_ids:
-            files = self.meta(ep).get("files", {})
+            files = self.meta(ep)["files"]
             h.update(ep.encode())
             for name in sorted(files):
                 h.update(files[name]["sha256"].encode())

@@ -131,16 +131,13 @@ def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
     """(stem, trunk): the frozen stages and the trainable ones (with global average pooling)."""
     import torchvision
 
-    if cfg.backbone not in torchvision.models.list_models(module=torchvision.models):
-        raise ConfigError(f"policy.backbone={cfg.backbone!r}: not a torchvision classification model")
+    check_policy_config(cfg)
     weights = None
     if cfg.weights == "imagenet":
         weights = torchvision.models.get_model_weights(cfg.backbone).DEFAULT
     model = torchvision.models.get_model(cfg.backbone, weights=weights)
     if cfg.weights not in (None, "imagenet"):
         path = campus_weights(cfg) if cfg.weights == "campus" else Path(cfg.weights)
-        if not path.is_file():
-            raise ConfigError(f"policy.weights={cfg.weights!r}: no such file")
         state = torch.load(path, map_location="cpu", weights_only=True)
         missing, unexpected = model.load_state_dict(state, strict=False)
         log.info("loaded %s (%d missing, %d unexpected keys)", path, len(missing), len(unexpected))
