@@ -324,3 +324,26 @@ def test_validation_roads_are_held_out_layouts_of_the_training_regions(tiny_run,
         run.cfg.validation, layout_seed=layout_seed_of(store.meta(first)["seed"], run.cfg.demo_regions)))
     with pytest.raises(RunError, match=f"episode {first} was driven on the validation roads' layout"):
         check_validation_roads(store, clash)
+
+
+def test_the_test_roads_again_among_recorded_people(tiny_run, tmp_path, capsys, monkeypatch):
+    """`crowdpilot evaluate RUN --recorded-crowd NAME`: the last policy and the expert drive the run's test
+    attempts again with the recording replayed, into crowds/NAME/, and the report sets them beside ORCA's."""
+    root, _ = tiny_run
+    copy = tmp_path / "run"
+    shutil.copytree(root / "run", copy)
+    _one_line_error(_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "nowhere"),
+                    "recorded crowd 'nowhere': neither a shipped recording")
+    assert not (copy / "crowds").exists()
+    _one_line_error(_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--roads",
+                          "validation"), "--recorded-crowd: the test roads only")
+    res = _cli("evaluate", str(copy), "--recorded-crowd", "zara01", "--workers", "1")
+    assert res.returncode == 0, res.stderr[-3000:]
+    main = json.loads((copy / "evaluation.json").read_text())
+    ev = json.loads((copy / "crowds" / "zara01" / "evaluation.json").read_text())
+    expert = json.loads((copy / "crowds" / "zara01" / "expert" / "evaluation.json").read_text())
+    key = lambda a: (a["road"], a["scenario"], a["attempt"], a["seed"])  # noqa: E731
+    last = sorted(key(a) for a in main["attempts"] if a["policy"] == "policy-002")
+    assert ev["policies"] == ["policy-002"] and sorted(map(key, ev["attempts"])) == last
+    assert expert["policies"] == ["expert"] and sorted(map(key, expert["attempts"])) == last
+    assert "Among recorded people" in (copy / "report" / "report.md").read_text()

@@ -527,16 +527,32 @@ def evaluate_run(
     ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
     oracle_subtask: bool = typer.Option(False, help="with --roads validation: a diagnostic where the head of "
                                         "mu* acts at every step, the sub-task policies alone (validation-oracle/)"),
+    recorded_crowd: str = typer.Option(None, help="the test roads again with real people replayed beside the ORCA "
+                                       "walkers: a shipped recording (students003, zara01) or a UCY-format file; the "
+                                       "last policy and the expert drive (crowds/NAME/), the report compares"),
 ) -> None:
     """(Re)run the evaluation protocol of a run (finished attempts are reused) and rebuild its report;
     with ``--roads validation``, the protocol on the validation roads instead (``validation/``)."""
-    from crowdpilot.experiment import Context, open_run, validate
+    from crowdpilot.experiment import Context, evaluate_crowd, open_run, validate
 
     if roads not in ("test", "validation"):
         raise CrowdpilotError(f"--roads {roads!r}: 'test' or 'validation'")
     if oracle_subtask and roads != "validation":
         raise CrowdpilotError("--oracle-subtask: a diagnostic of the validation roads only (add --roads validation)")
+    if recorded_crowd is not None and (roads != "test" or oracle_subtask):
+        raise CrowdpilotError("--recorded-crowd: the test roads only (without --roads validation or --oracle-subtask)")
     run = open_run(run_dir)
+    if recorded_crowd is not None:
+        columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
+                   TimeElapsedColumn())
+        with Progress(*columns, console=err) as progress:
+            log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
+            evaluate_crowd(Context(run, log, _StageProgress(progress), _backend(workers, ray)), recorded_crowd)
+        from crowdpilot.evaluation.report import build_report
+
+        build_report(run_dir)
+        console.print(f"crowds/ and the report in {run_dir}/")
+        return
     if roads == "validation":
         if not run.done("dagger"):
             raise CrowdpilotError(f"{run_dir}: stage 'dagger' not finished; run `crowdpilot demo {run_dir}` first")

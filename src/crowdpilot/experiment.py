@@ -245,8 +245,9 @@ class Run:
                 raise RunError(f"{self.path}: has no 'world' entry (made by a crowdpilot that did not record its "
                                f"scenario rules and regions), so its episodes may come from another world; "
                                f"choose another run directory")
-            if info["world"] != world:
-                key = _first_difference(info["world"], world, "world")
+            recorded_world = _world_with_defaults(info["world"], self.path)
+            if recorded_world != world:
+                key = _first_difference(recorded_world, world, "world")
                 raise RunError(f"{self.path}: made in another world ({key}); a region file or the scenario "
                                f"rules changed since: restore them or choose another run directory")
             self.info = info
@@ -296,6 +297,18 @@ def _with_defaults(recorded: Any, path: Path) -> Any:
         return _jsonable(asdict(from_mapping(ExperimentConfig, recorded, source=str(path))))
     except ConfigError:
         return recorded
+
+
+def _world_with_defaults(recorded: Any, path: Path) -> Any:
+    """A run's recorded world with the simulator settings added since at their defaults (as
+    :func:`_with_defaults` does for the config); the regions as recorded."""
+    if not isinstance(recorded, dict) or not isinstance(recorded.get("config"), dict):
+        return recorded
+    try:
+        config = _jsonable(asdict(from_mapping(WorldConfig, recorded["config"], source=str(path))))
+    except ConfigError:
+        return recorded
+    return recorded | {"config": config}
 
 
 def open_run(root: str | Path) -> Run:
@@ -482,6 +495,38 @@ def check_validation_roads(store, cfg: ExperimentConfig) -> None:
         if layout_seed_of(int(meta["seed"]), regions) == layout:
             raise RunError(f"{store.root}: episode {ep} was driven on the validation roads' layout "
                            f"(validation.layout_seed = {layout}); choose another layout_seed")
+
+
+def evaluate_crowd(ctx: Context, recording: str) -> dict:
+    """The protocol on the test roads with real people replayed beside the ORCA walkers
+    (``scenario.recorded_crowd``, :mod:`crowdpilot.sim.recorded`): the last policy and the expert
+    drive the run's attempts again, the same roads, seeds and encounters, into
+    ``crowds/<recording>/`` (the expert in its ``expert/``); the report sets them beside ORCA's."""
+    from crowdpilot.sim.recorded import load_recording
+
+    run = ctx.run
+    cfg = run.cfg
+    if not run.done("dagger"):
+        raise RunError(f"{run.root}: stage 'dagger' not finished; run `crowdpilot demo {run.root}` first")
+    name = load_recording(recording, cfg.world.car.dt_s).name  # a clear error before anything is driven
+    world = dataclasses.replace(cfg.world, scenario=dataclasses.replace(cfg.world.scenario, recorded_crowd=recording))
+    out = run.root / "crowds" / Path(name).stem
+    protocol = dataclasses.replace(cfg.evaluation, clips_per_policy=0)
+    record = {"recorded_crowd": recording, "name": name}
+    if (out / "crowd.json").is_file() and json.loads((out / "crowd.json").read_text()) != record:
+        raise RunError(f"{out}: holds the attempts among another recording "
+                       f"({json.loads((out / 'crowd.json').read_text()).get('recorded_crowd')!r}); "
+                       "move it away or give the file another name")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "crowd.json").write_text(json.dumps(record, indent=1))
+    last = _policies(run.root / "dagger", cfg.dagger.iterations)[-1:]
+    ev = evaluate_policies(last, out, protocol, world, ctx.backend, clips=False,
+                           on_attempt=lambda d, n: ctx.progress(f"attempts among {name}", d, n))
+    ceiling = evaluate_policies([("expert", None, EXPERT)], out / "expert", protocol, world, ctx.backend, clips=False,
+                                on_attempt=lambda d, n: ctx.progress(f"expert attempts among {name}", d, n))
+    _log_success(ctx, f"among {name}", ev)
+    _log_success(ctx, f"among {name}", ceiling)
+    return ev
 
 
 def validate(ctx: Context, oracle_subtask: bool = False) -> dict:

@@ -245,3 +245,35 @@ def test_attempt_without_a_field_is_named(tmp_path):
     write_json(run / "evaluation.json", data)
     with pytest.raises(RunError, match=r"evaluation\.json: attempts\[3\]\.twi_s is missing"):
         build_report(run)
+
+
+def test_recorded_crowds_are_set_beside_the_orca_walkers_on_the_same_attempts(tmp_path):
+    run = make_run(tmp_path, baselines=False, growth=False)
+    assert "Among recorded people" not in build_report(run).markdown.read_text(encoding="utf-8")
+    # among the recorded people policy-001 loses every crossing attempt (two of them to people walking into
+    # the standing car), everything else as before; the expert's ceiling only there
+    crowd = run / "crowds" / "zara01"
+    (crowd / "expert").mkdir(parents=True)
+    mine = [attempt(1, road, s, k) for road in ROADS for s in SCENARIOS for k in range(2)]
+    for a in mine:
+        if a["scenario"] == "crossing":
+            a.update(outcome="collision", success=False)
+            a["metrics"] = a["metrics"] | {"detail": "hit pedestrian 30 (recorded walker)"
+                                           + (", the car standing" if a["attempt"] == 0 else "")}
+    write_json(crowd / "evaluation.json", {"format_version": 1, "policies": ["policy-001"], "roads": ROADS,
+                                           "walking_speed_mps": 1.3, "attempts": mine})
+    expert = [dict(attempt(1, road, s, k), policy="expert", iteration=None) for road in ROADS for s in SCENARIOS
+              for k in range(2)]
+    write_json(crowd / "expert" / "evaluation.json", {"format_version": 1, "policies": ["expert"], "roads": ROADS,
+                                                      "walking_speed_mps": 1.3, "attempts": expert})
+    md = build_report(run).markdown.read_text(encoding="utf-8")
+    section = md.split("## Among recorded people", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ORCA")]
+    assert len(rows) == 3  # the policy among ORCA's walkers (no expert/ there), the policy and the expert among both
+    assert rows[0].startswith("| ORCA walkers | policy-001") and "| 4/4 (100%" in rows[0]
+    policy, ceiling = rows[1], rows[2]
+    assert policy.startswith("| ORCA walkers and zara01 replayed | policy-001")
+    cells = [c.strip() for c in policy.strip("|").split("|")]
+    assert cells[2].startswith("4/4") and cells[3].startswith("0/4")  # confronting kept, crossing lost
+    assert cells[4] == "4/16 (2)" and cells[-1] == "+0 / -4 (p = 0.12)"
+    assert ceiling.startswith("| ORCA walkers and zara01 replayed | expert") and ceiling.rstrip().endswith("|  |")

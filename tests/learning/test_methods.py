@@ -397,3 +397,21 @@ def test_own_action_targets_get_their_share_of_each_head_and_the_meta_term_is_un
     assert torch.allclose(out.weight * out.meta_weight, samples.weight * samples.meta_weight)  # meta term as it was
     assert torch.equal(_action_weighted(samples, own, 0.0).weight, samples.weight)
     assert torch.equal(_action_weighted(samples, own, 0.2).weight[8:], samples.weight[8:])  # 1 of 4 is above 0.2
+
+
+def test_with_d_h_off_the_iterations_teach_no_meta_controller_and_drop_what_taught_nothing_else():
+    import torch
+
+    from crowdpilot.learning.dagger import DaggerConfig, _without_meta
+    from crowdpilot.learning.dataset import CachedSamples
+
+    # 3 demonstration samples, then own: two with an action target, one meta-only (no target)
+    own = [False] * 3 + [True] * 3
+    steer = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, float("nan")])
+    samples = CachedSamples(torch.zeros(6, 1, 1, 1), torch.zeros(6, dtype=torch.int64), steer, torch.zeros(6),
+                            torch.full((6,), 2.0), torch.ones(6))
+    out = _without_meta(samples, own)
+    assert out.meta_weight.tolist() == [1, 1, 1, 0, 0, 0]
+    assert out.weight.tolist() == [2, 2, 2, 2, 2, 0]  # the meta-only sample leaves the loss's normaliser
+    assert samples.meta_weight.tolist() == [1] * 6  # not changed in place
+    assert DaggerConfig().teach_meta and not DaggerConfig(teach_meta=False).teach_meta

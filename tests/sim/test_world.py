@@ -47,10 +47,10 @@ def test_fast_crossing_pedestrian_is_caught_by_the_swept_test():
     w = World(Scenario.PATH_FOLLOWING, STRAIGHT, 0, EMPTY, standing=((0.3, 1.45),))
     original = w.crowd.step
 
-    def push(pref, car_xy, car_v):
+    def push(pref, car_xy, car_v, placed=None):
         pref = pref.copy()
         pref[0] = np.array([0.0, -30.0])  # 3 m across the path in 0.1 s
-        original(pref, car_xy, car_v)
+        original(pref, car_xy, car_v, placed)
 
     w.crowd.step = push
     w.step(0.0, 0.0)

@@ -565,6 +565,55 @@ def _ceiling_section(run_dir: Path, ev: _Evaluation, labels: list[str]) -> _Sect
     return _Section("The expert through the same protocol", [table])
 
 
+def _crowds_section(run_dir: Path, ev: _Evaluation, labels: list[str]) -> _Section | None:
+    """The last policy and the expert among real people replayed (``crowds/<name>/``, written by
+    ``crowdpilot evaluate RUN --recorded-crowd NAME``) beside the same attempts among ORCA's walkers
+    alone; None when no recorded crowd was driven."""
+    folders = sorted(f for f in (run_dir / "crowds").glob("*") if (f / "evaluation.json").is_file()) \
+        if (run_dir / "crowds").is_dir() else []
+    if not folders or not ev.policies:
+        return None
+    last, label = ev.policies[-1], labels[-1]
+    key = lambda a: (a.road, a.scenario, a.attempt)  # noqa: E731
+    orca = {"policy": [a for a in ev.attempts if a.policy == last]}
+    if (run_dir / "expert" / "evaluation.json").is_file():
+        orca["expert"] = _load_evaluation(run_dir / "expert").attempts
+    drives = [("ORCA walkers", orca)]
+    for folder in folders:
+        crowd = {"policy": [a for a in _load_evaluation(folder).attempts if a.policy == last]}
+        if (folder / "expert" / "evaluation.json").is_file():
+            crowd["expert"] = _load_evaluation(folder / "expert").attempts
+        drives.append((f"ORCA walkers and {folder.name} replayed", crowd))
+    scenarios = [s for s in _ordered_scenarios(a.scenario for _, d in drives for v in d.values() for a in v)
+                 if s in SUCCESS_SCENARIOS]
+    rows = []
+    for crowd_label, drive in drives:
+        for who, attempts in drive.items():
+            cells = []
+            for s in scenarios:
+                these = [a for a in attempts if a.scenario == s]
+                cells.append(_interval(sum(a.success for a in these), len(these)))
+            collisions = sum(a.outcome == "collision" for a in attempts)
+            standing = sum(a.outcome == "collision" and str(a.metrics.get("detail", "")).endswith("the car standing")
+                           for a in attempts)
+            change = ""
+            if crowd_label != drives[0][0] and who in drives[0][1]:
+                c = paired_change({key(a): a.success for a in attempts}, {key(a): a.success for a in drives[0][1][who]})
+                change = f"+{c.gained} / -{c.lost} (p = {c.p_value:.2f})"
+            rows.append([crowd_label, label if who == "policy" else "expert", *cells,
+                         f"{collisions}/{len(attempts)} ({standing})",
+                         _fmt(_mean(a.metrics.get("min_surface_distance_m") for a in attempts), 2),
+                         _fmt(_mean(a.metrics.get("intimate_fraction") for a in attempts), 3), change])
+    table = _Table(["people", "driver", *scenarios, "collisions (the car standing)", "mean min surface distance (m)",
+                    "mean intimate fraction", "against ORCA alone (paired)"], rows,
+                   "The same test attempts (roads, seeds, encounters) with real recorded people walking beside "
+                   "the ORCA walkers, moving exactly as recorded and not making room for the car: successful "
+                   "attempts with 95% Wilson intervals, and what changed against the ORCA walkers alone on the "
+                   "same attempts (exact McNemar test). Collisions count every attempt of every scenario; in "
+                   "brackets those where a person walked into the car as it stood.", labels=2)
+    return _Section("Among recorded people", [table])
+
+
 def _interval(s: int, n: int) -> str:
     if not n:
         return NONE
@@ -910,8 +959,9 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Repo
     images = [im for im in (trend_image, success_image, twi_image, dataset_image, baselines_image) if im is not None]
     ceiling = _ceiling_section(run_dir, ev, labels)
     meta = _meta_section(ev, labels)
+    crowds = _crowds_section(run_dir, ev, labels)
     sections = [trend_section, *([ceiling] if ceiling else []), success, twi, dataset, baselines,
-                _social_section(ev, labels),
+                _social_section(ev, labels), *([crowds] if crowds else []),
                 _takeover_section(ev, labels), *([meta] if meta else []), _clips_section(clips, run_dir),
                 _run_section(run)]
     found = [n for n in ("run.json", "evaluation.json", "growth.json", "baselines.json", "clips.json")

@@ -110,6 +110,9 @@ class DaggerConfig:
     # least share of each sub-task head's action loss carried by the method's own action targets (the
     # D_g its iterations relabelled; the meta-controller's loss unchanged); 0: plain merge
     action_share: float = 0.0
+    # False: the D_h ablation, the iterations' frames teach the meta-controller nothing (it keeps what
+    # the demonstrations taught; iterations.json's added_d_h still counts the disagreements D_h would hold)
+    teach_meta: bool = True
     scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     regions: tuple[str, ...] = ("train",)
     seed: int = 0
@@ -439,6 +442,16 @@ def _draws(own: list[bool], share: float) -> torch.Tensor | None:
     return rate
 
 
+def _without_meta(samples: CachedSamples, own: list[bool]) -> CachedSamples:
+    """The method's own samples with no meta-controller term (``teach_meta`` off: D_h left empty);
+    those that carried nothing else get no weight, so they leave the loss's normaliser too."""
+    mask = torch.tensor(own, dtype=torch.bool)
+    meta_weight, weight = samples.meta_weight.clone(), samples.weight.clone()
+    meta_weight[mask] = 0.0
+    weight[mask & torch.isnan(samples.steer_deg)] = 0.0
+    return dataclasses.replace(samples, meta_weight=meta_weight, weight=weight)
+
+
 def _action_weighted(samples: CachedSamples, own: list[bool], share: float) -> CachedSamples:
     """Raise the action loss of the method's own action targets (its D_g) to at least ``share`` of
     each sub-task head's action loss (never lower it); the meta-controller's loss stays as it was.
@@ -519,6 +532,8 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache, agreements=cfg.meta_agreements)
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
         own_samples = [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))]
+        if not cfg.teach_meta:
+            samples = _without_meta(samples, own_samples)
         by_weight = cfg.share_by == "weight"
         draw = None if by_weight else _draws(own_samples, cfg.interactive_share)
         if by_weight:

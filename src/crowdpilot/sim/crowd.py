@@ -111,11 +111,13 @@ class Crowd:
     def __len__(self) -> int:
         return len(self.specs)
 
-    def step(self, pref_velocity: np.ndarray, car_xy: tuple[float, float], car_velocity: tuple[float, float]) -> None:
+    def step(self, pref_velocity: np.ndarray, car_xy: tuple[float, float], car_velocity: tuple[float, float],
+             placed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         """Move everyone by one period: aware people by ORCA, unaware ones along ``pref_velocity``.
 
         ``car_xy``/``car_velocity`` are the car's state at the start of the period; the car is an
-        obstacle the aware people predict with constant velocity.
+        obstacle the aware people predict with constant velocity. ``placed`` (indices, xy, velocity)
+        puts those unaware people exactly where a recording has them at the end of the period.
         """
         sim = self._sim
         sim.set_agent_position(self._car, car_xy)
@@ -135,7 +137,13 @@ class Crowd:
             moved = new[self._kinematic_idx].tolist()
             for i, p in zip(self._kinematic_idx, moved, strict=True):
                 sim.set_agent_position(i, p)
-        self.velocities = (new - self.positions) / self.dt_s
+        velocities = (new - self.positions) / self.dt_s
+        if placed is not None:
+            idx, xy, v = placed
+            new[idx], velocities[idx] = xy, v
+            for i, p in zip(idx.tolist(), xy.tolist(), strict=True):
+                sim.set_agent_position(i, p)
+        self.velocities = velocities
         self.positions = new
 
 

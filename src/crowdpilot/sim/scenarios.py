@@ -31,6 +31,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -88,8 +89,16 @@ class ScenarioConfig:
     # outside the image (setting off beside the path) and 17% of the confronting ones the walker
     # (being passed); the warm start recalled crossing on 3% of those frames
     label_view_deg: float = 75.0
+    # real people replayed beside the ORCA walkers (sim.recorded): a shipped recording ("students003",
+    # "zara01") or a trajectory file in the UCY format; "" for none
+    recorded_crowd: str = ""
 
     def __post_init__(self) -> None:
+        if self.recorded_crowd:
+            from crowdpilot.sim.recorded import SHIPPED
+
+            require(self.recorded_crowd in SHIPPED or Path(self.recorded_crowd).is_file(), "scenario.recorded_crowd",
+                    self.recorded_crowd, f"a shipped recording ({', '.join(SHIPPED)}) or a trajectory file")
         require(0.0 < self.label_view_deg <= 360.0, "scenario.label_view_deg", self.label_view_deg,
                 "within 0..360 (0 excluded; 360: wherever the walker is)")
         require(0 <= self.n_background <= 20, "scenario.n_background", self.n_background, "within 0..20")

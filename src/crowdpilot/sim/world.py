@@ -18,6 +18,7 @@ from crowdpilot.sim.car import CarConfig, CarState, step_car, velocity_xy
 from crowdpilot.sim.crowd import BackgroundWalkers, Crowd, PedestrianSpec, random_pedestrian, square_obstacle
 from crowdpilot.sim.geometry import Route, box_distance, box_segment_distance, range_and_bearing, to_car_frame
 from crowdpilot.sim.metrics import EpisodeMetrics
+from crowdpilot.sim.recorded import ReplayedCrowd, load_recording
 from crowdpilot.sim.regions import RegionConfig
 from crowdpilot.sim.scenarios import (
     Confronting,
@@ -117,8 +118,8 @@ class World:
         self.seed = seed
         self.cfg = cfg
         # a fifth stream for the look: the first four (and so every layout and crowd) are as before
-        plan_rng, layout_rng, crowd_rng, enc_rng, look_rng = (np.random.default_rng(s)
-                                                              for s in np.random.SeedSequence(seed).spawn(5))
+        plan_rng, layout_rng, crowd_rng, enc_rng, look_rng, replay_rng = (
+            np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6))  # the first five as before
         region = region.episode_look(look_rng)  # the region's randomisation, if any: this episode's look
         self.region = region
         if layout_seed is not None:
@@ -133,10 +134,19 @@ class World:
         self.encounters, enc_xy = build_encounters(plan, route, len(bg_specs), enc_rng, cfg.scenario)
         still = [random_pedestrian(crowd_rng, (0.8, 0.8), aware=False) for _ in standing]
         still_xy = np.array([route.to_world(sd[0], sd[1]) for sd in standing]).reshape(-1, 2)
-        self.specs: list[PedestrianSpec] = bg_specs + plan.specs + still
         car = cfg.car
+        # recorded people, last: every other index is what it is without them
+        self.replay: ReplayedCrowd | None = None
+        replay_specs: list[PedestrianSpec] = []
+        replay_xy = np.zeros((0, 2))
+        if cfg.scenario.recorded_crowd:
+            self.replay = ReplayedCrowd(load_recording(cfg.scenario.recorded_crowd, car.dt_s), route, replay_rng)
+            replay_specs = [random_pedestrian(replay_rng, aware=False) for _ in range(len(self.replay))]
+            replay_xy, _ = self.replay.at(0, (0.0, 0.0))
+        self.specs: list[PedestrianSpec] = bg_specs + plan.specs + still + replay_specs
+        self._replay_idx = np.arange(len(self.specs) - len(replay_specs), len(self.specs))
         obstacles = [square_obstacle(o.xy, o.radius_m) for o in self.campus.obstacles]
-        self.crowd = Crowd(self.specs, np.concatenate([bg_xy, enc_xy, still_xy]),
+        self.crowd = Crowd(self.specs, np.concatenate([bg_xy, enc_xy, still_xy, replay_xy]),
                            math.hypot(car.half_length_m, car.half_width_m), car.dt_s, obstacles)
         self.walkers = (BackgroundWalkers(route, lanes, dirs, np.array([p.speed_mps for p in bg_specs]), bg_xy)
                         if bg_specs else None)
@@ -255,7 +265,12 @@ class World:
             pref[: self.n_background] = self._walker_pref
         for k, enc in enumerate(self.encounters):
             pref[enc.ped] = enc.pref_velocity(self.route, old_pos[enc.ped], self._views[k])
-        self.crowd.step(pref, (car0.x, car0.y), (vx, vy))
+        placed = None
+        if self.replay is not None:
+            xy, v = self.replay.at(self.steps + 1, (car0.x, car0.y))
+            pref[self._replay_idx] = v
+            placed = (self._replay_idx, xy, v)
+        self.crowd.step(pref, (car0.x, car0.y), (vx, vy), placed)
         self.car = step_car(car0, steer_deg, speed_mps, c)
         self.t_s = round(self.t_s + c.dt_s, 9)
         self.steps += 1
@@ -282,7 +297,8 @@ class World:
         for enc, v in zip(self.encounters, self._views, strict=True):
             violation = violation or enc.check(v)
         if hit is not None:
-            self._end(Outcome.COLLISION, f"hit pedestrian {hit} ({self._role(hit)})")
+            standing = ", the car standing" if self.car.speed_mps < 0.05 else ""  # walked into it
+            self._end(Outcome.COLLISION, f"hit pedestrian {hit} ({self._role(hit)}){standing}")
         elif self._hits_static():
             self._end(Outcome.COLLISION, "hit a roadside object")
         elif abs(self.car_d) > self.route.half_width_m:
@@ -306,7 +322,7 @@ class World:
         for enc in self.encounters:
             if enc.ped == ped:
                 return {Confronting: "oncoming walker", Following: "leader", Crossing: "crosser"}[type(enc)]
-        return "background"
+        return "recorded walker" if self.replay is not None and ped >= self._replay_idx[0] else "background"
 
     # -- views ----------------------------------------------------------------------------------
     def encounter_infos(self) -> tuple[EncounterInfo, ...]:
