@@ -221,6 +221,27 @@ def data_info(path: Path = typer.Argument(..., help="episode store folder"),
                       f"(never read; `crowdpilot data clean {path}` removes them)")
 
 
+@data_app.command("export")
+def data_export(
+    path: Path = typer.Argument(..., help="episode store folder"),
+    out: Path = typer.Argument(..., help="the dataset folder to write (must not exist)"),
+    format: str = typer.Option("lerobot", "--format", help="lerobot: a LeRobotDataset v3.0"),
+    fps: int = typer.Option(None, help="the dataset's frame rate; must be the store's (frames are not resampled)"),
+) -> None:
+    """Write the store as a dataset of another format (LeRobotDataset v3.0), nothing written half."""
+    from crowdpilot.data.lerobot import export_lerobot
+    from crowdpilot.data.store import EpisodeStore
+
+    if format != "lerobot":
+        raise CrowdpilotError(f"--format {format!r}: 'lerobot' (LeRobotDataset v3.0)")
+    store = EpisodeStore.open(path)
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
+                  TimeElapsedColumn(), console=err, transient=True) as progress:
+        task = progress.add_task(f"exporting {path}", total=len(store.episode_ids()))
+        summary = export_lerobot(store, out, fps, on_episode=lambda done, n: progress.update(task, completed=done))
+    console.print(f"{summary.episodes} episodes, {summary.frames} frames as a LeRobotDataset v3.0 in {summary.root}")
+
+
 @data_app.command("clean")
 def data_clean(path: Path = typer.Argument(..., help="episode store folder")) -> None:
     """Remove the unfinished episodes that stopped writers left behind."""

@@ -33,9 +33,9 @@ size, mtime and ctime (in ns), and used again while all three are unchanged. A f
 ``RACY_NS`` of its hashing is not cached, since a change in the same timestamp tick could keep all
 three. The cache guards against damage, not against a writer who also rewrites ``meta.json``.
 
-Frame ``t`` pairs the images seen at ``t`` with the actions chosen from them. The layout maps onto
-LeRobotDataset v3 one to one (per-episode Parquet rows and one MP4 per camera key), so an export
-only renames columns and writes LeRobot's ``meta/`` files.
+Frame ``t`` pairs the images seen at ``t`` with the actions chosen from them. LeRobotDataset v3
+packs many episodes a file; :mod:`crowdpilot.data.lerobot` re-packs a store into it (docs/store.md
+says what maps to what).
 """
 
 from __future__ import annotations
