@@ -68,6 +68,24 @@ def test_training_lowers_the_loss_and_fits_the_toy(store, tmp_path):
     assert named >= 0.95 and close >= 0.5, (float(named), float(close))
 
 
+def test_training_writes_tensorboard_figures_beside_the_csv(store, tmp_path):
+    accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    model = new_policy(CFG, seed=0)
+    cfg = TrainConfig(epochs=2, lr=3e-3, bf16=False, batch_size=32)
+    rows = train_bc(model, _samples(store, model), tmp_path / "p.pt", cfg)
+    events = accumulator.EventAccumulator(str(tmp_path / "p.pt.tb"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"train/loss", "train/learning_rate", "loss/meta_ce", "accuracy/meta_acc", "accuracy/steer_acc",
+            "speed/samples_per_s", "accuracy_path_following/steer", "accuracy_crossing/speed"} <= tags
+    steps = 320 // 32  # batches an epoch
+    meta = events.Scalars("accuracy/meta_acc")
+    assert [e.step for e in meta] == [steps, 2 * steps]
+    assert [e.value for e in meta] == pytest.approx([r["meta_acc"] for r in rows], rel=1e-6)
+    assert [e.step for e in events.Scalars("train/loss")] == [0, 0 + steps]  # every 10th batch
+    assert all(0 <= e.value <= 1 for e in events.Scalars("accuracy_path_following/steer"))
+
+
 def test_two_seeded_runs_give_identical_weights(store, tmp_path):
     weights = []
     for run in ("a", "b"):

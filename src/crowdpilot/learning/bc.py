@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -28,6 +29,7 @@ import torch.nn.functional as F
 
 from crowdpilot.config import require, require_positive
 from crowdpilot.errors import CheckpointError
+from crowdpilot.labels import SubTask
 from crowdpilot.learning.conv_grad import matmul_weight_grads
 from crowdpilot.learning.dataset import CachedSamples
 from crowdpilot.policy.actions import ActionBins
@@ -35,6 +37,9 @@ from crowdpilot.policy.checkpoint import load_weights, policy_config, read_check
 from crowdpilot.policy.model import N_TASKS, STATE_SCALES, HierarchicalPolicy, PolicyConfig
 from crowdpilot.policy.runtime import cpu_has_bf16
 
+log = logging.getLogger(__name__)
+_WARNED: set[str] = set()  # the notes given in this process (once each)
+BOARD_EVERY = 10  # batches between two TensorBoard points of the loss and the learning rate
 BALANCE = ("none", "subtask")
 META_CLASSES = {"none": 0.0, "sqrt": 0.5, "balanced": 1.0}  # exponent of 1 / (the class's share)
 SCHEDULES = ("constant", "cosine")
@@ -137,6 +142,12 @@ def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Te
             "meta_correct": float((meta_w * (meta.argmax(-1) == subtask)).sum()),
             "steer_correct": int(((s_logp.argmax(-1) == steer_target.argmax(-1)) & has_action).sum()),
             "speed_correct": int(((v_logp.argmax(-1) == speed_target.argmax(-1)) & has_action).sum()),
+            # per sub-task head (for TensorBoard): targets, and right steering and speed bins
+            "head_n": torch.bincount(subtask[has_action], minlength=N_TASKS),
+            "head_steer": torch.bincount(subtask[has_action & (s_logp.argmax(-1) == steer_target.argmax(-1))],
+                                         minlength=N_TASKS),
+            "head_speed": torch.bincount(subtask[has_action & (v_logp.argmax(-1) == speed_target.argmax(-1))],
+                                         minlength=N_TASKS),
         }
     return loss, stats
 
@@ -297,6 +308,47 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
                                                       cfg.meta_classes)
     draw_np = None if draw is None else draw.numpy()
     steps = epoch_batches(cfg, n, draw is not None)
+    board = _board(out)
+    try:
+        _epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw_np, steps, n,
+                log_path, steer_t, speed_t, has_action, meta_w, board)
+    finally:
+        if board is not None:
+            board.close()
+
+
+def _board(out: Path):
+    """A TensorBoard writer for ``out``'s training (``<out>.tb/``, beside the CSV log), or None
+    without the ``tensorboard`` package (the ``tensorboard`` extra)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        if "tensorboard" not in _WARNED:
+            _WARNED.add("tensorboard")
+            log.info("no tensorboard package: training logs to CSV only (pip install crowdpilot[tensorboard])")
+        return None
+    return SummaryWriter(log_dir=str(out) + ".tb")
+
+
+def _board_epoch(board, row: dict, totals: dict, step: int) -> None:
+    """One epoch's figures: the CSV row's losses, accuracies and speed, and each head's accuracies."""
+    for key in ("meta_ce", "action_ce", "state_loss"):
+        board.add_scalar(f"loss/{key}", row[key], step)
+    for key in ("meta_acc", "steer_acc", "speed_acc"):
+        board.add_scalar(f"accuracy/{key}", row[key], step)
+    board.add_scalar("speed/samples_per_s", row["samples_per_s"], step)
+    n = totals["head_n"].clamp_min(1)
+    for g in SubTask:
+        if int(totals["head_n"][g]):
+            board.add_scalar(f"accuracy_{g.slug}/steer", float(totals["head_steer"][g] / n[g]), step)
+            board.add_scalar(f"accuracy_{g.slug}/speed", float(totals["head_speed"][g] / n[g]), step)
+    board.flush()
+
+
+def _epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw_np, steps, n, log_path,
+            steer_t, speed_t, has_action, meta_w, board) -> None:
+    """Epochs ``start``..``cfg.epochs`` of :func:`train_bc`, each saved (checkpoint, CSV row, and
+    with ``board`` its TensorBoard figures) as it ends."""
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
         order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)
@@ -319,10 +371,15 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
             opt.step()
             for k, v in stats.items():
                 totals[k] = totals.get(k, 0) + v
+            if board is not None and b % BOARD_EVERY == 0:
+                board.add_scalar("train/loss", float(loss.detach()), epoch * steps + b)
+                board.add_scalar("train/learning_rate", opt.param_groups[0]["lr"], epoch * steps + b)
             if on_batch:
                 on_batch(epoch, b)
         rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
         _write_log(log_path, rows)
+        if board is not None:
+            _board_epoch(board, rows[-1], totals, (epoch + 1) * steps)
         complete = epoch + 1 == cfg.epochs
         if complete:
             model.meta_offset.copy_(meta_prior_offset(samples.subtask, meta_w, cfg, draw_np))
