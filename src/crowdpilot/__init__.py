@@ -1,6 +1,23 @@
-"""crowdpilot: imitation learning for a small robot car among pedestrians."""
+"""crowdpilot: imitation learning for a small robot car among pedestrians.
+
+Importing it registers the gymnasium environment ``crowdpilot/Campus-v0`` (normalised actions;
+:class:`crowdpilot.sim.env.CampusEnv` for the physical ones), so ``gym.make("crowdpilot/Campus-v0")``
+after ``import crowdpilot`` and ``gym.make("crowdpilot:crowdpilot/Campus-v0")`` both find it; the
+simulator itself is imported only when an environment is made.
+"""
 
 __version__ = "0.1.0"
+ENV_ID = "crowdpilot/Campus-v0"
+
+
+def _register_env() -> None:
+    import gymnasium as gym
+
+    if ENV_ID not in gym.registry:
+        gym.register(id=ENV_ID, entry_point="crowdpilot.sim.env:CampusEnv", kwargs={"actions": "normalized"})
+
+
+_register_env()
 
 
 def library_versions() -> dict[str, str]:

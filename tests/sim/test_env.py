@@ -1,3 +1,5 @@
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
@@ -5,28 +7,50 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import crowdpilot.sim  # noqa: F401  (registers the id)
 from crowdpilot.errors import ActionError, ConfigError, UnknownNameError
 from crowdpilot.labels import SubTask
 from crowdpilot.sim.env import ENV_ID, CampusEnv
 from crowdpilot.sim.scene import CameraRig
 
 
-def _check_env_warning_only_of_the_action_box(env, **kwargs) -> None:
-    """gymnasium's ``check_env`` with every warning an error but the one the design accepts: the
-    action Box is in physical units (degrees, m/s), not normalised to [-1, 1]."""
+def _check_env_strictly(env, **kwargs) -> None:
+    """gymnasium's ``check_env`` with every warning an error (none muted)."""
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        warnings.filterwarnings("ignore", message=r".*For Box action spaces, we recommend using a symmetric and "
-                                r"normalized space", category=UserWarning)
         check_env(env, **kwargs)
 
 
 @pytest.mark.parametrize("cameras", [False, True])
-def test_check_env_passes(cameras):
+def test_check_env_passes_with_no_warning(cameras):
     env = gym.make(ENV_ID, scenario="crossing", region="test-1", render_cameras=cameras).unwrapped
-    _check_env_warning_only_of_the_action_box(env, skip_render_check=False)
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (2,), np.float32)  # what gym.make gives: normalised
+    _check_env_strictly(env, skip_render_check=False)
     env.close()
+
+
+def test_the_env_is_found_after_import_crowdpilot_and_by_the_module_form():
+    code = ("import gymnasium as gym, crowdpilot; env = gym.make('crowdpilot/Campus-v0', render_cameras=False); "
+            "env2 = gym.make('crowdpilot:crowdpilot/Campus-v0', render_cameras=False); "
+            "print(env.unwrapped.actions, env2.unwrapped.actions)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["normalized", "normalized"]
+
+
+def test_normalised_actions_map_onto_the_physical_ones():
+    phys = CampusEnv(scenario="path_following", region="test-1", render_cameras=False)
+    norm = CampusEnv(scenario="path_following", region="test-1", render_cameras=False, actions="normalized")
+    phys.reset(seed=4)
+    norm.reset(seed=4)
+    for k in range(20):
+        steer, speed = 0.3 * np.sin(k / 4), 0.2 + 0.03 * k
+        phys.step([steer * 50.0, (speed + 1) / 2 * 1.5])
+        norm.step([steer, speed])
+        assert (phys.world.car.x, phys.world.car.y) == (norm.world.car.x, norm.world.car.y)
+    with pytest.raises(ActionError, match="within -1..1"):
+        norm.step([0.0, 1.5])
+    with pytest.raises(ConfigError, match="actions='degrees'"):
+        CampusEnv(actions="degrees")
 
 
 def test_observation_is_three_images_and_speed():
@@ -43,10 +67,11 @@ def test_observation_is_three_images_and_speed():
 
 
 def test_centre_camera_only_env_observes_and_checks_as_a_gymnasium_env():
-    env = CampusEnv(scenario="crossing", region="test-1", camera=CameraRig(width=64, height=48), cameras=("center",))
+    env = CampusEnv(scenario="crossing", region="test-1", camera=CameraRig(width=64, height=48), cameras=("center",),
+                    actions="normalized")
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"center", "speed"} and set(env.observation_space.spaces) == {"center", "speed"}
-    _check_env_warning_only_of_the_action_box(env, skip_render_check=True)
+    _check_env_strictly(env, skip_render_check=True)
     env.close()
     with pytest.raises(ValueError, match="cameras=\\(\\): distinct names"):
         CampusEnv(cameras=())

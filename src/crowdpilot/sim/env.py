@@ -3,8 +3,10 @@
 Observation: a dict of the three camera images ``left``, ``center``, ``right`` (uint8, H x W x 3)
 and ``speed`` (the car's measured speed, m/s, shape (1,)); with ``render_cameras=False`` only
 ``speed`` (a state-only mode for fast expert runs); ``cameras`` names a subset to render (the
-policy drives from ``center`` alone, so evaluation renders only that). Action: physical ``[steering_deg, speed_mps]``
-within [-50, 50] x [0, 1.5] by default; discretisation belongs to the policy.
+policy drives from ``center`` alone, so evaluation renders only that). Action: physical
+``[steering_deg, speed_mps]`` within [-50, 50] x [0, 1.5] by default (``actions="physical"``, what
+the class gives), or both scaled to -1..1 (``actions="normalized"``, what ``gym.make`` gives);
+discretisation belongs to the policy.
 
 A collision, leaving the path, an encounter rule broken or success *terminate*; the time limit
 *truncates*. ``info`` carries ``subtask`` (the true sub-task, a :class:`~crowdpilot.labels.SubTask`),
@@ -16,7 +18,7 @@ The reward is 0: this is an imitation-learning environment. ``reset`` options: `
 Example::
 
     import gymnasium as gym
-    import crowdpilot.sim  # registers the id
+    import crowdpilot  # registers the id (or gym.make("crowdpilot:crowdpilot/Campus-v0", ...))
     env = gym.make("crowdpilot/Campus-v0", scenario="crossing", region="test-1", render_cameras=False)
     obs, info = env.reset(seed=3)
 """
@@ -30,13 +32,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from crowdpilot import ENV_ID  # noqa: F401  (re-exported: crowdpilot.sim.env.ENV_ID)
 from crowdpilot.errors import ActionError, ConfigError
 from crowdpilot.sim.regions import SPLITS, get_region, region_names
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CAMERAS, CameraRig, camera_subset
 from crowdpilot.sim.world import World, WorldConfig
 
-ENV_ID = "crowdpilot/Campus-v0"
+ACTIONS = ("physical", "normalized")  # [steering_deg, speed_mps], or both scaled to -1..1
 
 
 def resolve_regions(region: str | Sequence[str]) -> tuple[str, ...]:
@@ -64,7 +67,10 @@ class CampusEnv(gym.Env):
 
     def __init__(self, scenario: str = "mixed", region: str | Sequence[str] = "train",
                  render_cameras: bool = True, camera: CameraRig = CameraRig(), world: WorldConfig = WorldConfig(),
-                 render_mode: str | None = None, cameras: tuple[str, ...] = CAMERAS):
+                 render_mode: str | None = None, cameras: tuple[str, ...] = CAMERAS, actions: str = "physical"):
+        if actions not in ACTIONS:
+            raise ConfigError(f"actions={actions!r}: one of {', '.join(ACTIONS)}")
+        self.actions = actions
         self.scenario = Scenario.parse(scenario)
         self.regions = resolve_regions(region)
         self.render_cameras = render_cameras
@@ -81,8 +87,11 @@ class CampusEnv(gym.Env):
                 spaces[name] = gym.spaces.Box(0, 255, (camera.height, camera.width, 3), np.uint8)
         spaces["speed"] = gym.spaces.Box(0.0, car.max_speed_mps, (1,), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
-        self.action_space = gym.spaces.Box(np.array([-car.max_steer_deg, 0.0], np.float32),
-                                           np.array([car.max_steer_deg, car.max_speed_mps], np.float32))
+        if actions == "normalized":  # [-1, 1] each: the steering's range, and the speed's from 0 to the top
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        else:
+            self.action_space = gym.spaces.Box(np.array([-car.max_steer_deg, 0.0], np.float32),
+                                               np.array([car.max_steer_deg, car.max_speed_mps], np.float32))
         self.world: World | None = None
         self._renderer = None
         self._views: dict[str, np.ndarray] = {}
@@ -140,10 +149,15 @@ class CampusEnv(gym.Env):
 
     # -- helpers ----------------------------------------------------------------------------------
     def _check_action(self, action) -> tuple[float, float]:
+        """(steering_deg, speed_mps) of an action in this env's units, checked."""
         a = np.asarray(action, dtype=float)
+        car = self.world_cfg.car
+        if self.actions == "normalized":
+            if a.shape != (2,) or not np.isfinite(a).all() or (np.abs(a) > 1 + 1e-6).any():
+                raise ActionError(f"action {action!r}: expected [steering, speed], each a finite number within -1..1")
+            return float(a[0]) * car.max_steer_deg, (float(a[1]) + 1.0) / 2.0 * car.max_speed_mps
         if a.shape != (2,):
             raise ActionError(f"action {action!r}: expected [steering_deg, speed_mps], shape (2,), got {a.shape}")
-        car = self.world_cfg.car
         steer, speed = float(a[0]), float(a[1])
         for name, v, lo, hi in (("steering_deg", steer, -car.max_steer_deg, car.max_steer_deg),
                                 ("speed_mps", speed, 0.0, car.max_speed_mps)):
