@@ -24,7 +24,9 @@ CASES = [
     ("argv", ("train", "{tmp}/store", "--out", "{tmp}/p.pt", "--seed", "-4"), "--seed -4: a seed is a non-negative"),
     ("argv", ("pretrain", "{tmp}/w.pth", "--seed", "-1"), "--seed -1: a seed is a non-negative integer"),
     ("argv", ("evaluate", "{tmp}/run", "--oracle-subtask"), "--oracle-subtask: a diagnostic of the validation roads"),
+    ("argv", ("collect", "--out", "{tmp}/store", "--episodes", "1000000000000"), "--episodes 1000000000000: within"),
     # `crowdpilot demo --config FILE`: refused before the run folder is made
+    ("config", "demo_episodes = 100000000000000000000000", "demo_episodes=100000000000000000000000: within 1..1,0"),
     ("config", "seed = -1", "seed=-1: a seed is a non-negative integer"),
     ("config", "[dagger]\nseed = -5", "dagger.seed=-5: a seed is a non-negative integer"),
     ("config", "[bc]\nseed = -1", "bc.seed=-1: a seed is a non-negative integer"),

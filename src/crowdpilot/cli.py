@@ -156,7 +156,7 @@ def collect(
                                                 "drives (labels stay the expert's; 0: none)"),
 ) -> None:
     """The expert drives and the store fills: demonstrations for behaviour cloning (Algorithm 1)."""
-    from crowdpilot.data.collect import collect_expert
+    from crowdpilot.data.collect import MAX_EPISODES, collect_expert
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.expert.noise import SteeringNoise
     from crowdpilot.sim.env import resolve_regions
@@ -164,8 +164,8 @@ def collect(
     from crowdpilot.sim.scene import CameraRig
     from crowdpilot.sim.world import WorldConfig
 
-    if episodes < 1:
-        raise CrowdpilotError(f"--episodes {episodes}: must be at least 1")
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise CrowdpilotError(f"--episodes {episodes}: within 1..{MAX_EPISODES:,}")
     _check_seed(seed)
     _check_finite("--noise-rate", noise_rate)
     noise = SteeringNoise(rate_per_s=noise_rate)

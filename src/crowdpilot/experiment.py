@@ -146,7 +146,10 @@ class ExperimentConfig:
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
     def __post_init__(self) -> None:
-        require(self.demo_episodes >= 1, "demo_episodes", self.demo_episodes, "at least 1")
+        from crowdpilot.data.collect import MAX_EPISODES
+
+        require(1 <= self.demo_episodes <= MAX_EPISODES, "demo_episodes", self.demo_episodes,
+                f"within 1..{MAX_EPISODES:,}")
         require(0 <= self.pedestrians <= 20, "pedestrians", self.pedestrians, "within 0..20")
         require(self.dagger.method == "lfi", "dagger.method", self.dagger.method,
                 "the main run is LfI; name other methods in baselines")

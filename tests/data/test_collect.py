@@ -34,6 +34,21 @@ def test_collect_records_expert_frames_and_resumes(tmp_path):
     assert collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 3, seed=5,
                           world=world) == ["ep-000002"]
     assert summarize(store)["episodes"] == 3
+    # a resume in another world or over other regions is refused, naming the field, and writes nothing
+    import pytest
+
+    from crowdpilot.errors import ConfigError
+
+    crowd = WorldConfig(scenario=ScenarioConfig(n_background=5))
+    with pytest.raises(ConfigError, match=r"episode ep-000000 \(crossing, seed 5\) was collected with "
+                                          r"world.scenario.n_background=2, not 5"):
+        collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 4, seed=5, world=crowd)
+    with pytest.raises(ConfigError, match=r"regions=\['test-1'\], not \['test-2'\]"):
+        collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-2"], 4, seed=5, world=world)
+    assert summarize(store)["episodes"] == 3
+    # a count no store could hold is refused before any job is made
+    with pytest.raises(ConfigError, match="episodes=1000000000000: within 1..1,000,000"):
+        collect_expert(store, [Scenario.CROSSING], ["test-1"], 10**12, seed=5, world=world)
 
 
 def test_collection_on_worker_processes_stores_what_serial_collection_stores(tmp_path):

@@ -32,6 +32,9 @@ from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
 SOURCE = Source.EXPERT.value
+# the most episodes one collection may ask for: its job list is built up front (a million
+# demonstrations is some 250 million frames, beyond any store this writes)
+MAX_EPISODES = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,15 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
         **{k: final[k] for k in ("region", "outcome", "metrics")}, "targets": targets}
 
 
+def _first_difference(have, want, where: str) -> str:
+    """The first place where two JSON values differ, as "where=have, not want"."""
+    if isinstance(have, dict) and isinstance(want, dict):
+        for k in sorted(set(have) | set(want)):
+            if have.get(k) != want.get(k):
+                return _first_difference(have.get(k), want.get(k), f"{where}.{k}")
+    return f"{where}={have!r}, not {want!r}"
+
+
 def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
                    seed: int = 0, world: WorldConfig = WorldConfig(), camera: CameraRig | None = None,
                    on_frame: Callable[[], None] | None = None, backend: Backend = Backend(kind="serial"),
@@ -89,14 +101,30 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
     if not scenarios:
         raise ConfigError("no scenario given: name at least one of " + ", ".join(s.value for s in Scenario))
     require(seed >= 0, "seed", seed, "a seed is a non-negative integer")
+    require(1 <= episodes <= MAX_EPISODES, "episodes", episodes, f"within 1..{MAX_EPISODES:,}")
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
     # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
     tag = dataclasses.asdict(noise) if noise.active else None
-    done = {(m.get("source"), m.get("scenario"), m.get("seed"), json.dumps(m.get("noise"), sort_keys=True))
-            for m in map(store.meta, store.episode_ids())}
+    # ... and in the same world: a resume with other regions or another crowd is refused, not skipped
+    setting = {"regions": list(regions), "world": json.loads(json.dumps(dataclasses.asdict(world)))}
+    done: dict[tuple, tuple[str, dict]] = {}
+    for ep in store.episode_ids():
+        m = store.meta(ep)
+        done[(m.get("source"), m.get("scenario"), m.get("seed"), json.dumps(m.get("noise"), sort_keys=True))] = (ep, m)
     key = json.dumps(tag, sort_keys=True)  # tuples and the stored lists dump alike
-    jobs = [DemoJob(scenarios[k % len(scenarios)].value, seed + k, tuple(regions), world, camera, noise)
-            for k in range(episodes) if (SOURCE, scenarios[k % len(scenarios)].value, seed + k, key) not in done]
+    jobs = []
+    for k in range(episodes):
+        scenario = scenarios[k % len(scenarios)].value
+        there = done.get((SOURCE, scenario, seed + k, key))
+        if there is None:
+            jobs.append(DemoJob(scenario, seed + k, tuple(regions), world, camera, noise))
+            continue
+        ep, meta = there
+        for field, want in setting.items():
+            if field in meta and meta[field] != want:  # episodes of older stores do not say: not checked
+                raise ConfigError(f"{store.root}: episode {ep} ({scenario}, seed {seed + k}) was collected with "
+                                  f"{_first_difference(meta[field], want, field)}; a resume must ask for the same "
+                                  "(or collect into another store)")
     new_ids: list[str] = []
     pending: dict[int, tuple] = {}
 
@@ -106,7 +134,8 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
             job = jobs[len(new_ids)]
             frames, images, final = pending.pop(len(new_ids))
             extra = {"noise": tag} if tag else {}
-            with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed, **extra) as writer:
+            with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed, **setting,
+                              **extra) as writer:
                 for i, frame in enumerate(frames):
                     writer.add(frame, {c: images[c][i] for c in CAMERAS}, final["targets"][i])
                     if on_frame:
