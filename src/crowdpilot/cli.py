@@ -267,17 +267,20 @@ def train(
     one_hot: bool = typer.Option(False, help="one-hot action targets instead of the soft ones"),
     seed: int = typer.Option(0, help="training seed"),
 ) -> None:
-    """Hierarchical behaviour cloning (Algorithm 1): the meta-controller and the four sub-task policies."""
+    """Hierarchical behaviour cloning (Algorithm 1): the meta-controller and the four sub-task policies.
+    Under ``torchrun --nproc-per-node N`` every batch is shared by N processes (DistributedDataParallel;
+    gloo on CPUs, NCCL on GPUs) and the first writes the checkpoint and the logs."""
     import dataclasses
 
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.learning.augment import AugmentConfig
-    from crowdpilot.learning.bc import TrainConfig, epoch_batches, new_policy, train_bc
+    from crowdpilot.learning.bc import TrainConfig, epoch_batches, init_process_group_from_env, new_policy, train_bc
     from crowdpilot.learning.dataset import cache_samples
     from crowdpilot.policy.checkpoint import check_output_file
     from crowdpilot.policy.model import PolicyConfig
 
     _check_seed(seed)
+    rank, size = init_process_group_from_env()
     check_output_file(out)  # the checkpoint and its log: refused now, not after an epoch
     check_output_file(out.with_suffix(out.suffix + ".csv"), flag="--out log")
     store = EpisodeStore.open(data)
@@ -295,7 +298,7 @@ def train(
         err.print(f"no pretrained weights: {backbone} trains from scratch (pass --weights imagenet or a file)")
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
                TimeElapsedColumn())
-    with Progress(*columns, console=err, transient=True) as progress:
+    with Progress(*columns, console=err, transient=True, disable=rank != 0) as progress:
         task = progress.add_task("verifying the episodes (SHA-256)", total=len(episodes))
         store.verify_episodes(episodes, on_episode=lambda: progress.advance(task))
         task = progress.add_task("decoding and augmenting", total=len(episodes))
@@ -305,12 +308,15 @@ def train(
         task = progress.add_task(f"training on {len(samples)} samples", total=steps * epochs)
         rows = train_bc(model, samples, out, train_cfg, store.fingerprint(episodes),
                         on_batch=lambda e, b: progress.update(task, completed=e * steps + b + 1))
+    if rank != 0:
+        return
     table = Table(*(k for k in rows[0]))
     for r in rows:
         table.add_row(*(f"{v:.3f}" if isinstance(v, float) else str(v) for v in r.values()))
     console.print(table)
     console.print(f"checkpoint written to {out}; per-epoch log in {out}.csv; "
-                  f"{len(samples)} samples from {len(episodes)} episodes ({dataclasses.asdict(augment)})")
+                  f"{len(samples)} samples from {len(episodes)} episodes ({dataclasses.asdict(augment)})"
+                  + (f"; {size} processes" if size > 1 else ""))
 
 
 @app.command()

@@ -111,15 +111,32 @@ def state_loss(pred: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor,
     return torch.where(known, bce + (err * mask).sum(1), torch.zeros_like(bce)), known
 
 
+class TrainStep(torch.nn.Module):
+    """The trainable part of a policy as one module, stem features to (meta, steer, speed logits,
+    state output or None): what :class:`~torch.nn.parallel.DistributedDataParallel` wraps, so a
+    step's gradients are averaged over the processes."""
+
+    def __init__(self, model: HierarchicalPolicy, with_state: bool = False):
+        super().__init__()
+        self.model, self.with_state = model, with_state and model.state is not None
+
+    def forward(self, feats: torch.Tensor):
+        z = self.model.trunk(feats)
+        meta, steer, speed = self.model.head_logits(z)
+        return meta, steer, speed, self.model.state(z) if self.with_state else None
+
+
 def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Tensor, steer_target: torch.Tensor,
                speed_target: torch.Tensor, has_action: torch.Tensor, weight: torch.Tensor,
                meta_weight: torch.Tensor | None = None, targets: torch.Tensor | None = None,
-               state_weight: float = 0.0):
+               state_weight: float = 0.0, step: torch.nn.Module | None = None, weight_total: float | None = None):
     """(loss, stats) of one batch; targets are soft-label rows, stats are summed counts for accuracies.
     With ``state_weight`` and a state head, ``targets`` (privileged rows) add ``state_weight`` times
-    :func:`state_loss` per sample."""
-    z = model.trunk(feats)
-    meta, steer_logits, speed_logits = model.head_logits(z)
+    :func:`state_loss` per sample. ``step`` runs the trainable part (a :class:`TrainStep`, perhaps
+    wrapped for several processes); ``weight_total`` is the whole batch's weight when these rows are
+    one process's share of it (the loss is then this share's part of the whole batch's mean)."""
+    step = step if step is not None else TrainStep(model, state_weight > 0)
+    meta, steer_logits, speed_logits, state_out = step(feats)
     meta, steer_logits, speed_logits = meta.float(), steer_logits.float(), speed_logits.float()
     rows = torch.arange(len(subtask))
     meta_ce = F.cross_entropy(meta, subtask, reduction="none")
@@ -129,11 +146,12 @@ def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Te
     meta_w = torch.ones_like(meta_ce) if meta_weight is None else meta_weight
     per_sample = meta_w * meta_ce + torch.where(has_action, action_ce, torch.zeros_like(action_ce))
     n_state, state_sum = 0, 0.0
-    if state_weight > 0 and model.state is not None and targets is not None:
-        s_loss, known = state_loss(model.state(z).float(), targets)
+    if state_weight > 0 and state_out is not None and targets is not None:
+        s_loss, known = state_loss(state_out.float(), targets)
         per_sample = per_sample + state_weight * s_loss
         n_state, state_sum = int(known.sum()), float(s_loss.detach().sum())
-    loss = (weight * per_sample).sum() / weight.sum().clamp_min(1e-9)
+    total = weight.sum() if weight_total is None else torch.tensor(weight_total)
+    loss = (weight * per_sample).sum() / total.clamp_min(1e-9)
     with torch.no_grad():
         stats = {
             "n_state": n_state, "state_loss": state_sum,
@@ -308,13 +326,48 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
                                                       cfg.meta_classes)
     draw_np = None if draw is None else draw.numpy()
     steps = epoch_batches(cfg, n, draw is not None)
-    board = _board(out)
+    rank, size = process_group()
+    board = _board(out) if rank == 0 else None
     try:
         _epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw_np, steps, n,
                 log_path, steer_t, speed_t, has_action, meta_w, board)
     finally:
         if board is not None:
             board.close()
+        if size > 1:
+            torch.distributed.barrier()  # the last checkpoint is written before any process goes on
+
+
+def process_group() -> tuple[int, int]:
+    """(rank, world size) of this process in torch.distributed's default group; (0, 1) without one."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_process_group_from_env() -> tuple[int, int]:
+    """Join the process group ``torchrun`` describes (``RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``...):
+    NCCL with CUDA, else gloo; (0, 1) and nothing done for a single process."""
+    import os
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return process_group()
+
+
+def _sum_over_processes(totals: dict) -> dict:
+    """An epoch's counts summed over the processes (each counted its share of every batch)."""
+    keys = sorted(totals)
+    flat = torch.cat([torch.as_tensor(totals[k], dtype=torch.float64).reshape(-1) for k in keys])
+    torch.distributed.all_reduce(flat)
+    out, i = {}, 0
+    for k in keys:
+        n = torch.as_tensor(totals[k]).numel()
+        v = flat[i:i + n]
+        out[k] = v.to(torch.int64) if isinstance(totals[k], torch.Tensor) else float(v[0])
+        i += n
+    return out
 
 
 def _board(out: Path):
@@ -349,23 +402,33 @@ def _epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_
             steer_t, speed_t, has_action, meta_w, board) -> None:
     """Epochs ``start``..``cfg.epochs`` of :func:`train_bc`, each saved (checkpoint, CSV row, and
     with ``board`` its TensorBoard figures) as it ends."""
+    rank, size = process_group()
+    step = TrainStep(model, cfg.state_weight > 0)
+    if size > 1:
+        if torch.cuda.is_available():  # batch-norm statistics over the whole batch; gloo on CPUs has no such op
+            step = torch.nn.SyncBatchNorm.convert_sync_batchnorm(step)
+        step = torch.nn.parallel.DistributedDataParallel(step)
     for epoch in range(start, cfg.epochs):
         torch.manual_seed(cfg.seed * 1000 + epoch)
-        order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)
+        order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)  # the same on every process
         model.train()
         totals: dict[str, float] = {}
         t0 = time.perf_counter()
         for b in range(steps):
-            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            batch = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            idx = batch[rank::size]  # this process's share of the batch
             for group in opt.param_groups:
                 group["lr"] = learning_rate(cfg, epoch * steps + b, cfg.epochs * steps)
             # bf16: the trunk's convolutions take NHWC bfloat16 as it is (learning.conv_grad), one copy here
             feats = (samples.features[idx].to(torch.bfloat16, memory_format=torch.channels_last) if cfg.bf16
                      else samples.features[idx].float())
+            # the loss of a share is its part of the batch's weighted mean, times the processes (whose
+            # gradients DistributedDataParallel averages): the step of one process on the whole batch
+            whole = float(samples.weight[batch].sum()) / size if size > 1 else None
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx],
                                          speed_t[idx], has_action[idx], samples.weight[idx], meta_w[idx],
-                                         samples.targets[idx], cfg.state_weight)
+                                         samples.targets[idx], cfg.state_weight, step, whole)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -376,16 +439,20 @@ def _epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_
                 board.add_scalar("train/learning_rate", opt.param_groups[0]["lr"], epoch * steps + b)
             if on_batch:
                 on_batch(epoch, b)
+        if size > 1:
+            totals = _sum_over_processes(totals)
         rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
-        _write_log(log_path, rows)
-        if board is not None:
-            _board_epoch(board, rows[-1], totals, (epoch + 1) * steps)
         complete = epoch + 1 == cfg.epochs
         if complete:
             model.meta_offset.copy_(meta_prior_offset(samples.subtask, meta_w, cfg, draw_np))
+        if rank != 0:
+            continue  # the first process writes the log and the checkpoint
+        _write_log(log_path, rows)
+        if board is not None:
+            _board_epoch(board, rows[-1], totals, (epoch + 1) * steps)
         save_checkpoint(out, model, dataset_fingerprint,
                         training={"epoch": epoch + 1, "complete": complete, "log": rows,
-                                  "config": asdict(cfg), "samples": n},
+                                  "config": asdict(cfg), "samples": n, **({"processes": size} if size > 1 else {})},
                         optimizer=None if complete else opt.state_dict())  # a finished run needs no resume state
 
 
