@@ -1,6 +1,7 @@
 """The bad-input table: a user mistake on the command line, in a config or in a region file exits 2
 with one line naming the culprit, and writes nothing (issue 28)."""
 
+import os
 import sys
 
 import pytest
@@ -81,3 +82,27 @@ def test_a_user_mistake_is_one_line_naming_it_and_exit_2(tmp_path, monkeypatch, 
     assert stderr.startswith("error: ") and words in stderr, stderr
     assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no store, run folder or file made
+
+
+def test_operating_system_errors_are_one_line_naming_the_path(tmp_path, monkeypatch, capsys):
+    """Item 11: a file where a folder must be, a folder where a file must be, a place without
+    permission, a config that is not UTF-8."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "binary.toml").write_bytes(b"\xff\xfe\x00seed = 1\n")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    cases = [(("collect", "--out", str(tmp_path / "afile" / "store"), "--episodes", "1"), "afile"),
+             (("demo", str(tmp_path / "run"), "--config", str(tmp_path / "binary.toml")), "not a UTF-8 text file"),
+             (("data", "info", str(tmp_path / "afile")), "afile")]
+    if os.geteuid() != 0:  # root writes anywhere
+        cases.append((("collect", "--out", str(locked / "store"), "--episodes", "1"), "Permission denied"))
+    try:
+        for args, words in cases:
+            code, stderr = _main(monkeypatch, capsys, *args)
+            assert code == 2, (args, stderr)
+            assert stderr.startswith("error: ") and words in stderr, (args, stderr)
+            assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+    finally:
+        locked.chmod(0o700)

@@ -202,7 +202,10 @@ def load_config(path: str | Path | None) -> ExperimentConfig:
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"--config {path}: no such file (or use --config full)")
-        text, source = p.read_text(), str(p)
+        try:
+            text, source = p.read_text(), str(p)
+        except UnicodeDecodeError:
+            raise ConfigError(f"{p}: not a UTF-8 text file, so not a TOML config") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

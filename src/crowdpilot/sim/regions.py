@@ -182,6 +182,8 @@ def load_region_file(path: Path) -> RegionConfig:
     """Read and validate one region TOML file; errors name the file."""
     try:
         data = tomllib.loads(path.read_text())
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file, so not a TOML region") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     data.setdefault("name", path.stem)
