@@ -9,6 +9,7 @@ its video backend, the data columns, the task string), a few per episode, and co
 the store's frames: pixel by pixel, every numeric column, and the task against the sub-task ``mu*``.
 
     python benchmarks/lerobot_check.py STORE [--venv .venv-lerobot] [--dataset OUT] [--per-episode 3]
+        [--video-backend pyav|torchcodec]
 
 Prints the figures and exits 1 when anything differs.
 """
@@ -32,8 +33,8 @@ import numpy as np
 import lerobot
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-root, indices, out = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
-ds = LeRobotDataset("crowdpilot/campus", root=root)
+root, indices, out, backend = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3], sys.argv[4]
+ds = LeRobotDataset("crowdpilot/campus", root=root, video_backend=backend)
 keys = ["observation.images.left", "observation.images.center", "observation.images.right"]
 got = {k: [] for k in keys + ["action", "observation.state", "expert_action", "subtask", "episode_index",
                               "frame_index"]}
@@ -68,6 +69,8 @@ def main() -> None:
     parser.add_argument("--venv", type=Path, default=Path(".venv-lerobot"), help="the lerobot environment")
     parser.add_argument("--dataset", type=Path, default=None, help="an export of STORE already made")
     parser.add_argument("--per-episode", type=int, default=3, help="frames read per episode (first, middle, last)")
+    parser.add_argument("--video-backend", default="pyav", help="LeRobot's video decoder: pyav, or torchcodec "
+                        "(which needs the system's FFmpeg libraries)")
     args = parser.parse_args()
 
     import numpy as np
@@ -87,7 +90,8 @@ def main() -> None:
         indices = [int(starts[e] + k) for e, k in picks]
         out = Path(tmp) / "read.npz"
         env = os.environ | {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(Path(tmp) / "hf")}
-        res = subprocess.run([str(python), "-c", READER, str(dataset), json.dumps(indices), str(out)],
+        res = subprocess.run([str(python), "-c", READER, str(dataset), json.dumps(indices), str(out),
+                              args.video_backend],
                              capture_output=True, text=True, env=env)
         if res.returncode != 0:
             raise SystemExit(f"lerobot could not read {dataset}:\n{res.stderr[-4000:]}")
