@@ -23,7 +23,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 from test_bc import CFG, H, W, _toy_episodes  # noqa: E402
 
 # batch-norm statistics are per process on CPUs (PyTorch's SyncBatchNorm runs on GPUs only), so the
-# exact comparison trains a policy whose trainable part has none: the heads on the pooled stem
+# exact comparison trains a policy whose trainable part has none: the heads on the pooled stem (the toy's
+# policy has no dropout, whose masks are drawn per process, and trains in float32)
 NO_BN = dataclasses.replace(CFG, freeze_until="layer4")
 TRAIN = TrainConfig(epochs=2, lr=3e-3, bf16=False, batch_size=64, seed=3)
 
