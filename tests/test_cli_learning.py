@@ -55,12 +55,18 @@ def test_behaviour_cloning_pipeline(tmp_path):
     assert diff < 1e-4
     meta, steer, speed = onnx_session(onnx).run(None, {"frames": np.zeros((1, 48, 64, 3), np.uint8)})
     assert meta.shape == (1, 4) and steer.shape[:2] == (1, 4)
-    # a policy that also sees the image 0.2 s earlier: trained, driven alone and exported the same way
+    # a policy that also sees the image 0.2 s earlier: trained (by two processes under torchrun, each
+    # taking half of every batch), driven alone and exported the same way
     motion = tmp_path / "motion.pt"
-    res = _cli("train", str(store), "--out", str(motion), "--epochs", "1", "--freeze-until", "layer3",
-               "--motion-gap", "2", "--no-side-cameras", "--no-flip")
-    assert res.returncode == 0, res.stderr
-    assert load_checkpoint(motion)[0].cfg.motion_gap == 2
+    torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
+    res = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29518", "-m", "crowdpilot.cli",
+                          "train", str(store), "--out", str(motion), "--epochs", "1", "--freeze-until", "layer3",
+                          "--motion-gap", "2", "--no-side-cameras", "--no-flip"], capture_output=True, text=True,
+                         timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.count("checkpoint written to") == 1 and "2 processes" in res.stdout  # the first process only
+    model, payload = load_checkpoint(motion)
+    assert model.cfg.motion_gap == 2 and payload["training"]["processes"] == 2
     res = _cli("eval", str(motion), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1")
     assert res.returncode == 0 and "crossing" in res.stdout, res.stderr
     res = _cli("export", str(motion), "--out", str(tmp_path / "motion.onnx"))

@@ -1,11 +1,11 @@
 """Training over several processes (DistributedDataParallel, gloo on these CPUs): two processes sharing
-every batch train what one process trains on the whole batch."""
+every batch train what one process trains on the whole batch (`crowdpilot train` under torchrun is
+in tests/test_cli_learning.py)."""
 
 from __future__ import annotations
 
 import dataclasses
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -69,16 +69,3 @@ def test_two_processes_train_what_one_trains_on_the_whole_batch(toy, tmp_path):
         assert r2["steer_acc"] == pytest.approx(r1["steer_acc"], abs=1 / 160)
     assert load_checkpoint(two)[1]["training"]["processes"] == 2
     assert "processes" not in load_checkpoint(one)[1]["training"]
-
-
-def test_crowdpilot_train_runs_under_torchrun(toy, tmp_path):
-    torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
-    res = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29517", "-m", "crowdpilot.cli",
-                          "train", str(toy / "store"), "--out", str(tmp_path / "p.pt"), "--epochs", "1"],
-                         capture_output=True, text=True, timeout=300,
-                         env=os.environ | {"OMP_NUM_THREADS": "1"})
-    assert res.returncode == 0, res.stderr[-3000:]
-    # the default policy (batch norm in its trainable layers, statistics per process on CPUs) trains;
-    # the first process alone writes and reports
-    assert res.stdout.count("checkpoint written to") == 1 and "2 processes" in res.stdout
-    assert load_checkpoint(tmp_path / "p.pt")[1]["training"]["processes"] == 2
