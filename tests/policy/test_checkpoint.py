@@ -68,7 +68,8 @@ def test_a_batch_under_onnx_runtime_gives_each_frame_the_bytes_it_gets_alone(tmp
     import numpy as np
 
     from crowdpilot.labels import SubTask
-    from crowdpilot.policy.export import OnnxPolicy, _Probabilities
+    from crowdpilot.policy.export import _Probabilities
+    from crowdpilot.policy.runtime import OnnxPolicy
 
     torch.manual_seed(2)
     cfg = dataclasses.replace(SMALL, motion_gap=motion_gap)

@@ -71,37 +71,3 @@ def onnx_for(checkpoint: str | Path) -> Path:
         export_onnx(load_checkpoint(checkpoint)[0], tmp)
         tmp.replace(path)
     return path
-
-
-class OnnxPolicy:
-    """The exported policy under ONNX Runtime, called like the drive loop's learner:
-    ``policy(frame, subtask) -> PolicyOutput`` with one camera frame (H, W, 3) (the deployment path;
-    ~2-3x faster than eager PyTorch); a ``motion_gap`` policy keeps the earlier frames it needs
-    (:meth:`reset` between episodes)."""
-
-    def __init__(self, path: str | Path, bins, threads: int = 1, decode: str = "peak", motion_gap: int = 0):
-        from crowdpilot.policy.runtime import FrameHistory
-
-        self.session = onnx_session(path, threads)
-        self.bins, self.decode, self.motion_gap = bins, decode, motion_gap
-        self.history = FrameHistory(motion_gap)
-        self._one_at_a_time = self.session.get_inputs()[0].shape[0] == 1  # an export with the batch fixed at 1
-
-    def reset(self) -> None:
-        self.history.reset()
-
-    def __call__(self, frame: np.ndarray, subtask=None):
-        return self.decide_batch(self.history(frame)[None], [subtask])[0]
-
-    def decide_batch(self, inputs: np.ndarray, subtasks) -> list:
-        """Decisions for a stack of inputs (B, H, W, C) uint8 (frames joined with their earlier ones
-        already), ``subtasks[i]`` acting for frame i as ``subtask`` does in ``__call__``."""
-        from crowdpilot.policy.model import decide
-
-        inputs = np.ascontiguousarray(inputs)
-        if self._one_at_a_time:
-            parts = [self.session.run(None, {"frames": inputs[i:i + 1]}) for i in range(len(inputs))]
-            meta, steer, speed = (np.concatenate([p[k] for p in parts]) for k in range(3))
-        else:
-            meta, steer, speed = self.session.run(None, {"frames": inputs})
-        return [decide(meta[i], steer[i], speed[i], self.bins, self.decode, g) for i, g in enumerate(subtasks)]

@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from crowdpilot.errors import ConfigError
+from crowdpilot.policy.export import onnx_for, onnx_session
 from crowdpilot.policy.model import HierarchicalPolicy, decide
 
 INFERENCE = ("onnx", "torch", "torch-bf16", "torch-compile")
@@ -137,6 +138,36 @@ class FrameHistory:
         return np.concatenate([frame, self.frames[0]], axis=-1)
 
 
+class OnnxPolicy:
+    """The exported policy under ONNX Runtime, called like the drive loop's learner:
+    ``policy(frame, subtask) -> PolicyOutput`` with one camera frame (H, W, 3) (the deployment path;
+    ~2-3x faster than eager PyTorch); a ``motion_gap`` policy keeps the earlier frames it needs
+    (:meth:`reset` between episodes)."""
+
+    def __init__(self, path: str | Path, bins, threads: int = 1, decode: str = "peak", motion_gap: int = 0):
+        self.session = onnx_session(path, threads)
+        self.bins, self.decode, self.motion_gap = bins, decode, motion_gap
+        self.history = FrameHistory(motion_gap)
+        self._one_at_a_time = self.session.get_inputs()[0].shape[0] == 1  # an export with the batch fixed at 1
+
+    def reset(self) -> None:
+        self.history.reset()
+
+    def __call__(self, frame: np.ndarray, subtask=None):
+        return self.decide_batch(self.history(frame)[None], [subtask])[0]
+
+    def decide_batch(self, inputs: np.ndarray, subtasks) -> list:
+        """Decisions for a stack of inputs (B, H, W, C) uint8 (frames joined with their earlier ones
+        already), ``subtasks[i]`` acting for frame i as ``subtask`` does in ``__call__``."""
+        inputs = np.ascontiguousarray(inputs)
+        if self._one_at_a_time:
+            parts = [self.session.run(None, {"frames": inputs[i:i + 1]}) for i in range(len(inputs))]
+            meta, steer, speed = (np.concatenate([p[k] for p in parts]) for k in range(3))
+        else:
+            meta, steer, speed = self.session.run(None, {"frames": inputs})
+        return [decide(meta[i], steer[i], speed[i], self.bins, self.decode, g) for i, g in enumerate(subtasks)]
+
+
 class TorchPolicy:
     """A checkpoint's model under PyTorch, called like the drive loop's learner:
     ``policy(frame, subtask) -> PolicyOutput`` with one camera frame (H, W, 3), keeping the earlier
@@ -188,7 +219,6 @@ def load_driver(checkpoint: str | Path, inference: str = "onnx"):
     """(learner, policy config) of a checkpoint for the drive loop, run by ``inference`` (one of
     :data:`INFERENCE`); ONNX Runtime gets one thread and the export is written when missing."""
     from crowdpilot.policy.checkpoint import load_checkpoint, policy_config, read_checkpoint
-    from crowdpilot.policy.export import OnnxPolicy, onnx_for
 
     if inference == "onnx":
         cfg = policy_config(read_checkpoint(checkpoint), checkpoint)
