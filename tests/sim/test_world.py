@@ -55,6 +55,7 @@ def test_fast_crossing_pedestrian_is_caught_by_the_swept_test():
     w.crowd.step = push
     w.step(0.0, 0.0)
     assert w.outcome is Outcome.COLLISION
+    assert w.outcome_detail.endswith("(background), the car standing")  # it walked into the stopped car
 
 
 def test_same_seed_same_episode_and_metrics():

@@ -297,7 +297,8 @@ class World:
         for enc, v in zip(self.encounters, self._views, strict=True):
             violation = violation or enc.check(v)
         if hit is not None:
-            standing = ", the car standing" if self.car.speed_mps < 0.05 else ""  # walked into it
+            # standing through the whole step: the person walked into the car
+            standing = ", the car standing" if max(car0.speed_mps, self.car.speed_mps) < 0.05 else ""
             self._end(Outcome.COLLISION, f"hit pedestrian {hit} ({self._role(hit)}){standing}")
         elif self._hits_static():
             self._end(Outcome.COLLISION, "hit a roadside object")
