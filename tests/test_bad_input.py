@@ -106,3 +106,24 @@ def test_operating_system_errors_are_one_line_naming_the_path(tmp_path, monkeypa
             assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
     finally:
         locked.chmod(0o700)
+
+
+def test_a_collection_that_fails_at_once_leaves_no_empty_store(tmp_path, monkeypatch, capsys):
+    """Item 12: the store a failed `collect` made is removed when it holds nothing; one that held
+    episodes before is left as it was."""
+    import crowdpilot.data.collect as collect
+    from crowdpilot.errors import CrowdpilotError
+
+    def fail(*args, **kwargs):
+        raise CrowdpilotError("the workers could not start")
+
+    monkeypatch.setattr(collect, "collect_expert", fail)
+    code, stderr = _main(monkeypatch, capsys, "collect", "--out", str(tmp_path / "store"), "--episodes", "1")
+    assert code == 2 and "the workers could not start" in stderr
+    assert not (tmp_path / "store").exists()
+    from helpers import small_store
+
+    kept = small_store(tmp_path / "kept")
+    code, _ = _main(monkeypatch, capsys, "collect", "--out", str(kept.root), "--episodes", "1",
+                    "--width", "32", "--height", "24")
+    assert code == 2 and len(kept.episode_ids()) == 2  # a store that was there stays

@@ -173,13 +173,30 @@ def collect(
     region_list = resolve_regions(_names("--regions", regions))
     world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
     rig = CameraRig(width=width, height=height)
+    made = not out.exists()
     store = EpisodeStore.create(out, rig.width, rig.height)
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f} frames"),
-                  TimeElapsedColumn(), console=err, transient=True) as progress:
-        task = progress.add_task(f"recording {episodes} expert episodes", total=None)
-        ids = collect_expert(store, chosen, region_list, episodes, seed, world, rig,
-                             on_frame=lambda: progress.advance(task), backend=_backend(workers, ray), noise=noise)
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f} frames"),
+                      TimeElapsedColumn(), console=err, transient=True) as progress:
+            task = progress.add_task(f"recording {episodes} expert episodes", total=None)
+            ids = collect_expert(store, chosen, region_list, episodes, seed, world, rig,
+                                 on_frame=lambda: progress.advance(task), backend=_backend(workers, ray), noise=noise)
+    except BaseException:
+        if made:
+            _remove_if_empty(store)  # a collection that failed at once leaves no empty store behind
+        raise
     console.print(f"{len(ids)} new episodes ({episodes - len(ids)} already there) in {out}")
+
+
+def _remove_if_empty(store) -> None:
+    """Delete a store this command made if it holds nothing but its empty skeleton."""
+    import shutil
+
+    root = store.root
+    if store.episode_ids() or any(store.episodes_dir.iterdir()):
+        return
+    if {p.name for p in root.iterdir()} <= {"store.json", "episodes", ".lock"}:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and tidy episode stores.")
