@@ -85,27 +85,31 @@ def test_a_user_mistake_is_one_line_naming_it_and_exit_2(tmp_path, monkeypatch, 
 
 
 def test_operating_system_errors_are_one_line_naming_the_path(tmp_path, monkeypatch, capsys):
-    """Item 11: a file where a folder must be, a folder where a file must be, a place without
-    permission, a config that is not UTF-8."""
+    """Item 11: a file where a folder must be, a file where a store must be, a config that is not UTF-8."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "afile").write_text("x")
     (tmp_path / "binary.toml").write_bytes(b"\xff\xfe\x00seed = 1\n")
-    locked = tmp_path / "locked"
-    locked.mkdir()
-    locked.chmod(0o500)
     cases = [(("collect", "--out", str(tmp_path / "afile" / "store"), "--episodes", "1"), "afile"),
              (("demo", str(tmp_path / "run"), "--config", str(tmp_path / "binary.toml")), "not a UTF-8 text file"),
              (("data", "info", str(tmp_path / "afile")), "afile")]
-    if os.geteuid() != 0:  # root writes anywhere
-        cases.append((("collect", "--out", str(locked / "store"), "--episodes", "1"), "Permission denied"))
+    for args, words in cases:
+        code, stderr = _main(monkeypatch, capsys, *args)
+        assert code == 2, (args, stderr)
+        assert stderr.startswith("error: ") and words in stderr, (args, stderr)
+        assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes anywhere: no permission to deny")
+def test_a_place_without_permission_is_one_line(tmp_path, monkeypatch, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
     try:
-        for args, words in cases:
-            code, stderr = _main(monkeypatch, capsys, *args)
-            assert code == 2, (args, stderr)
-            assert stderr.startswith("error: ") and words in stderr, (args, stderr)
-            assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+        code, stderr = _main(monkeypatch, capsys, "collect", "--out", str(locked / "store"), "--episodes", "1")
     finally:
         locked.chmod(0o700)
+    assert code == 2 and stderr.startswith("error: ") and "Permission denied" in stderr, stderr
+    assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr
 
 
 def test_a_collection_that_fails_at_once_leaves_no_empty_store(tmp_path, monkeypatch, capsys):
