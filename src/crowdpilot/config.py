@@ -103,3 +103,18 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "") -> T:
         return _build(cls, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
+
+
+def first_difference(have: Any, want: Any, where: str = "config") -> str:
+    """The first place where two JSON-like values differ, as "where: <have> there, <want> now" (a
+    recorded setting against the one asked for now; nested dicts walked key by key)."""
+    if isinstance(have, dict) and isinstance(want, dict):
+        for k in sorted(set(have) | set(want)):
+            if have.get(k) != want.get(k):
+                return first_difference(have.get(k), want.get(k), f"{where}.{k}")
+    return f"{where}: {_short(have)} there, {_short(want)} now"
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdpilot import library_versions
-from crowdpilot.config import from_mapping, require
+from crowdpilot.config import first_difference, from_mapping, require
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
 from crowdpilot.evaluation.protocol import EXPERT, SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
@@ -244,7 +244,7 @@ class Run:
                                f"this crowdpilot reads {FORMAT_VERSION}")
             recorded = _with_defaults(info.get("config"), self.path)
             if recorded != config:
-                key = _first_difference(recorded, config)
+                key = first_difference(recorded, config)
                 raise RunError(f"{self.path}: made with another configuration ({key}); "
                                f"pass the same --config or choose another run directory")
             if "world" not in info:
@@ -253,7 +253,7 @@ class Run:
                                f"choose another run directory")
             recorded_world = _world_with_defaults(info["world"], self.path)
             if recorded_world != world:
-                key = _first_difference(recorded_world, world, "world")
+                key = first_difference(recorded_world, world, "world")
                 raise RunError(f"{self.path}: made in another world ({key}); a region file or the scenario "
                                f"rules changed since: restore them or choose another run directory")
             self.info = info
@@ -327,19 +327,6 @@ def open_run(root: str | Path) -> Run:
     except (json.JSONDecodeError, KeyError) as exc:
         raise RunError(f"{path}: damaged ({exc})") from None
     return Run(root, from_mapping(ExperimentConfig, config, source=str(path)))
-
-
-def _first_difference(a: Any, b: Any, where: str = "config") -> str:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            if a.get(k) != b.get(k):
-                return _first_difference(a.get(k), b.get(k), f"{where}.{k}")
-    return f"{where}: {_short(a)} there, {_short(b)} now"
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 Log = Callable[[str], None]

@@ -40,10 +40,10 @@ def test_collect_records_expert_frames_and_resumes(tmp_path):
     from crowdpilot.errors import ConfigError
 
     crowd = WorldConfig(scenario=ScenarioConfig(n_background=5))
-    with pytest.raises(ConfigError, match=r"episode ep-000000 \(crossing, seed 5\) was collected with "
-                                          r"world.scenario.n_background=2, not 5"):
+    with pytest.raises(ConfigError, match=r"episode ep-000000 \(crossing, seed 5\) was collected in another "
+                                          r"setting \(world.scenario.n_background: 2 there, 5 now\)"):
         collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 4, seed=5, world=crowd)
-    with pytest.raises(ConfigError, match=r"regions=\['test-1'\], not \['test-2'\]"):
+    with pytest.raises(ConfigError, match=r"regions: \['test-1'\] there, \['test-2'\] now"):
         collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-2"], 4, seed=5, world=world)
     assert summarize(store)["episodes"] == 3
     # a count no store could hold is refused before any job is made

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crowdpilot.config import require
+from crowdpilot.config import first_difference, require
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import ConfigError
@@ -77,15 +77,6 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
         **{k: final[k] for k in ("region", "outcome", "metrics")}, "targets": targets}
 
 
-def _first_difference(have, want, where: str) -> str:
-    """The first place where two JSON values differ, as "where=have, not want"."""
-    if isinstance(have, dict) and isinstance(want, dict):
-        for k in sorted(set(have) | set(want)):
-            if have.get(k) != want.get(k):
-                return _first_difference(have.get(k), want.get(k), f"{where}.{k}")
-    return f"{where}={have!r}, not {want!r}"
-
-
 def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
                    seed: int = 0, world: WorldConfig = WorldConfig(), camera: CameraRig | None = None,
                    on_frame: Callable[[], None] | None = None, backend: Backend = Backend(kind="serial"),
@@ -122,9 +113,9 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
         ep, meta = there
         for field, want in setting.items():
             if field in meta and meta[field] != want:  # episodes of older stores do not say: not checked
-                raise ConfigError(f"{store.root}: episode {ep} ({scenario}, seed {seed + k}) was collected with "
-                                  f"{_first_difference(meta[field], want, field)}; a resume must ask for the same "
-                                  "(or collect into another store)")
+                raise ConfigError(f"{store.root}: episode {ep} ({scenario}, seed {seed + k}) was collected in "
+                                  f"another setting ({first_difference(meta[field], want, field)}); a resume must "
+                                  "ask for the same (or collect into another store)")
     new_ids: list[str] = []
     pending: dict[int, tuple] = {}
 

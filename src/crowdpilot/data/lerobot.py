@@ -202,7 +202,7 @@ class _VideoConcat:
                              f"{n_frames}")
         start = self._frames / self.fps
         self._frames += n_frames
-        self.files.size = source.stat().st_size + self.files.size
+        self.files.size += source.stat().st_size
         return self.files.chunk, self.files.file, start, self._frames / self.fps
 
     def close(self) -> None:

@@ -153,19 +153,18 @@ def batch_loss(model: HierarchicalPolicy, feats: torch.Tensor, subtask: torch.Te
     total = weight.sum() if weight_total is None else torch.tensor(weight_total)
     loss = (weight * per_sample).sum() / total.clamp_min(1e-9)
     with torch.no_grad():
+        steer_right = (s_logp.argmax(-1) == steer_target.argmax(-1)) & has_action
+        speed_right = (v_logp.argmax(-1) == speed_target.argmax(-1)) & has_action
         stats = {
             "n_state": n_state, "state_loss": state_sum,
             "n": len(subtask), "n_action": int(has_action.sum()), "n_meta": float(meta_w.sum()),
             "meta_ce": float((meta_w * meta_ce).sum()), "action_ce": float(action_ce[has_action].sum()),
             "meta_correct": float((meta_w * (meta.argmax(-1) == subtask)).sum()),
-            "steer_correct": int(((s_logp.argmax(-1) == steer_target.argmax(-1)) & has_action).sum()),
-            "speed_correct": int(((v_logp.argmax(-1) == speed_target.argmax(-1)) & has_action).sum()),
+            "steer_correct": int(steer_right.sum()), "speed_correct": int(speed_right.sum()),
             # per sub-task head (for TensorBoard): targets, and right steering and speed bins
             "head_n": torch.bincount(subtask[has_action], minlength=N_TASKS),
-            "head_steer": torch.bincount(subtask[has_action & (s_logp.argmax(-1) == steer_target.argmax(-1))],
-                                         minlength=N_TASKS),
-            "head_speed": torch.bincount(subtask[has_action & (v_logp.argmax(-1) == speed_target.argmax(-1))],
-                                         minlength=N_TASKS),
+            "head_steer": torch.bincount(subtask[steer_right], minlength=N_TASKS),
+            "head_speed": torch.bincount(subtask[speed_right], minlength=N_TASKS),
         }
     return loss, stats
 
@@ -329,13 +328,62 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
     rank, size = process_group()
     board = _board(out) if rank == 0 else None
     try:
-        _epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw_np, steps, n,
-                log_path, steer_t, speed_t, has_action, meta_w, board)
+        step = TrainStep(model, cfg.state_weight > 0)
+        if size > 1:
+            if torch.cuda.is_available():  # batch-norm statistics over the whole batch; gloo on CPUs has no such op
+                step = torch.nn.SyncBatchNorm.convert_sync_batchnorm(step)
+            step = torch.nn.parallel.DistributedDataParallel(step)
+        for epoch in range(start, cfg.epochs):
+            torch.manual_seed(cfg.seed * 1000 + epoch)
+            order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)  # the same on every process
+            model.train()
+            totals: dict[str, float] = {}
+            t0 = time.perf_counter()
+            for b in range(steps):
+                batch = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+                idx = batch[rank::size]  # this process's share of the batch
+                for group in opt.param_groups:
+                    group["lr"] = learning_rate(cfg, epoch * steps + b, cfg.epochs * steps)
+                # bf16: the trunk's convolutions take NHWC bfloat16 as it is (learning.conv_grad), one copy here
+                feats = (samples.features[idx].to(torch.bfloat16, memory_format=torch.channels_last) if cfg.bf16
+                         else samples.features[idx].float())
+                # the loss of a share is its part of the batch's weighted mean, times the processes (whose
+                # gradients DistributedDataParallel averages): the step of one process on the whole batch
+                whole = float(samples.weight[batch].sum()) / size if size > 1 else None
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                    loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx],
+                                             speed_t[idx], has_action[idx], samples.weight[idx], meta_w[idx],
+                                             samples.targets[idx], cfg.state_weight, step, whole)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                for k, v in stats.items():
+                    totals[k] = totals.get(k, 0) + v
+                if board is not None and b % BOARD_EVERY == 0:
+                    board.add_scalar("train/loss", float(loss.detach()), epoch * steps + b)
+                    board.add_scalar("train/learning_rate", opt.param_groups[0]["lr"], epoch * steps + b)
+                if on_batch:
+                    on_batch(epoch, b)
+            if size > 1:
+                totals = _sum_over_processes(totals)
+            rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
+            complete = epoch + 1 == cfg.epochs
+            if complete:
+                model.meta_offset.copy_(meta_prior_offset(samples.subtask, meta_w, cfg, draw_np))
+            if rank != 0:
+                continue  # the first process writes the log and the checkpoint
+            _write_log(log_path, rows)
+            if board is not None:
+                _board_epoch(board, rows[-1], totals, (epoch + 1) * steps)
+            save_checkpoint(out, model, dataset_fingerprint,
+                            training={"epoch": epoch + 1, "complete": complete, "log": rows,
+                                      "config": asdict(cfg), "samples": n, **({"processes": size} if size > 1 else {})},
+                            optimizer=None if complete else opt.state_dict())  # a finished run needs no resume state
     finally:
         if board is not None:
             board.close()
-        if size > 1:
-            torch.distributed.barrier()  # the last checkpoint is written before any process goes on
+    if size > 1:  # not on an error: a process that failed would leave the others waiting here
+        torch.distributed.barrier()  # the last checkpoint is written before any process goes on
 
 
 def process_group() -> tuple[int, int]:
@@ -396,64 +444,6 @@ def _board_epoch(board, row: dict, totals: dict, step: int) -> None:
             board.add_scalar(f"accuracy_{g.slug}/steer", float(totals["head_steer"][g] / n[g]), step)
             board.add_scalar(f"accuracy_{g.slug}/speed", float(totals["head_speed"][g] / n[g]), step)
     board.flush()
-
-
-def _epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw_np, steps, n, log_path,
-            steer_t, speed_t, has_action, meta_w, board) -> None:
-    """Epochs ``start``..``cfg.epochs`` of :func:`train_bc`, each saved (checkpoint, CSV row, and
-    with ``board`` its TensorBoard figures) as it ends."""
-    rank, size = process_group()
-    step = TrainStep(model, cfg.state_weight > 0)
-    if size > 1:
-        if torch.cuda.is_available():  # batch-norm statistics over the whole batch; gloo on CPUs has no such op
-            step = torch.nn.SyncBatchNorm.convert_sync_batchnorm(step)
-        step = torch.nn.parallel.DistributedDataParallel(step)
-    for epoch in range(start, cfg.epochs):
-        torch.manual_seed(cfg.seed * 1000 + epoch)
-        order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)  # the same on every process
-        model.train()
-        totals: dict[str, float] = {}
-        t0 = time.perf_counter()
-        for b in range(steps):
-            batch = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
-            idx = batch[rank::size]  # this process's share of the batch
-            for group in opt.param_groups:
-                group["lr"] = learning_rate(cfg, epoch * steps + b, cfg.epochs * steps)
-            # bf16: the trunk's convolutions take NHWC bfloat16 as it is (learning.conv_grad), one copy here
-            feats = (samples.features[idx].to(torch.bfloat16, memory_format=torch.channels_last) if cfg.bf16
-                     else samples.features[idx].float())
-            # the loss of a share is its part of the batch's weighted mean, times the processes (whose
-            # gradients DistributedDataParallel averages): the step of one process on the whole batch
-            whole = float(samples.weight[batch].sum()) / size if size > 1 else None
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx],
-                                         speed_t[idx], has_action[idx], samples.weight[idx], meta_w[idx],
-                                         samples.targets[idx], cfg.state_weight, step, whole)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            for k, v in stats.items():
-                totals[k] = totals.get(k, 0) + v
-            if board is not None and b % BOARD_EVERY == 0:
-                board.add_scalar("train/loss", float(loss.detach()), epoch * steps + b)
-                board.add_scalar("train/learning_rate", opt.param_groups[0]["lr"], epoch * steps + b)
-            if on_batch:
-                on_batch(epoch, b)
-        if size > 1:
-            totals = _sum_over_processes(totals)
-        rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
-        complete = epoch + 1 == cfg.epochs
-        if complete:
-            model.meta_offset.copy_(meta_prior_offset(samples.subtask, meta_w, cfg, draw_np))
-        if rank != 0:
-            continue  # the first process writes the log and the checkpoint
-        _write_log(log_path, rows)
-        if board is not None:
-            _board_epoch(board, rows[-1], totals, (epoch + 1) * steps)
-        save_checkpoint(out, model, dataset_fingerprint,
-                        training={"epoch": epoch + 1, "complete": complete, "log": rows,
-                                  "config": asdict(cfg), "samples": n, **({"processes": size} if size > 1 else {})},
-                        optimizer=None if complete else opt.state_dict())  # a finished run needs no resume state
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
