@@ -52,6 +52,16 @@ class ChannelCalibration:
         f = min(max(fraction, -1.0), 1.0) * (-1.0 if self.reversed else 1.0)
         return self.neutral_us + f * ((self.max_us - self.neutral_us) if f >= 0 else (self.neutral_us - self.min_us))
 
+    def fraction_of(self, us: float) -> float:
+        """The inverse of :meth:`at`: where pulse ``us`` (microseconds) lies from neutral towards the
+        limits, -1..1 (clipped; 0 when it is not a finite number)."""
+        if not math.isfinite(us):
+            return 0.0
+        us = self.clip(us)
+        f = (us - self.neutral_us) / ((self.max_us - self.neutral_us) if us >= self.neutral_us
+                                      else (self.neutral_us - self.min_us))
+        return -f if self.reversed else f
+
 
 @dataclass(frozen=True)
 class CarCalibration:
@@ -90,6 +100,17 @@ class CarCalibration:
         t = self.throttle
         fraction = min(max(speed_mps / self.max_speed_mps, 0.0), 1.0)  # forward only
         return steer, self.throttle_clip(t.neutral_us + fraction * (self.cap_us - t.neutral_us))
+
+    def action_of(self, steer_us: float, throttle_us: float) -> tuple[float, float]:
+        """The inverse of :meth:`pulses`: (steering degrees, forward speed m/s) for a pair of pulses,
+        such as a transmitter's; the speed is 0 at or behind neutral and ``max_speed_mps`` at or
+        past the cap."""
+        steer_deg = self.steering.fraction_of(steer_us) * self.max_steer_deg
+        if not math.isfinite(throttle_us):
+            return steer_deg, 0.0
+        t = self.throttle
+        fraction = (throttle_us - t.neutral_us) / (self.cap_us - t.neutral_us)  # the cap's sign follows reversed
+        return steer_deg, min(max(fraction, 0.0), 1.0) * self.max_speed_mps
 
     @property
     def neutral(self) -> tuple[float, float]:
