@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import pytest
 
+from crowdpilot.errors import CrowdpilotError
 from crowdpilot.robot.bridge import (
     QUERY_LINE,
     BadLine,
@@ -35,6 +36,7 @@ from crowdpilot.robot.bridge import (
     parse_line,
 )
 from crowdpilot.robot.calibration import CarCalibration, ChannelCalibration
+from crowdpilot.robot.failsafe import neutral_on_exit
 
 pytest.importorskip("serial")  # the robot extra (in dev)
 
@@ -523,7 +525,9 @@ def test_a_stick_deflected_in_auto_takes_over_and_hands_back_after_500_ms_centre
 PROGRAM = """
 import sys, time
 from crowdpilot.robot.bridge import Bridge
+from crowdpilot.errors import CrowdpilotError
 from crowdpilot.robot.calibration import CarCalibration, ChannelCalibration
+from crowdpilot.robot.failsafe import neutral_on_exit
 from crowdpilot.robot.failsafe import neutral_on_exit
 
 cal = CarCalibration(steering=ChannelCalibration(channel=0, min_us=1100, neutral_us=1500, max_us=1900),
@@ -648,3 +652,95 @@ def test_opening_names_the_port_and_the_limits_that_disagree(board, tmp_path):
     finally:
         os.close(slave)
         os.close(master)
+
+
+# -- the host's side of the failsafe ------------------------------------------------------------
+def test_the_transmitters_pulses_map_back_through_the_calibration():
+    reversed_cal = CarCalibration(steering=ChannelCalibration(channel=0, reversed=True),
+                                  throttle=ChannelCalibration(channel=1, reversed=True), cap_us=1250.0)
+    for cal in (CAL, reversed_cal):
+        for steer_deg, speed_mps in [(0.0, 0.0), (25.0, 0.75), (-50.0, 1.5), (10.0, 0.1)]:
+            assert cal.action_of(*cal.pulses(steer_deg, speed_mps)) == pytest.approx((steer_deg, speed_mps))
+    assert CAL.action_of(1000, 1000) == (-50.0, 0.0)  # past the limit: its end; braking: 0 m/s
+    assert CAL.action_of(2000, 1900) == (50.0, 1.5)  # past the cap: the top speed
+    assert CAL.action_of(math.nan, math.inf) == (0.0, 0.0)
+    assert reversed_cal.action_of(1000, 1100) == (50.0, 1.5)
+
+
+class Actuator:
+    def __init__(self, fails: bool = False):
+        self.neutrals, self.fails = 0, fails
+
+    def neutral(self) -> None:
+        if self.fails:
+            raise OSError("port gone")
+        self.neutrals += 1
+
+
+def test_neutral_on_exit_on_an_exception_and_a_signal_and_gives_the_handlers_back(capsys):
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    dead, alive = Actuator(fails=True), Actuator()
+    with pytest.raises(RuntimeError, match="policy"), neutral_on_exit(dead, alive):
+        raise RuntimeError("policy crashed")
+    assert alive.neutrals == 1  # the dead port did not keep the other from its neutral
+    assert "could not command neutral on Actuator: port gone" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop, neutral_on_exit(alive):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1.0)  # the handler interrupts this
+    assert stop.value.code == 143 and alive.neutrals == 3  # in the handler, then leaving the block
+    assert {s: signal.getsignal(s) for s in before} == before
+    failed: list[BaseException] = []
+
+    def elsewhere() -> None:
+        try:
+            with neutral_on_exit(alive):
+                pass
+        except CrowdpilotError as exc:
+            failed.append(exc)
+
+    thread = threading.Thread(target=elsewhere)
+    thread.start()
+    thread.join()
+    assert "only be installed from the main thread" in str(failed[0])
+
+
+# -- the sketch itself ---------------------------------------------------------------------------
+ARDUINO_AVR = Path("/usr/share/arduino/hardware/arduino/avr")  # Debian's arduino-core-avr
+CORE_SOURCES = ("main.cpp", "wiring.c", "wiring_digital.c", "hooks.c", "HardwareSerial.cpp", "HardwareSerial0.cpp",
+                "Print.cpp", "abi.cpp", "new.cpp")
+
+
+def test_the_sketch_builds_for_an_uno_and_fits(tmp_path):
+    """The .ino and the core, compiled and linked for an ATmega328P as the Arduino IDE does (with the
+    Arduino core's own sources), within the Uno's 32256 bytes of flash and with room for the stack."""
+    gcc, gxx, size = (shutil.which(t) for t in ("avr-gcc", "avr-g++", "avr-size"))
+    if not (gcc and gxx and size and (ARDUINO_AVR / "cores" / "arduino" / "Arduino.h").exists()):
+        pytest.skip("the AVR compiler or the Arduino core is not installed "
+                    "(apt-get install gcc-avr avr-libc arduino-core-avr)")
+    sketch = FIRMWARE / "crowdpilot_bridge"
+    flags = ["-mmcu=atmega328p", "-DF_CPU=16000000L", "-DARDUINO=10807", "-DARDUINO_AVR_UNO", "-DARDUINO_ARCH_AVR",
+             f"-I{ARDUINO_AVR / 'cores' / 'arduino'}", f"-I{ARDUINO_AVR / 'variants' / 'standard'}", f"-I{sketch}",
+             "-Os", "-ffunction-sections", "-fdata-sections", "-flto"]
+    cxx = ["-std=gnu++11", "-fno-exceptions", "-fno-threadsafe-statics"]
+    # what the Arduino builder makes of an .ino: Arduino.h first, line numbers kept
+    (tmp_path / "sketch.cpp").write_text('#include <Arduino.h>\n#line 1 "crowdpilot_bridge.ino"\n'
+                                         + (sketch / "crowdpilot_bridge.ino").read_text())
+    jobs = [[gxx, *cxx, "-Wall", "-Wextra", "-Werror", str(tmp_path / "sketch.cpp")],
+            [gxx, *cxx, "-Wall", "-Wextra", "-Werror", str(sketch / "bridge_core.cpp")]]
+    for name in CORE_SOURCES:
+        source = ARDUINO_AVR / "cores" / "arduino" / name
+        c_source = name.endswith(".c")
+        jobs.append([gcc, "-std=gnu11", str(source)] if c_source else [gxx, *cxx, "-fpermissive", str(source)])
+    objects = []
+    for i, job in enumerate(jobs):
+        objects.append(str(tmp_path / f"{i}.o"))
+        done = subprocess.run([*job[:1], "-c", *flags, *job[1:], "-o", objects[-1]], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+    elf = tmp_path / "crowdpilot_bridge.elf"
+    done = subprocess.run([gcc, *flags, "-Wl,--gc-sections", "-fuse-linker-plugin", *objects, "-o", str(elf)],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    text, data, bss = map(int, subprocess.run([size, str(elf)], capture_output=True, text=True,
+                                              check=True).stdout.splitlines()[1].split()[:3])
+    assert text + data <= 32256  # the Uno's flash less its bootloader
+    assert data + bss <= 2048 - 512, data + bss  # half a kilobyte of the 2 KB left for the stack

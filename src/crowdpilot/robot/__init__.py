@@ -1,6 +1,8 @@
 """The real car: actuator calibration and drivers (the hardware libraries are the ``robot`` extra).
 
-So far: the pulse calibration (:mod:`crowdpilot.robot.calibration`) and the Pololu Maestro driver
-(:mod:`crowdpilot.robot.maestro`). The Arduino bridge, cameras, ``crowdpilot drive`` and the
-intervening human expert are not written yet (issue 26).
+So far: the pulse calibration (:mod:`crowdpilot.robot.calibration`), the Pololu Maestro driver
+(:mod:`crowdpilot.robot.maestro`), the Arduino bridge's host driver (:mod:`crowdpilot.robot.bridge`;
+its firmware is ``firmware/crowdpilot_bridge``) and neutral on every way out
+(:mod:`crowdpilot.robot.failsafe`). Cameras, ``crowdpilot drive`` and the intervening human expert
+are not written yet (issue 26).
 """
