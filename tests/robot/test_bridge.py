@@ -295,9 +295,9 @@ def test_checksum_errors_are_rejected_by_the_board_and_counted_by_the_host(board
     assert board.outs()[-1][1:4] == ("A", 1600, 1600)
     # the host counts the board's lines that fail their checksum, and keeps reading
     with open_bridge(board) as bridge:
-        report = frame("R,A,1500,1500,1900,1600,1600,00,5")
+        report = frame("R,A,1500,1500,1900,1600,1600,00,77")  # a seq of its own: no report of the board's
         board.send("noise " + with_checksum(report, crc8(report[:-4]) ^ 0x80).hex() + report.hex())
-        wait_report(bridge, lambda r: r.seq == 5, "the good report after the bad one")
+        wait_report(bridge, lambda r: r.seq == 77, "the good report after the bad one")
         assert bridge.counts.bad_checksum == 1 and bridge.counts.malformed == 0
 
 

@@ -247,7 +247,7 @@ class Bridge:
         self.clock = clock
         self.last_us: tuple[int, int] | None = None  # the last (steering, throttle) sent
         self._write_lock = threading.RLock()  # re-entrant: a signal handler may command neutral mid-command
-        self._state = threading.Condition()
+        self._state = threading.Condition(threading.RLock())  # re-entrant too, for the same reason
         self._counts = LineCounts()
         self._latest: BridgeReport | None = None
         self._status: BridgeStatus | None = None
