@@ -28,7 +28,7 @@ def test_sim_writes_a_video_and_prints_metrics(tmp_path):
     (("sim", "--scenario", "crossin"), "error: unknown scenario 'crossin'"),
     (("sim", "--region", "nowhere"), "error: unknown region 'nowhere'"),
     (("sim", "--width", "0"), "error: camera.width=0"),
-    (("sim", "--pedestrians", "50"), "error: scenario.n_background=50"),
+    (("sim", "--pedestrians", "50"), "error: --pedestrians 50: within 0..20"),
     (("sim", "--out", "video.avi"), "error: --out video.avi"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message):

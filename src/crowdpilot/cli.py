@@ -34,6 +34,16 @@ def _check_finite(option: str, value: float) -> None:
         raise CrowdpilotError(f"{option} {value}: expected a finite number")
 
 
+def _world(pedestrians: int):
+    """The world of a command's ``--pedestrians`` (a range error names the option, not the config field)."""
+    from crowdpilot.sim.scenarios import MAX_BACKGROUND, ScenarioConfig
+    from crowdpilot.sim.world import WorldConfig
+
+    if not 0 <= pedestrians <= MAX_BACKGROUND:
+        raise CrowdpilotError(f"--pedestrians {pedestrians}: within 0..{MAX_BACKGROUND}")
+    return WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+
+
 def _names(option: str, value: str) -> list[str]:
     """The comma-separated names of an option; at least one."""
     names = [n.strip() for n in value.split(",") if n.strip()]
@@ -58,11 +68,9 @@ def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrian
     from crowdpilot.expert import ScriptedExpert
     from crowdpilot.expert.rollout import expert_episode
     from crowdpilot.sim.env import CampusEnv
-    from crowdpilot.sim.scenarios import ScenarioConfig
     from crowdpilot.sim.scene import CameraRig
-    from crowdpilot.sim.world import WorldConfig
 
-    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    world = _world(pedestrians)
     rig = CameraRig(width=width, height=height)
     env = CampusEnv(scenario=scenario, region=region, render_cameras=cameras, camera=rig, world=world)
     expert = ScriptedExpert(car=world.car, scenario=world.scenario)
@@ -160,9 +168,8 @@ def collect(
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.expert.noise import SteeringNoise
     from crowdpilot.sim.env import resolve_regions
-    from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+    from crowdpilot.sim.scenarios import Scenario
     from crowdpilot.sim.scene import CameraRig
-    from crowdpilot.sim.world import WorldConfig
 
     if not 1 <= episodes <= MAX_EPISODES:
         raise CrowdpilotError(f"--episodes {episodes}: within 1..{MAX_EPISODES:,}")
@@ -171,7 +178,7 @@ def collect(
     noise = SteeringNoise(rate_per_s=noise_rate)
     chosen = [Scenario.parse(name) for name in _names("--scenarios", scenarios)]
     region_list = resolve_regions(_names("--regions", regions))
-    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    world = _world(pedestrians)
     rig = CameraRig(width=width, height=height)
     made = not out.exists()
     store = EpisodeStore.create(out, rig.width, rig.height)
@@ -311,13 +318,14 @@ def train(
     train_cfg = TrainConfig(epochs=epochs, seed=seed, one_hot=one_hot)
     augment = AugmentConfig(side_cameras=side_cameras, flip=flip)
     model = new_policy(policy_cfg, seed)
-    if weights is None:
-        err.print(f"no pretrained weights: {backbone} trains from scratch (pass --weights imagenet or a file)")
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
                TimeElapsedColumn())
     with Progress(*columns, console=err, transient=True, disable=rank != 0) as progress:
         task = progress.add_task("verifying the episodes (SHA-256)", total=len(episodes))
         store.verify_episodes(episodes, on_episode=lambda: progress.advance(task))
+        if weights is None and rank == 0:  # after the checks, so a refusal is the only line
+            progress.console.print(f"no pretrained weights: {backbone} trains from scratch (pass --weights imagenet "
+                                   "or a file)")
         task = progress.add_task("decoding and augmenting", total=len(episodes))
         samples = cache_samples(store, episodes, model, augment, seed=seed, lazy=True,
                                 on_episode=lambda: progress.advance(task))
@@ -357,17 +365,16 @@ def dagger(
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.learning.bc import TrainConfig
     from crowdpilot.learning.dagger import DaggerConfig, run_dagger
-    from crowdpilot.sim.scenarios import ScenarioConfig
-    from crowdpilot.sim.world import WorldConfig
 
     if method == "bc":
         raise CrowdpilotError("--method bc: behaviour cloning at equal labels needs LfI's budget; "
                               "run it with `crowdpilot baselines RUN`")
+    world = _world(pedestrians)
     cfg = DaggerConfig(method=method, iterations=iterations, episodes_per_iteration=episodes,
                        seconds_per_iteration=seconds, backtrack_length=backtrack_length, weight=weight,
                        takeover=takeover, train=TrainConfig(epochs=epochs))
     store = EpisodeStore.open(data)
-    stats = run_dagger(store, init, out, cfg, WorldConfig(scenario=ScenarioConfig(n_background=pedestrians)),
+    stats = run_dagger(store, init, out, cfg, world,
                        log=lambda line: err.print(line, markup=False, highlight=False),
                        backend=_backend(workers, ray))
     table = Table("iteration", "episodes", "interventions", "added to D_h", "added to D_g (per sub-task)",
@@ -391,15 +398,14 @@ def evaluate_cmd(
     from crowdpilot.evaluation.closed_loop import evaluate
     from crowdpilot.policy.checkpoint import load_checkpoint
     from crowdpilot.sim.env import resolve_regions
-    from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
-    from crowdpilot.sim.world import WorldConfig
+    from crowdpilot.sim.scenarios import Scenario
 
     if episodes < 1:
         raise CrowdpilotError(f"--episodes {episodes}: must be at least 1")
     chosen = [Scenario.parse(n) for n in _names("--scenarios", scenarios)]
     split_names = _names("--splits", splits)
+    world = _world(pedestrians)
     model, _ = load_checkpoint(checkpoint)
-    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
     table = Table("split", "scenario", "success", "outcomes", "meta agreement")
     for split in split_names:
         regions = resolve_regions(split)
@@ -464,16 +470,14 @@ def pretrain(
     ImageNet weights); use the file as [policy] weights."""
     from crowdpilot.learning.pretrain import PretrainConfig, check_pretrainable, collect_parts, pretrain_stem
     from crowdpilot.policy.model import PolicyConfig
-    from crowdpilot.sim.scenarios import ScenarioConfig
     from crowdpilot.sim.scene import CameraRig
-    from crowdpilot.sim.world import WorldConfig
 
     _check_seed(seed)
     cfg = PretrainConfig(episodes=episodes, every=every, steps=steps, seed=seed, held_out=min(4, episodes // 10))
     policy = PolicyConfig(backbone=backbone, freeze_until=freeze_until, image_height=height, image_width=width,
                           crop_top=crop_top)
     check_pretrainable(policy)  # before minutes of driving
-    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    world = _world(pedestrians)
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
                TimeElapsedColumn())
     with Progress(*columns, console=err, transient=True) as progress:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -77,12 +78,34 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
+def _at(where: str, message: str) -> str:
+    """``message`` said at ``where`` (a dotted place in the config; empty at the top)."""
+    return f"{where}: {message}" if where else message
+
+
+def _placed(where: str, fields: Mapping[str, Any], message: str) -> str:
+    """A ``__post_init__`` message of the dataclass at ``where`` with its field's full dotted name.
+
+    A dataclass names its own fields under its usual prefix (``train.epochs``, ``layout.surface``)
+    or none (``split``); nested as ``bc`` or ``dagger.train`` the field is ``bc.epochs`` or
+    ``dagger.train.epochs``, and saying the place twice (``layout: layout.surface``) helps nobody.
+    """
+    head = re.match(r"(?:[A-Za-z_]\w*\.)?([A-Za-z_]\w*)(?=[=:\[ ]|$)", message)
+    if where and head and head.group(1) in fields:
+        return f"{where}.{message[len(head.group(0)) - len(head.group(1)):]}"
+    return _at(where, message)
+
+
 def _build(cls: type[T], data: Mapping[str, Any], where: str) -> T:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"{where}: unknown field {unknown[0]!r} (known: {', '.join(sorted(fields))})")
+        raise ConfigError(_at(where, f"unknown field {unknown[0]!r} (known: {', '.join(sorted(fields))})"))
+    required = [n for n, f in fields.items() if f.default is dataclasses.MISSING
+                and f.default_factory is dataclasses.MISSING and n not in data]
+    if required:
+        raise ConfigError(_at(where, f"no {required[0]!r} field (it has no default)"))
     kwargs = {}
     for name, value in data.items():
         field = f"{where}.{name}" if where else name
@@ -92,9 +115,7 @@ def _build(cls: type[T], data: Mapping[str, Any], where: str) -> T:
     try:
         return cls(**kwargs)
     except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
-    except TypeError as exc:  # a missing required field
-        raise ConfigError(f"{where}: {exc}") from None
+        raise ConfigError(_placed(where, fields, str(exc))) from None
 
 
 def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "") -> T:

@@ -496,7 +496,6 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
     stats (also written to ``out/iterations.json``). ``cache`` shares cached samples between runs on
     one store (the stem is frozen, so an episode's samples do not depend on the iteration)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     first = out / "policy-000.pt"
     if not first.exists():
         cfg_init = policy_config(read_checkpoint(init_checkpoint), init_checkpoint)  # a clear error if not one
@@ -504,6 +503,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         if size != held:
             raise CheckpointError(f"{init_checkpoint}: a policy of {size[0]}x{size[1]} images, and the store "
                                   f"{store.root} holds {held[0]}x{held[1]}; train the warm start on this store")
+        out.mkdir(parents=True, exist_ok=True)  # only once the warm start is known good: a refusal leaves nothing
         copy_checkpoint(init_checkpoint, first)
     model, _ = load_checkpoint(first)
     cache = {} if cache is None else cache

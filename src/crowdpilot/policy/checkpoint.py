@@ -80,6 +80,9 @@ def copy_checkpoint(source: str | Path, path: str | Path) -> Path:
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a folder, not a checkpoint file (a run keeps its policies in "
+                              "files such as bc.pt and dagger/policy-001.pt)")
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint")
     try:

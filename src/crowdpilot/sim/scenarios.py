@@ -42,6 +42,7 @@ from crowdpilot.sim.crowd import PedestrianSpec, random_pedestrian
 from crowdpilot.sim.geometry import Route
 
 ACTIVE_AHEAD_M = 10.0
+MAX_BACKGROUND = 20  # background walkers a scenario may hold
 
 
 class Scenario(enum.StrEnum):
@@ -101,7 +102,8 @@ class ScenarioConfig:
                     self.recorded_crowd, f"a shipped recording ({', '.join(SHIPPED)}) or a trajectory file")
         require(0.0 < self.label_view_deg <= 360.0, "scenario.label_view_deg", self.label_view_deg,
                 "within 0..360 (0 excluded; 360: wherever the walker is)")
-        require(0 <= self.n_background <= 20, "scenario.n_background", self.n_background, "within 0..20")
+        require(0 <= self.n_background <= MAX_BACKGROUND, "scenario.n_background", self.n_background,
+                f"within 0..{MAX_BACKGROUND}")
         for name in ("background_aware_fraction", "confront_aware_probability"):
             require(0.0 <= getattr(self, name) <= 1.0, f"scenario.{name}", getattr(self, name), "within 0..1")
         require_positive(self, "scenario", ("confront_clearance_m", "cross_clearance_m", "follow_min_gap_m",
