@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -43,6 +42,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from crowdpilot.config import from_mapping
+    from crowdpilot.data.files import standard_json
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.drive.parallel import Backend
     from crowdpilot.evaluation.protocol import EXPERT, evaluate_policies
@@ -79,7 +79,7 @@ def main() -> None:
         samples = cache_episodes(store, demos, model, cfg.augment, cfg.dagger.seed, {})
         train_bc(model, samples, folder / "bc.pt", cfg.bc, store.fingerprint(demos))
         ev = evaluate_policies([(name, 0, str(folder / "bc.pt"))], folder, protocol, cfg.world, backend, clips=False)
-        (folder / "variant.json").write_text(json.dumps({"overrides": VARIANTS[name], "roads": ev["roads"],
+        (folder / "variant.json").write_text(standard_json({"overrides": VARIANTS[name], "roads": ev["roads"],
                                                          "layout_seed": protocol.layout_seed,
                                                          "seconds": time.perf_counter() - t0}, indent=1))
         records[name] = ev["attempts"]

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import time
 from pathlib import Path
 
@@ -53,12 +51,7 @@ def link_demonstrations(run_store, folder: Path):
         meta = run_store.meta(ep)
         if meta.get("source") != Source.EXPERT or meta.get("iteration", 0) != 0 or ep in have:
             continue
-        tmp = store.episodes_dir / f".link-{ep}"
-        tmp.mkdir(exist_ok=True)
-        for f in (run_store.episodes_dir / ep).iterdir():
-            if f.is_file() and not (tmp / f.name).exists():
-                os.link(f, tmp / f.name)
-        tmp.rename(store.episodes_dir / ep)  # whole, or not there
+        store.link(run_store, ep)
     return store
 
 
@@ -73,6 +66,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from crowdpilot.config import from_mapping
+    from crowdpilot.data.files import standard_json
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.drive.parallel import Backend
     from crowdpilot.errors import CrowdpilotError
@@ -128,7 +122,7 @@ def main() -> None:
                                    backend, clips=False)
             records[name][seed] = ev["attempts"]
             growth[name].append(stats)
-            (folder / "variant.json").write_text(json.dumps(
+            (folder / "variant.json").write_text(standard_json(
                 {"overrides": VARIANTS[name], "seed": seed, "roads": ev["roads"], "layout_seed": protocol.layout_seed,
                  "seconds": round(time.perf_counter() - t0, 1)}, indent=1))
 

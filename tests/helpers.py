@@ -67,3 +67,15 @@ def flip_byte(path, at: float = 0.5) -> None:
     data = bytearray(path.read_bytes())
     data[int(len(data) * at)] ^= 0xFF
     path.write_bytes(bytes(data))
+
+
+def as_written_before_seals(root) -> None:
+    """Make a store look written by a crowdpilot before seals: no content_sha256 or sealed_meta, and a
+    meta.json holding the ``Infinity`` Python's json wrote then."""
+    import json
+
+    for path in [root / "store.json", *sorted(root.glob("episodes/ep-*/meta.json"))]:
+        data = {k: v for k, v in json.loads(path.read_text()).items() if k not in ("content_sha256", "sealed_meta")}
+        if path.name == "meta.json":
+            data["metrics"] = {"min_surface_distance_m": float("inf")}
+        path.write_text(json.dumps(data, indent=1, sort_keys=True))

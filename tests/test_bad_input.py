@@ -138,6 +138,12 @@ def _no_episodes_folder(tmp):
     shutil.rmtree(_store(tmp).episodes_dir)
 
 
+def _older_store(tmp):
+    from helpers import as_written_before_seals
+
+    as_written_before_seals(_store(tmp).root)
+
+
 def _checkpoint(tmp, size=(32, 24)):
     from crowdpilot.policy.checkpoint import save_checkpoint
     from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
@@ -218,7 +224,8 @@ FILE_CASES = [
      "store.json: holds a list, not an object"),
     ("store without episodes/", _no_episodes_folder, ("data", "info", "{tmp}/store"), 2,
      "no episodes/ folder beside store.json; the store is damaged"),
-    # item 12: a folder is no checkpoint
+    # item 12: an older store's non-standard JSON (Infinity) is read as written; a folder is no checkpoint
+    ("Infinity in an older meta.json", _older_store, ("data", "info", "{tmp}/store"), 0, "2 episodes, 12 frames"),
     ("a folder as the checkpoint", _folder, ("eval", "{tmp}/ck"), 2, "ck: is a folder, not a checkpoint file"),
     ("a folder to export", _folder, ("export", "{tmp}/ck", "--out", "{tmp}/p.onnx"), 2,
      "ck: is a folder, not a checkpoint file"),

@@ -42,6 +42,7 @@ from typing import Any
 
 from crowdpilot import library_versions
 from crowdpilot.config import first_difference, from_mapping, require
+from crowdpilot.data.files import standard_json
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
 from crowdpilot.evaluation.protocol import EXPERT, SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
@@ -222,7 +223,7 @@ def _merged(base: dict, overrides: dict) -> dict:
 
 
 def _jsonable(obj: Any) -> Any:
-    return json.loads(json.dumps(obj, default=str))
+    return json.loads(standard_json(obj, default=str))
 
 
 class Run:
@@ -285,7 +286,7 @@ class Run:
 
     def _save(self) -> None:
         tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.info, indent=1))
+        tmp.write_text(standard_json(self.info, indent=1))
         tmp.replace(self.path)
 
     @property
@@ -443,7 +444,7 @@ def stage_dagger(ctx: Context) -> None:
     run = ctx.run
     stats = _run_method(ctx, "lfi", run.root / "dagger")
     growth = _dagger_growth(_store(run), stats) | {"meta_mistakes": _meta_mistakes(ctx, run.root / "dagger", "lfi")}
-    (run.root / "growth.json").write_text(json.dumps(growth, indent=1))
+    (run.root / "growth.json").write_text(standard_json(growth, indent=1))
 
 
 def _policies(folder: Path, iterations: int) -> list[tuple[str, int, str]]:
@@ -511,7 +512,7 @@ def evaluate_crowd(ctx: Context, recording: str) -> dict:
                        f"({json.loads((out / 'crowd.json').read_text()).get('recorded_crowd')!r}); "
                        "move it away or give the file another name")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "crowd.json").write_text(json.dumps(record, indent=1))
+    (out / "crowd.json").write_text(standard_json(record, indent=1))
     last = _policies(run.root / "dagger", cfg.dagger.iterations)[-1:]
     ev = evaluate_policies(last, out, protocol, world, ctx.backend, clips=False,
                            on_attempt=lambda d, n: ctx.progress(f"attempts among {name}", d, n))
@@ -580,7 +581,7 @@ def stage_baselines(ctx: Context) -> None:
         last = methods[name]["iterations"][-1]
         log(f"baselines: {name}: {last['cumulative_expert_labelled_frames']} expert-labelled frames, "
             + ", ".join(f"{s} {c['successes']}/{c['attempts']}" for s, c in last["success"].items()))
-    (run.root / "baselines.json").write_text(json.dumps({"format_version": 1, "methods": methods}, indent=1))
+    (run.root / "baselines.json").write_text(standard_json({"format_version": 1, "methods": methods}, indent=1))
 
 
 def stage_report(ctx: Context) -> None:

@@ -371,3 +371,101 @@ def test_a_file_changed_just_before_it_was_hashed_is_not_cached(tmp_path, monkey
     store.verify(ep)
     store.verify(ep)
     assert len(calls) == 2 * len(store.meta(ep)["files"])
+
+
+def _strict_json(path):
+    """Parse ``path`` as standard JSON: ``Infinity`` and ``NaN`` are refused, as strict readers do."""
+    def refuse(token):
+        raise ValueError(f"{path}: non-standard JSON {token}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_store_and_meta_json_are_standard_json_sealed_by_their_own_hash(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    with store.writer(source="expert", seed=0) as w:
+        w.add(episode_frames(1)[0], synthetic_images(0))
+        ep = w.commit(outcome="success", metrics={"min_surface_distance_m": float("inf"), "jerk": float("nan"),
+                                                  "time_s": 0.1})
+    meta = _strict_json(store.episodes_dir / ep / "meta.json")
+    assert meta["metrics"] == {"min_surface_distance_m": None, "jerk": None, "time_s": 0.1}  # no value: null
+    info = _strict_json(store.root / "store.json")
+    assert len(meta["content_sha256"]) == len(info["content_sha256"]) == 64 and info["sealed_meta"] is True
+    assert store.meta(ep)["metrics"]["min_surface_distance_m"] is None
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda m: {**m, "seed": m["seed"] + 10}, "contents changed since written (content_sha256)"),
+    (lambda m: {**m, "source": "dagger"}, "contents changed since written (content_sha256)"),
+    (lambda m: {k: v for k, v in m.items() if k != "content_sha256"}, "no content_sha256, which every file"),
+    (lambda m: {**m, "metrics": {}}, "contents changed since written (content_sha256)"),
+], ids=["seed", "source", "seal-removed", "metrics"])
+def test_a_value_changed_in_meta_json_is_a_corrupt_episode(tmp_path, edit, words):
+    """meta.json holds the hashes of the other files, and is itself checked: a changed seed or source
+    (which training reads) is named, never read."""
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    good, bad = write_episode(store, 2, 0), write_episode(store, 2, 1)
+    path = store.episodes_dir / bad / "meta.json"
+    path.write_text(json.dumps(edit(json.loads(path.read_text())), indent=3))
+    with pytest.raises(StoreError, match=re.escape(f"{bad}/meta.json: {words}") + f".*episode {bad} is corrupt"):
+        store.meta(bad)
+    assert store.meta(good)["seed"] == 0
+    info = summarize(store, skip_corrupt=True)
+    assert info["episodes"] == 1 and bad in info["corrupt"][0]
+
+
+def test_meta_json_laid_out_anew_with_the_same_content_is_good(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    ep = write_episode(store, 2, 0)
+    path = store.episodes_dir / ep / "meta.json"
+    meta = json.loads(path.read_text())
+    path.write_text(json.dumps(dict(reversed(meta.items())), indent=None, ensure_ascii=False))
+    assert store.verify(ep) == meta
+
+
+def test_a_value_changed_in_store_json_is_a_damaged_store(tmp_path):
+    root = tmp_path / "s"
+    write_episode(EpisodeStore.create(root, W, H), 2, 0)
+    original = json.loads((root / "store.json").read_text())
+    for body, words in (({**original, "fps": 20}, "contents changed since written (content_sha256)"),
+                        ({**original, "width": 65}, "contents changed since written (content_sha256)"),
+                        ({k: v for k, v in original.items() if k != "content_sha256"}, "no content_sha256"),
+                        ({k: v for k, v in original.items() if k != "sealed_meta"}, "contents changed since")):
+        (root / "store.json").write_text(json.dumps(body))
+        with pytest.raises(StoreError, match=re.escape(f"store.json: {words}") + ".*the store is damaged"):
+            EpisodeStore.open(root)
+    (root / "store.json").write_text(json.dumps(original, indent=4, sort_keys=False))  # another layout: the same
+    assert EpisodeStore.open(root).info == original
+
+
+def test_an_older_store_without_seals_reads_as_written(tmp_path):
+    from helpers import as_written_before_seals
+
+    root = tmp_path / "s"
+    store = EpisodeStore.create(root, W, H)
+    ep = write_episode(store, 3, 0)
+    as_written_before_seals(root)
+    assert "Infinity" in (root / "episodes" / ep / "meta.json").read_text()
+    old = EpisodeStore.open(root)
+    assert old.meta(ep)["metrics"]["min_surface_distance_m"] == float("inf")  # read tolerantly, as written
+    assert summarize(old)["episodes"] == 1
+    new = write_episode(old, 2, 1)  # an episode added now is sealed, and checked, in an older store too
+    path = root / "episodes" / new / "meta.json"
+    path.write_text(path.read_text().replace('"seed": 1', '"seed": 7'))
+    with pytest.raises(StoreError, match="contents changed since written"):
+        old.meta(new)
+
+
+def test_link_holds_another_stores_episode_sealed(tmp_path):
+    from helpers import as_written_before_seals
+
+    run = EpisodeStore.create(tmp_path / "run", W, H)
+    ep = write_episode(run, 3, 0)
+    as_written_before_seals(run.root)
+    run = EpisodeStore.open(run.root)
+    other = EpisodeStore.create(tmp_path / "other", W, H)
+    other.link(run, ep)
+    assert other.episode_ids() == [ep] and other.unfinished() == []
+    assert other.verify(ep)["metrics"]["min_surface_distance_m"] is None  # sealed as standard JSON
+    assert os.path.samefile(other.episodes_dir / ep / "left.mp4", run.episodes_dir / ep / "left.mp4")
+    assert np.array_equal(other.images(ep, "left"), run.images(ep, "left"))

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crowdpilot.config import first_difference, require
+from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import ConfigError
@@ -97,7 +98,7 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
     # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
     tag = dataclasses.asdict(noise) if noise.active else None
     # ... and in the same world: a resume with other regions or another crowd is refused, not skipped
-    setting = {"regions": list(regions), "world": json.loads(json.dumps(dataclasses.asdict(world)))}
+    setting = {"regions": list(regions), "world": json.loads(standard_json(dataclasses.asdict(world)))}
     done: dict[tuple, tuple[str, dict]] = {}
     for ep in store.episode_ids():
         m = store.meta(ep)

@@ -1,12 +1,23 @@
-"""Crash-safe file writes shared by the episode store, checkpoints and weights: a file replaced whole
-(written beside its target, flushed, renamed over it) or not at all."""
+"""Files the project writes: crash-safe writes shared by the episode store, checkpoints and weights (a
+file replaced whole, written beside its target, flushed and renamed over it, or not at all), and the
+standard JSON of every ``.json`` file.
+
+Standard JSON (RFC 8259) has no infinity and no NaN. Python's ``json`` writes them as ``Infinity``
+and ``NaN``, which other readers (``jq``, JavaScript, pandas' strict mode) refuse, so
+:func:`standard_json` writes such a float as ``null``: "no value" (``min_surface_distance_m`` of an
+episode in which nobody came near is ``null``, not ``Infinity``). Files written by earlier versions
+may hold ``Infinity`` or ``NaN``; the project's readers (Python's ``json``) read them as written.
+"""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import uuid
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def fsync_path(path: Path) -> None:
@@ -33,3 +44,20 @@ def write_atomically(path: str | Path, write: Callable[[Path], None]) -> Path:
         raise
     fsync_path(path.parent)  # the rename itself survives a power cut
     return path
+
+
+def finite_or_null(obj: Any) -> Any:
+    """``obj`` (JSON-like: dicts, lists, tuples, scalars) with every infinite or NaN float as None."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_or_null(v) for v in obj]
+    return obj
+
+
+def standard_json(obj: Any, **dumps: Any) -> str:
+    """``json.dumps`` of ``obj`` as standard JSON: non-finite floats as ``null`` (see the module's
+    docstring); ``dumps`` are ``json.dumps``'s options (indent, sort_keys...)."""
+    return json.dumps(finite_or_null(obj), allow_nan=False, **dumps)

@@ -36,6 +36,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import CAMERAS, EpisodeStore, StoreError
 from crowdpilot.labels import SubTask
 
@@ -333,13 +334,13 @@ def export_lerobot(store: EpisodeStore, out: str | Path, fps: int | None = None,
         _write_tasks(tmp / "meta" / "tasks.parquet")
         stats = {name: _stats(np.concatenate(parts)) for name, parts in columns.items()}
         stats |= {_video_key(c): _image_stats(pixels[c], index) for c in CAMERAS}
-        (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=1, allow_nan=False))
+        (tmp / "meta" / "stats.json").write_text(standard_json(stats, indent=1))
         info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
                 "total_frames": index, "total_tasks": len(SubTask), "chunks_size": CHUNK_SIZE,
                 "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB, "fps": rate,
                 "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH, "video_path": VIDEO_PATH,
                 "features": features}
-        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+        (tmp / "meta" / "info.json").write_text(standard_json(info, indent=4))
         video_files = sum(v.written for v in videos.values())
         os.rename(tmp, out)
     except BaseException:

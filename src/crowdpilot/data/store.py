@@ -57,7 +57,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from crowdpilot.data.files import fsync_path, write_atomically
+from crowdpilot.data.files import finite_or_null, fsync_path, standard_json, write_atomically
 from crowdpilot.data.video import Mp4Writer, read_mp4
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver
@@ -67,6 +67,10 @@ FORMAT_VERSION = 1
 CAMERAS = ("left", "center", "right")
 NAN = float("nan")
 HASH_CACHE = ".sha256-cache.json"
+# store.json and every meta.json carry the SHA-256 of their own content under this key; store.json's
+# SEALED_META says its episodes' meta.json all do (a store written before these keys has neither)
+SEAL = "content_sha256"
+SEALED_META = "sealed_meta"
 WRITER_LOCK = ".writer.lock"  # in a .tmp-* folder: flocked while its writer lives (never an episode file)
 # A hash is cached only for a file last changed this long (ns) before: a later change within the
 # file system's timestamp granularity (2 s on FAT, ms on ext4) could leave its size and times as they were.
@@ -122,7 +126,29 @@ def _sha256(path: Path) -> str:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=True) + "\n")
+    path.write_text(standard_json(data, indent=1, sort_keys=True) + "\n")
+
+
+def _content_digest(data: dict) -> str:
+    """The SHA-256 of a JSON object's content without its ``SEAL`` key: keys sorted, compact, ASCII, so
+    the same content hashes the same however the file is laid out."""
+    body = {k: v for k, v in data.items() if k != SEAL}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _sealed(data: dict) -> dict:
+    """``data`` as standard JSON values, with its ``SEAL``: the hash of its own content."""
+    data = finite_or_null({k: v for k, v in data.items() if k != SEAL})
+    return {**data, SEAL: _content_digest(data)}
+
+
+def _seal_problem(data: dict) -> str | None:
+    """What is wrong with a sealed object's seal (missing, or not its content's hash), or None."""
+    if not isinstance(data.get(SEAL), str):
+        return f"no {SEAL}, which every file of this store carries"
+    if data[SEAL] != _content_digest(data):
+        return f"contents changed since written ({SEAL})"
+    return None
 
 
 def _locked_fd(path: Path) -> int:
@@ -249,7 +275,7 @@ class EpisodeWriter:
             index = self.store.next_index()
             episode_id = f"ep-{index:06d}"
             meta["episode_id"], meta["episode_index"] = episode_id, index
-            _write_json(self.tmp / "meta.json", meta)
+            _write_json(self.tmp / "meta.json", _sealed(meta))
             fsync_path(self.tmp / "meta.json")
             (self.tmp / WRITER_LOCK).unlink()  # under the store lock: no cleaner looks in between
             os.rename(self.tmp, self.store.episodes_dir / episode_id)
@@ -308,9 +334,9 @@ class EpisodeStore:
             return store
         if root.exists() and any(root.iterdir()):
             raise StoreError(f"{root}: exists and is not an episode store (no store.json)")
-        info = {"format_version": FORMAT_VERSION, "fps": fps, "width": width, "height": height, "crf": crf,
-                "cameras": list(CAMERAS), "codec": "h264 yuv444p",
-                "features": {k: str(v) for k, v in FRAME_FIELDS.items()}}
+        info = _sealed({"format_version": FORMAT_VERSION, "fps": fps, "width": width, "height": height, "crf": crf,
+                        "cameras": list(CAMERAS), "codec": "h264 yuv444p", SEALED_META: True,
+                        "features": {k: str(v) for k, v in FRAME_FIELDS.items()}})
         (root / "episodes").mkdir(parents=True, exist_ok=True)
         _write_json(root / "store.json", info)
         return cls(root, info)
@@ -334,6 +360,10 @@ class EpisodeStore:
             value = info.get(key)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise StoreError(f"{path}: {key}={value!r}, not a positive integer; the store is damaged")
+        if SEAL in info or SEALED_META in info:  # written by a crowdpilot that seals: both keys, and the hash holds
+            problem = _seal_problem(info) or (None if info.get(SEALED_META) is True else f"no {SEALED_META}")
+            if problem:
+                raise StoreError(f"{path}: {problem}; the store is damaged")
         if not (root / "episodes").is_dir():
             raise StoreError(f"{root}: no episodes/ folder beside store.json; the store is damaged")
         return cls(root, info)
@@ -355,6 +385,29 @@ class EpisodeStore:
     def next_index(self) -> int:
         ids = self.episode_ids()
         return int(ids[-1][3:]) + 1 if ids else 0
+
+    def link(self, other: EpisodeStore, episode_id: str) -> None:
+        """Hold ``other``'s verified episode under the same id, its files hard links (an episode is never
+        written after its commit), its ``meta.json`` written anew and sealed (an older store's is not);
+        whole or not at all."""
+        meta = other.verify(episode_id)
+        tmp = self.episodes_dir / f".tmp-{uuid.uuid4().hex}"
+        with self.lock():  # as a writer's: locked from the start, so `data clean` leaves it
+            tmp.mkdir()
+            fd = _locked_fd(tmp / WRITER_LOCK)
+        try:
+            for name in meta["files"]:
+                os.link(other.episodes_dir / episode_id / name, tmp / name)
+            _write_json(tmp / "meta.json", _sealed(meta))
+            fsync_path(tmp / "meta.json")
+            with self.lock():
+                (tmp / WRITER_LOCK).unlink()
+                os.rename(tmp, self.episodes_dir / episode_id)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        finally:
+            os.close(fd)
 
     # -- reading ----------------------------------------------------------------------------------
     def episode_ids(self) -> list[str]:
@@ -397,6 +450,8 @@ class EpisodeStore:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise StoreError(f"{path}: not valid JSON ({exc}); episode {episode_id} is corrupt") from None
         problem = _meta_problem(meta)
+        if not problem and (self.info.get(SEALED_META) is True or SEAL in meta):  # an older store's are unsealed
+            problem = _seal_problem(meta)
         if problem:
             raise StoreError(f"{path}: {problem}; episode {episode_id} is corrupt")
         return meta
@@ -469,7 +524,7 @@ class EpisodeStore:
         path = self.root / HASH_CACHE
         merged = {k: v for k, v in (_read_hash_cache(path) | self._hashes).items() if (self.root / k).exists()}
         try:
-            write_atomically(path, lambda tmp: tmp.write_text(json.dumps({"files": merged}, sort_keys=True) + "\n"))
+            write_atomically(path, lambda tmp: tmp.write_text(standard_json({"files": merged}, sort_keys=True) + "\n"))
         except OSError:
             return
         self._hashes, self._hashes_changed = merged, False

@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from crowdpilot.config import require
+from crowdpilot.data.files import standard_json
 from crowdpilot.drive.loop import DriveConfig, Query, Tick, answer_steps, drive_side_by_side, drive_steps
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
@@ -294,7 +295,7 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
         def record(index: int, recs: list[dict]) -> None:
             nonlocal finished
             for job, rec in zip(groups[index], recs, strict=True):
-                f.write(json.dumps(rec) + "\n")
+                f.write(standard_json(rec) + "\n")
                 done[job.key] = rec
             f.flush()
             finished += len(recs)
@@ -305,9 +306,9 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
     evaluation = {"format_version": FORMAT_VERSION, "policies": [p[0] for p in policies],
                   "roads": list(cfg.resolved_roads()), "walking_speed_mps": cfg.walking_speed_mps,
                   "config": asdict(cfg), "oracle_subtask": oracle_subtask, "attempts": [done[j.key] for j in jobs]}
-    (out_dir / "evaluation.json").write_text(json.dumps(evaluation, indent=1))
+    (out_dir / "evaluation.json").write_text(standard_json(evaluation, indent=1))
     if clips:
-        (out_dir / "clips.json").write_text(json.dumps({"clips": [
+        (out_dir / "clips.json").write_text(standard_json({"clips": [
             {"file": str(Path(j.clip).relative_to(out_dir)), "policy": j.policy, "road": j.road,
              "scenario": j.scenario, "attempt": j.attempt, "outcome": done[j.key]["outcome"],
              "caption": f"{j.policy} on {j.road}, {j.scenario} attempt {j.attempt}: {done[j.key]['outcome']}"}

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from crowdpilot.config import require
+from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.loop import Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
@@ -549,6 +550,6 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         del samples
         stats.append(iteration_stats(store, i, cfg.source) | {"collect_s": round(t1 - t0, 2),
                                                               "train_s": round(t2 - t1, 2)})
-        log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
-    log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
+        log_path.write_text(standard_json({"config": asdict(cfg), "iterations": stats}, indent=1))
+    log_path.write_text(standard_json({"config": asdict(cfg), "iterations": stats}, indent=1))
     return stats

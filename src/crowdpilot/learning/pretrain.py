@@ -17,7 +17,6 @@ which ``[policy] weights`` loads.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -31,7 +30,7 @@ from torch import nn
 
 from crowdpilot import library_versions
 from crowdpilot.config import require, require_positive
-from crowdpilot.data.files import write_atomically
+from crowdpilot.data.files import standard_json, write_atomically
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
@@ -240,7 +239,7 @@ def pretrain_stem(policy: PolicyConfig, episodes: Sequence[tuple[np.ndarray, np.
         "held_out_iou": iou, "seconds": seconds, "samples_per_s": cfg.steps * cfg.batch_size / max(seconds, 1e-9),
         "world": None if world is None else asdict(world), "versions": library_versions(),
     }
-    out.with_suffix(out.suffix + ".json").write_text(json.dumps(record, indent=1) + "\n")
+    out.with_suffix(out.suffix + ".json").write_text(standard_json(record, indent=1) + "\n")
     return record
 
 
