@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from crowdpilot.errors import CrowdpilotError
+from crowdpilot.errors import CrowdpilotError, StoreError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Teach a small robot car to drive among pedestrians by imitation.")
@@ -196,14 +196,20 @@ def collect(
 
 
 def _remove_if_empty(store) -> None:
-    """Delete a store this command made if it holds nothing but its empty skeleton."""
+    """Delete a store this command made if it holds nothing but its empty skeleton, and no other
+    collection holds it (one that started beside this one, into the same new folder)."""
     import shutil
 
-    root = store.root
-    if store.episode_ids() or any(store.episodes_dir.iterdir()):
-        return
-    if {p.name for p in root.iterdir()} <= {"store.json", "episodes", ".lock"}:
-        shutil.rmtree(root, ignore_errors=True)
+    from crowdpilot.data.store import SKELETON
+
+    try:
+        with store.collection("removing the empty store a failed collection made"):
+            if store.episode_ids() or any(store.episodes_dir.iterdir()):
+                return
+            if {p.name for p in store.root.iterdir()} <= SKELETON:
+                shutil.rmtree(store.root, ignore_errors=True)
+    except StoreError:
+        return  # another collection writes to it: not ours to remove
 
 
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and tidy episode stores.")

@@ -120,3 +120,41 @@ def test_injected_steering_noise_moves_the_car_and_leaves_the_expert_labels(tmp_
         assert collect_expert(stores["clean"], [Scenario.CONFRONTING], ["test-1"], 1, seed=4, world=world,
                               noise=noise) == (["ep-000001"] if _ == 0 else [])
     assert stores["clean"].meta("ep-000001")["noise"]["rate_per_s"] == 0.5
+
+
+def test_two_collections_into_one_store_at_once_one_is_refused_at_start(tmp_path):
+    """`crowdpilot collect` twice into the same store at the same time: the second is refused with one
+    line naming the first, which lands its episodes whole; nothing is recorded twice."""
+    import time
+
+    from crowdpilot.sim.scene import CameraRig
+
+    out = tmp_path / "demos"
+    args = [sys.executable, "-m", "crowdpilot.cli", "collect", "--out", str(out), "--episodes", "3", "--scenarios",
+            "path_following", "--regions", "train-1", "--width", "32", "--height", "24", "--pedestrians", "0",
+            "--workers", "1"]
+    first = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lock = out / ".collection.lock"
+        deadline = time.monotonic() + 120
+        while not (lock.exists() and lock.read_text().startswith(f"pid {first.pid}:")):  # the first holds it
+            assert first.poll() is None and time.monotonic() < deadline, first.communicate()
+            time.sleep(0.05)
+        second = subprocess.run(args, capture_output=True, text=True, timeout=300)
+        assert first.poll() is None, "the first collection ended before the second was refused: no overlap shown"
+        stdout, stderr = first.communicate(timeout=600)
+    finally:
+        first.kill()
+    assert second.returncode == 2, second.stderr
+    line = second.stderr.strip()
+    assert len(line.splitlines()) == 1 and "Traceback" not in line
+    assert line.startswith(f"error: {out}: another collection is writing to this store (pid {first.pid}: "
+                           "collecting 3 expert episodes from seed 0)")
+    assert first.returncode == 0, stderr
+    assert "3 new episodes (0 already there)" in stdout
+    store = EpisodeStore.open(out)
+    assert store.episode_ids() == ["ep-000000", "ep-000001", "ep-000002"] and store.unfinished() == []
+    assert [store.verify(ep)["seed"] for ep in store.episode_ids()] == [0, 1, 2]
+    # the refused one, run again, finds the episodes there
+    world = WorldConfig(scenario=ScenarioConfig(n_background=0))
+    assert collect_expert(store, [Scenario.PATH_FOLLOWING], ["train-1"], 3, 0, world, CameraRig(32, 24)) == []

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from dataclasses import asdict
 
 import av
@@ -469,3 +470,50 @@ def test_link_holds_another_stores_episode_sealed(tmp_path):
     assert other.verify(ep)["metrics"]["min_surface_distance_m"] is None  # sealed as standard JSON
     assert os.path.samefile(other.episodes_dir / ep / "left.mp4", run.episodes_dir / ep / "left.mp4")
     assert np.array_equal(other.images(ep, "left"), run.images(ep, "left"))
+
+
+def test_two_processes_creating_and_writing_one_store_at_once_land_every_episode_whole(tmp_path):
+    """Two writers started together on a store neither has made: one makes it, the other opens it, and
+    every episode of both lands complete under an id of its own."""
+    root, go = tmp_path / "s", tmp_path / "go"
+    code = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_store import EpisodeStore, write_episode
+        while not {str(go)!r} or not __import__("os").path.exists({str(go)!r}):
+            time.sleep(0.001)
+        store = EpisodeStore.create({str(root)!r}, {W}, {H})
+        for k in range(6):
+            write_episode(store, 2 + k % 3, int(sys.argv[1]) * 100 + k)
+        """)
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(p)], stderr=subprocess.PIPE, text=True)
+             for p in (1, 2)]
+    time.sleep(3.0)  # both started and waiting: then at once
+    go.touch()
+    for proc in procs:
+        assert proc.wait(timeout=120) == 0, proc.stderr.read()
+    store = EpisodeStore.open(root)
+    assert store.episode_ids() == [f"ep-{i:06d}" for i in range(12)] and store.unfinished() == []
+    seeds = sorted(store.verify(ep)["seed"] for ep in store.episode_ids())
+    assert seeds == sorted(p * 100 + k for p in (1, 2) for k in range(6))  # each once, none lost
+    for ep in store.episode_ids():
+        n = 2 + store.meta(ep)["seed"] % 100 % 3
+        assert store.frames(ep).num_rows == n and store.images(ep, "left").shape == (n, H, W, 3)
+
+
+def test_a_collection_holds_the_store_and_refuses_another(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    with store.collection("collecting 2 expert episodes"):
+        with store.collection("nested, the same process"):  # re-entrant: the demo collects inside a stage
+            pass
+        code = textwrap.dedent(f"""
+            from crowdpilot.data.store import EpisodeStore
+            with EpisodeStore.open({str(store.root)!r}).collection("a second"):
+                pass
+            """)
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        assert res.returncode != 0
+        assert (f"{store.root}: another collection is writing to this store (pid {os.getpid()}: collecting 2 "
+                "expert episodes); wait for it to finish, or collect into another store") in res.stderr
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr  # released when the holder's block ends

@@ -95,6 +95,14 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
     require(seed >= 0, "seed", seed, "a seed is a non-negative integer")
     require(1 <= episodes <= MAX_EPISODES, "episodes", episodes, f"within 1..{MAX_EPISODES:,}")
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
+    with store.collection(f"collecting {episodes} expert episodes from seed {seed}"):
+        return _collect(store, scenarios, regions, episodes, seed, world, camera, on_frame, backend, noise)
+
+
+def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int, seed: int,
+             world: WorldConfig, camera: CameraRig, on_frame: Callable[[], None] | None, backend: Backend,
+             noise: SteeringNoise) -> list[str]:
+    """``collect_expert``'s work, while the collection holds the store (so what is there stays what it found)."""
     # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
     tag = dataclasses.asdict(noise) if noise.active else None
     # ... and in the same world: a resume with other regions or another crowd is refused, not skipped

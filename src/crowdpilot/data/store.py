@@ -72,6 +72,10 @@ HASH_CACHE = ".sha256-cache.json"
 SEAL = "content_sha256"
 SEALED_META = "sealed_meta"
 WRITER_LOCK = ".writer.lock"  # in a .tmp-* folder: flocked while its writer lives (never an episode file)
+COLLECTION_LOCK = ".collection.lock"  # in the store root: flocked by the one collection writing to it
+# what a store holds before its first episode: an empty store another process is creating is no stranger's folder
+SKELETON = {"store.json", "episodes", ".lock", COLLECTION_LOCK}
+_collections: dict[str, list[int]] = {}  # this process's collection locks: real store path -> [fd, depth]
 # A hash is cached only for a file last changed this long (ns) before: a later change within the
 # file system's timestamp granularity (2 s on FAT, ms on ext4) could leave its size and times as they were.
 RACY_NS = 2_000_000_000
@@ -177,6 +181,12 @@ def _writer_gone(folder: Path) -> Iterator[bool]:
         yield gone
     finally:
         os.close(fd)
+
+
+def _in_skeleton(name: str) -> bool:
+    """Whether a name in a store's root belongs to a store before its first episode (SKELETON, or
+    the temporary file its store.json is written through)."""
+    return name in SKELETON or name.startswith(".store.json.tmp-")
 
 
 def _read_hash_cache(path: Path) -> dict[str, dict[str, Any]]:
@@ -325,21 +335,25 @@ class EpisodeStore:
         choices, and so the decoded pixels, were seen to vary with the writing process's history.
         """
         root = Path(root)
-        if (root / "store.json").exists():
-            store = cls.open(root)
-            have = (store.info["width"], store.info["height"], store.info["fps"])
-            if have != (width, height, fps):
-                raise StoreError(f"{root}: holds {have[0]}x{have[1]} images at {have[2]} Hz, "
-                                 f"not {width}x{height} at {fps} Hz")
-            return store
-        if root.exists() and any(root.iterdir()):
-            raise StoreError(f"{root}: exists and is not an episode store (no store.json)")
-        info = _sealed({"format_version": FORMAT_VERSION, "fps": fps, "width": width, "height": height, "crf": crf,
-                        "cameras": list(CAMERAS), "codec": "h264 yuv444p", SEALED_META: True,
-                        "features": {k: str(v) for k, v in FRAME_FIELDS.items()}})
-        (root / "episodes").mkdir(parents=True, exist_ok=True)
-        _write_json(root / "store.json", info)
-        return cls(root, info)
+        if not (root / "store.json").exists():
+            if root.exists() and not all(_in_skeleton(p.name) for p in root.iterdir()):
+                raise StoreError(f"{root}: exists and is not an episode store (no store.json)")
+            root.mkdir(parents=True, exist_ok=True)
+            with (root / ".lock").open("a") as f:  # two processes creating one store: the second opens it
+                fcntl.flock(f, fcntl.LOCK_EX)
+                if not (root / "store.json").exists():
+                    info = _sealed({"format_version": FORMAT_VERSION, "fps": fps, "width": width, "height": height,
+                                    "crf": crf, "cameras": list(CAMERAS), "codec": "h264 yuv444p", SEALED_META: True,
+                                    "features": {k: str(v) for k, v in FRAME_FIELDS.items()}})
+                    (root / "episodes").mkdir(exist_ok=True)
+                    write_atomically(root / "store.json", lambda tmp: _write_json(tmp, info))  # never seen half
+                    return cls(root, info)
+        store = cls.open(root)
+        have = (store.info["width"], store.info["height"], store.info["fps"])
+        if have != (width, height, fps):
+            raise StoreError(f"{root}: holds {have[0]}x{have[1]} images at {have[2]} Hz, "
+                             f"not {width}x{height} at {fps} Hz")
+        return store
 
     @classmethod
     def open(cls, root: str | Path) -> EpisodeStore:
@@ -370,12 +384,45 @@ class EpisodeStore:
 
     @contextlib.contextmanager
     def lock(self):
+        """The store lock, held for moments: creating and committing a writer's folder, cleaning."""
         with (self.root / ".lock").open("a") as f:
             fcntl.flock(f, fcntl.LOCK_EX)
             try:
                 yield
             finally:
                 fcntl.flock(f, fcntl.LOCK_UN)
+
+    @contextlib.contextmanager
+    def collection(self, what: str) -> Iterator[None]:
+        """Hold the store for one collection (``what`` says which, to whoever is refused): another
+        process's collection is refused at once with a StoreError naming the holder, rather than
+        both deciding from the same episodes what is missing and recording it twice. Re-entrant in
+        this process; the kernel drops the lock when its process dies."""
+        key = os.path.realpath(self.root)
+        if key in _collections:
+            _collections[key][1] += 1
+            try:
+                yield
+            finally:
+                _collections[key][1] -= 1
+            return
+        path = self.root / COLLECTION_LOCK
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            holder = path.read_text(errors="replace").strip() or "a process starting"
+            raise StoreError(f"{self.root}: another collection is writing to this store ({holder}); wait for it "
+                             "to finish, or collect into another store") from None
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()}: {what}\n".encode(), 0)
+            _collections[key] = [fd, 1]
+            yield
+        finally:
+            _collections.pop(key, None)
+            os.close(fd)  # the only descriptor: the flock goes with it
 
     # -- writing ----------------------------------------------------------------------------------
     def writer(self, **meta: Any) -> EpisodeWriter:

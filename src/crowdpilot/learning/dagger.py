@@ -233,8 +233,15 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
     With a frame budget (bc's ``label_budget``, or ``seconds_per_iteration`` of driving) episodes are
     driven until those written in order meet the budget and the last is cut at it (the workers'
     episodes beyond it are stopped); which episodes and frames are kept depends on the seeds alone,
-    not on the workers.
+    not on the workers. The collection holds the store (``EpisodeStore.collection``): another
+    process's collection into it is refused, never recorded twice.
     """
+    with store.collection(f"{cfg.method} iteration {iteration}"):
+        return _collect_iteration(store, checkpoint, iteration, cfg, world, backend, on_episode)
+
+
+def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: int, cfg: DaggerConfig,
+                       world: WorldConfig, backend: Backend, on_episode: Callable[[], None] | None) -> list[str]:
     method = get_method(cfg.method)
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}

@@ -79,6 +79,11 @@ class LazyFeatures:
         return (len(self), *self._shape)
 
     @property
+    def inputs(self) -> torch.Tensor:
+        """The augmented uint8 inputs of every row, in row order: what the stem is given."""
+        return torch.cat([b.inputs for b in self._blocks])
+
+    @property
     def computed(self) -> int:
         """How many rows the stem has run over so far."""
         return sum(int(b.done.sum()) for b in self._blocks)
