@@ -263,6 +263,26 @@ def test_a_damaged_store_or_checkpoint_is_one_line_naming_it(tmp_path, monkeypat
     assert _snapshot(tmp_path) == before  # nothing written, nothing removed
 
 
+def test_imagenet_weights_without_a_network_are_one_line_naming_the_url(tmp_path, monkeypatch, capsys):
+    """Item 11: `--weights imagenet` with no network (none here, and none a test may count on)."""
+    import urllib.error
+
+    import torch.hub
+
+    def offline(*args, **kwargs):
+        raise urllib.error.URLError(OSError(-2, "Name or service not known"))
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))  # nothing cached
+    monkeypatch.setattr(torch.hub, "urlopen", offline)
+    _store(tmp_path)
+    code, stderr = _main(monkeypatch, capsys, "train", str(tmp_path / "store"), "--out", str(tmp_path / "p.pt"),
+                         "--weights", "imagenet")
+    assert code == 2 and len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+    assert stderr.startswith("error: policy.weights='imagenet': https://download.pytorch.org/models/resnet18-")
+    assert "could not be fetched ([Errno -2] Name or service not known)" in stderr
+    assert not (tmp_path / "p.pt").exists()
+
+
 def test_operating_system_errors_are_one_line_naming_the_path(tmp_path, monkeypatch, capsys):
     """Item 11: a file where a folder must be, a file where a store must be, a config that is not UTF-8."""
     monkeypatch.chdir(tmp_path)

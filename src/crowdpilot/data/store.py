@@ -3,12 +3,15 @@
 Layout (``format_version`` 1)::
 
     STORE/
-      store.json                  format_version, fps, cameras and image size, codec, the frame schema
+      store.json                  format_version, fps, cameras and image size, codec, the frame schema,
+                                  sealed_meta and content_sha256 (see "Verified reads")
       .sha256-cache.json          a cache of the episodes' file hashes (see "Verified reads"); safe to delete
+      .lock                       the store lock: flocked for moments (creating, committing, cleaning)
+      .collection.lock            flocked by the one collection writing to the store (it names its process)
       episodes/
         ep-000000/
-          meta.json               scenario, region, seed, source, iteration, outcome, metrics, and the
-                                  size and SHA-256 of every file below
+          meta.json               scenario, region, seed, source, iteration, outcome, metrics, the size
+                                  and SHA-256 of every file below, and content_sha256
           frames.parquet          one row per frame (columns: FRAME_FIELDS)
           state.parquet           optional, simulator episodes only: one row per frame of what the
                                   simulator knew (sim.privileged.SceneTargets), for auxiliary training
@@ -18,20 +21,26 @@ Layout (``format_version`` 1)::
 
 Crash safety: an episode is written into a ``.tmp-*`` folder, its files are flushed and hashed,
 and only then is the folder renamed to its ``ep-NNNNNN`` name (atomic on POSIX; the index is taken
-under a file lock, so parallel writers never collide). A writer killed mid-episode leaves a
+under the store lock, so parallel writers never collide). A writer killed mid-episode leaves a
 ``.tmp-*`` folder that readers ignore (``EpisodeStore.unfinished`` lists it); every earlier episode
 is untouched. A writer holds an flock on its folder's ``.writer.lock`` from creation to commit or
 abort (the kernel drops it when the process dies), so ``remove_unfinished`` (``data clean``)
-removes only the folders of writers that are gone, never a running collection's. A complete
-episode whose file no longer matches its recorded hash is corrupt and named in the error.
+removes only the folders of writers that are gone, never a running collection's. A collection
+holds ``.collection.lock`` (``EpisodeStore.collection``): a second one into the store is refused
+at its start, since both would find the same episodes missing and record them twice.
 
 Verified reads: ``frames``, ``images`` and ``scene_targets`` check the file they read against its
 size and SHA-256 in ``meta.json`` before decoding it, and the training readers ``verify_episodes``
 first, so nothing corrupt is trained on and a checkpoint's ``fingerprint`` names only verified data.
-A file is hashed once: its hash is kept, in the process and in ``.sha256-cache.json``, under its
-size, mtime and ctime (in ns), and used again while all three are unchanged. A file changed within
-``RACY_NS`` of its hashing is not cached, since a change in the same timestamp tick could keep all
-three. The cache guards against damage, not against a writer who also rewrites ``meta.json``.
+``meta.json`` and ``store.json`` are sealed: ``content_sha256`` is the hash of their own content
+(``SEAL``), and ``store.json``'s ``sealed_meta`` says every ``meta.json`` of the store has one, so a
+changed seed or image size is refused like a changed video. A store written before seals has
+neither key, and its ``meta.json`` is read as written. Every JSON file is standard JSON (no
+``Infinity``: :func:`crowdpilot.data.files.standard_json`). A file is hashed once: its hash is
+kept, in the process and in ``.sha256-cache.json``, under its size, mtime and ctime (in ns), and
+used again while all three are unchanged. A file changed within ``RACY_NS`` of its hashing is not
+cached, since a change in the same timestamp tick could keep all three. The checks guard against
+damage, not against a writer who also rewrites the hashes.
 
 Frame ``t`` pairs the images seen at ``t`` with the actions chosen from them. LeRobotDataset v3
 packs many episodes a file; :mod:`crowdpilot.data.lerobot` re-packs a store into it (docs/store.md

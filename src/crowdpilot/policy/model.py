@@ -135,7 +135,12 @@ def build_backbone(cfg: PolicyConfig) -> tuple[nn.Sequential, nn.Sequential]:
     weights = None
     if cfg.weights == "imagenet":
         weights = torchvision.models.get_model_weights(cfg.backbone).DEFAULT
-    model = torchvision.models.get_model(cfg.backbone, weights=weights)
+    try:
+        model = torchvision.models.get_model(cfg.backbone, weights=weights)
+    except OSError as exc:  # urllib's URLError without a network, a full disk under TORCH_HOME...
+        raise ConfigError(f"policy.weights='imagenet': {weights.url} could not be fetched "
+                          f"({getattr(exc, 'reason', None) or exc.strerror or exc}); fetch it once with a network "
+                          "(torch keeps it under $TORCH_HOME), or give a .pth file") from None
     if cfg.weights not in (None, "imagenet"):
         path = campus_weights(cfg) if cfg.weights == "campus" else Path(cfg.weights)
         state = torch.load(path, map_location="cpu", weights_only=True)
