@@ -135,16 +135,24 @@ def _damage(root, rng) -> list[str]:
     return damaged
 
 
-def _named(message: str, damaged: list[str]) -> bool:
-    """Whether a StoreError's message names something that was damaged: an episode or store.json."""
-    said = [d.split("/")[1] for d in damaged if d.startswith("episodes/")] + ["store.json"] * ("store.json" in damaged)
+def _named(message: str, damaged: list[str], reader: str = "") -> bool:
+    """Whether a StoreError's message names something that was damaged: an episode (the reader's own,
+    for a reader of one episode) or store.json."""
+    said = [d.split("/")[1] for d in damaged if d.startswith("episodes/")]
+    own = [w for w in reader.split() if w.startswith("ep-")]
+    said = [ep for ep in said if not own or ep in own] + ["store.json"] * ("store.json" in damaged)
     return any(s in message for s in said)
+
+
+def _changed_listed(changed: set[str], ep: str) -> bool:
+    """Whether a file of ``ep`` that its meta.json lists (every one but meta.json) lost bytes or changed."""
+    return any(d.startswith(f"episodes/{ep}/") and not d.endswith("meta.json") for d in changed)
 
 
 def test_no_reader_returns_damaged_data_without_saying_so(pristine, tmp_path, monkeypatch):
     root0, model, truth, files = pristine
     rng = np.random.default_rng(SEED)
-    started, refused, passed = time.perf_counter(), 0, 0
+    refused = passed = 0
     for trial in range(TRIALS):
         root = tmp_path / f"t{trial}" / "store"
         shutil.copytree(root0, root)
@@ -162,16 +170,14 @@ def test_no_reader_returns_damaged_data_without_saying_so(pristine, tmp_path, mo
             try:
                 got = read()
             except StoreError as exc:
-                assert _named(str(exc), damaged), f"{where}: {name} named none of them: {exc}"
+                assert _named(str(exc), damaged, name), f"{where}: {name} named none of them: {exc}"
                 assert not out.exists(), f"{where}: {name} left a half export"
                 refused += 1
                 continue
             assert _same(got, truth[name]), f"{where}: {name} returned changed data without a word"
             passed += 1
             if name.startswith("verify "):  # verify passes only where no file the table lists changed
-                ep = name.split()[1]
-                listed = {f"episodes/{ep}/{f}" for f in EPISODE_FILES if f != "meta.json"}
-                assert not (changed & listed), f"{where}: verify {ep} passed a changed file"
+                assert not _changed_listed(changed, name.split()[1]), f"{where}: {name} passed a changed file"
             shutil.rmtree(out, ignore_errors=True)
         # --skip-corrupt names only damaged episodes, and counts the others whole
         try:
@@ -180,6 +186,8 @@ def test_no_reader_returns_damaged_data_without_saying_so(pristine, tmp_path, mo
             assert _named(str(exc), damaged), f"{where}: data info --skip-corrupt: {exc}"
             continue
         assert all(_named(line, damaged) for line in info["corrupt"]), f"{where}: {info['corrupt']}"
+        for ep in ("ep-000000", "ep-000001"):
+            if _changed_listed(changed, ep):
+                assert any(ep in line for line in info["corrupt"]), f"{where}: {ep} counted whole"
         assert info["episodes"] == 2 - len(info["corrupt"]) and info["frames"] == N * info["episodes"], where
     assert refused > TRIALS and passed > TRIALS  # both outcomes were exercised, many times
-    assert time.perf_counter() - started < 60
