@@ -3,12 +3,15 @@
 Layout (``format_version`` 1)::
 
     STORE/
-      store.json                  format_version, fps, cameras and image size, codec, the frame schema
+      store.json                  format_version, fps, cameras and image size, codec, the frame schema,
+                                  sealed_meta and content_sha256 (see "Verified reads")
       .sha256-cache.json          a cache of the episodes' file hashes (see "Verified reads"); safe to delete
+      .lock                       the store lock: flocked for moments (creating, committing, cleaning)
+      .collection.lock            flocked by the one collection writing to the store (it names its process)
       episodes/
         ep-000000/
-          meta.json               scenario, region, seed, source, iteration, outcome, metrics, and the
-                                  size and SHA-256 of every file below
+          meta.json               scenario, region, seed, source, iteration, outcome, metrics, the size
+                                  and SHA-256 of every file below, and content_sha256
           frames.parquet          one row per frame (columns: FRAME_FIELDS)
           state.parquet           optional, simulator episodes only: one row per frame of what the
                                   simulator knew (sim.privileged.SceneTargets), for auxiliary training
@@ -18,20 +21,26 @@ Layout (``format_version`` 1)::
 
 Crash safety: an episode is written into a ``.tmp-*`` folder, its files are flushed and hashed,
 and only then is the folder renamed to its ``ep-NNNNNN`` name (atomic on POSIX; the index is taken
-under a file lock, so parallel writers never collide). A writer killed mid-episode leaves a
+under the store lock, so parallel writers never collide). A writer killed mid-episode leaves a
 ``.tmp-*`` folder that readers ignore (``EpisodeStore.unfinished`` lists it); every earlier episode
 is untouched. A writer holds an flock on its folder's ``.writer.lock`` from creation to commit or
 abort (the kernel drops it when the process dies), so ``remove_unfinished`` (``data clean``)
-removes only the folders of writers that are gone, never a running collection's. A complete
-episode whose file no longer matches its recorded hash is corrupt and named in the error.
+removes only the folders of writers that are gone, never a running collection's. A collection
+holds ``.collection.lock`` (``EpisodeStore.collection``): a second one into the store is refused
+at its start, since both would find the same episodes missing and record them twice.
 
 Verified reads: ``frames``, ``images`` and ``scene_targets`` check the file they read against its
 size and SHA-256 in ``meta.json`` before decoding it, and the training readers ``verify_episodes``
 first, so nothing corrupt is trained on and a checkpoint's ``fingerprint`` names only verified data.
-A file is hashed once: its hash is kept, in the process and in ``.sha256-cache.json``, under its
-size, mtime and ctime (in ns), and used again while all three are unchanged. A file changed within
-``RACY_NS`` of its hashing is not cached, since a change in the same timestamp tick could keep all
-three. The cache guards against damage, not against a writer who also rewrites ``meta.json``.
+``meta.json`` and ``store.json`` are sealed: ``content_sha256`` is the hash of their own content
+(``SEAL``), and ``store.json``'s ``sealed_meta`` says every ``meta.json`` of the store has one, so a
+changed seed or image size is refused like a changed video. A store written before seals has
+neither key, and its ``meta.json`` is read as written. Every JSON file is standard JSON (no
+``Infinity``: :func:`crowdpilot.data.files.standard_json`). A file is hashed once: its hash is
+kept, in the process and in ``.sha256-cache.json``, under its size, mtime and ctime (in ns), and
+used again while all three are unchanged. A file changed within ``RACY_NS`` of its hashing is not
+cached, since a change in the same timestamp tick could keep all three. The checks guard against
+damage, not against a writer who also rewrites the hashes.
 
 Frame ``t`` pairs the images seen at ``t`` with the actions chosen from them. LeRobotDataset v3
 packs many episodes a file; :mod:`crowdpilot.data.lerobot` re-packs a store into it (docs/store.md
@@ -57,7 +66,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from crowdpilot.data.files import fsync_path, write_atomically
+from crowdpilot.data.files import finite_or_null, fsync_path, standard_json, write_atomically
 from crowdpilot.data.video import Mp4Writer, read_mp4
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver
@@ -67,7 +76,15 @@ FORMAT_VERSION = 1
 CAMERAS = ("left", "center", "right")
 NAN = float("nan")
 HASH_CACHE = ".sha256-cache.json"
+# store.json and every meta.json carry the SHA-256 of their own content under this key; store.json's
+# SEALED_META says its episodes' meta.json all do (a store written before these keys has neither)
+SEAL = "content_sha256"
+SEALED_META = "sealed_meta"
 WRITER_LOCK = ".writer.lock"  # in a .tmp-* folder: flocked while its writer lives (never an episode file)
+COLLECTION_LOCK = ".collection.lock"  # in the store root: flocked by the one collection writing to it
+# what a store holds before its first episode: an empty store another process is creating is no stranger's folder
+SKELETON = {"store.json", "episodes", ".lock", COLLECTION_LOCK}
+_collections: dict[str, list[int]] = {}  # this process's collection locks: real store path -> [fd, depth]
 # A hash is cached only for a file last changed this long (ns) before: a later change within the
 # file system's timestamp granularity (2 s on FAT, ms on ext4) could leave its size and times as they were.
 RACY_NS = 2_000_000_000
@@ -122,7 +139,29 @@ def _sha256(path: Path) -> str:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=1, sort_keys=True, allow_nan=True) + "\n")
+    path.write_text(standard_json(data, indent=1, sort_keys=True) + "\n")
+
+
+def _content_digest(data: dict) -> str:
+    """The SHA-256 of a JSON object's content without its ``SEAL`` key: keys sorted, compact, ASCII, so
+    the same content hashes the same however the file is laid out."""
+    body = {k: v for k, v in data.items() if k != SEAL}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _sealed(data: dict) -> dict:
+    """``data`` as standard JSON values, with its ``SEAL``: the hash of its own content."""
+    data = finite_or_null({k: v for k, v in data.items() if k != SEAL})
+    return {**data, SEAL: _content_digest(data)}
+
+
+def _seal_problem(data: dict) -> str | None:
+    """What is wrong with a sealed object's seal (missing, or not its content's hash), or None."""
+    if not isinstance(data.get(SEAL), str):
+        return f"no {SEAL}, which every file of this store carries"
+    if data[SEAL] != _content_digest(data):
+        return f"contents changed since written ({SEAL})"
+    return None
 
 
 def _locked_fd(path: Path) -> int:
@@ -151,6 +190,12 @@ def _writer_gone(folder: Path) -> Iterator[bool]:
         yield gone
     finally:
         os.close(fd)
+
+
+def _in_skeleton(name: str) -> bool:
+    """Whether a name in a store's root belongs to a store before its first episode (SKELETON, or
+    the temporary file its store.json is written through)."""
+    return name in SKELETON or name.startswith(".store.json.tmp-")
 
 
 def _read_hash_cache(path: Path) -> dict[str, dict[str, Any]]:
@@ -249,7 +294,7 @@ class EpisodeWriter:
             index = self.store.next_index()
             episode_id = f"ep-{index:06d}"
             meta["episode_id"], meta["episode_index"] = episode_id, index
-            _write_json(self.tmp / "meta.json", meta)
+            _write_json(self.tmp / "meta.json", _sealed(meta))
             fsync_path(self.tmp / "meta.json")
             (self.tmp / WRITER_LOCK).unlink()  # under the store lock: no cleaner looks in between
             os.rename(self.tmp, self.store.episodes_dir / episode_id)
@@ -299,21 +344,25 @@ class EpisodeStore:
         choices, and so the decoded pixels, were seen to vary with the writing process's history.
         """
         root = Path(root)
-        if (root / "store.json").exists():
-            store = cls.open(root)
-            have = (store.info["width"], store.info["height"], store.info["fps"])
-            if have != (width, height, fps):
-                raise StoreError(f"{root}: holds {have[0]}x{have[1]} images at {have[2]} Hz, "
-                                 f"not {width}x{height} at {fps} Hz")
-            return store
-        if root.exists() and any(root.iterdir()):
-            raise StoreError(f"{root}: exists and is not an episode store (no store.json)")
-        info = {"format_version": FORMAT_VERSION, "fps": fps, "width": width, "height": height, "crf": crf,
-                "cameras": list(CAMERAS), "codec": "h264 yuv444p",
-                "features": {k: str(v) for k, v in FRAME_FIELDS.items()}}
-        (root / "episodes").mkdir(parents=True, exist_ok=True)
-        _write_json(root / "store.json", info)
-        return cls(root, info)
+        if not (root / "store.json").exists():
+            if root.exists() and not all(_in_skeleton(p.name) for p in root.iterdir()):
+                raise StoreError(f"{root}: exists and is not an episode store (no store.json)")
+            root.mkdir(parents=True, exist_ok=True)
+            with (root / ".lock").open("a") as f:  # two processes creating one store: the second opens it
+                fcntl.flock(f, fcntl.LOCK_EX)
+                if not (root / "store.json").exists():
+                    info = _sealed({"format_version": FORMAT_VERSION, "fps": fps, "width": width, "height": height,
+                                    "crf": crf, "cameras": list(CAMERAS), "codec": "h264 yuv444p", SEALED_META: True,
+                                    "features": {k: str(v) for k, v in FRAME_FIELDS.items()}})
+                    (root / "episodes").mkdir(exist_ok=True)
+                    write_atomically(root / "store.json", lambda tmp: _write_json(tmp, info))  # never seen half
+                    return cls(root, info)
+        store = cls.open(root)
+        have = (store.info["width"], store.info["height"], store.info["fps"])
+        if have != (width, height, fps):
+            raise StoreError(f"{root}: holds {have[0]}x{have[1]} images at {have[2]} Hz, "
+                             f"not {width}x{height} at {fps} Hz")
+        return store
 
     @classmethod
     def open(cls, root: str | Path) -> EpisodeStore:
@@ -334,18 +383,55 @@ class EpisodeStore:
             value = info.get(key)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise StoreError(f"{path}: {key}={value!r}, not a positive integer; the store is damaged")
+        if SEAL in info or SEALED_META in info:  # written by a crowdpilot that seals: both keys, and the hash holds
+            problem = _seal_problem(info) or (None if info.get(SEALED_META) is True else f"no {SEALED_META}")
+            if problem:
+                raise StoreError(f"{path}: {problem}; the store is damaged")
         if not (root / "episodes").is_dir():
             raise StoreError(f"{root}: no episodes/ folder beside store.json; the store is damaged")
         return cls(root, info)
 
     @contextlib.contextmanager
     def lock(self):
+        """The store lock, held for moments: creating and committing a writer's folder, cleaning."""
         with (self.root / ".lock").open("a") as f:
             fcntl.flock(f, fcntl.LOCK_EX)
             try:
                 yield
             finally:
                 fcntl.flock(f, fcntl.LOCK_UN)
+
+    @contextlib.contextmanager
+    def collection(self, what: str) -> Iterator[None]:
+        """Hold the store for one collection (``what`` says which, to whoever is refused): another
+        process's collection is refused at once with a StoreError naming the holder, rather than
+        both deciding from the same episodes what is missing and recording it twice. Re-entrant in
+        this process; the kernel drops the lock when its process dies."""
+        key = os.path.realpath(self.root)
+        if key in _collections:
+            _collections[key][1] += 1
+            try:
+                yield
+            finally:
+                _collections[key][1] -= 1
+            return
+        path = self.root / COLLECTION_LOCK
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            holder = path.read_text(errors="replace").strip() or "a process starting"
+            raise StoreError(f"{self.root}: another collection is writing to this store ({holder}); wait for it "
+                             "to finish, or collect into another store") from None
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()}: {what}\n".encode(), 0)
+            _collections[key] = [fd, 1]
+            yield
+        finally:
+            _collections.pop(key, None)
+            os.close(fd)  # the only descriptor: the flock goes with it
 
     # -- writing ----------------------------------------------------------------------------------
     def writer(self, **meta: Any) -> EpisodeWriter:
@@ -355,6 +441,29 @@ class EpisodeStore:
     def next_index(self) -> int:
         ids = self.episode_ids()
         return int(ids[-1][3:]) + 1 if ids else 0
+
+    def link(self, other: EpisodeStore, episode_id: str) -> None:
+        """Hold ``other``'s verified episode under the same id, its files hard links (an episode is never
+        written after its commit), its ``meta.json`` written anew and sealed (an older store's is not);
+        whole or not at all."""
+        meta = other.verify(episode_id)
+        tmp = self.episodes_dir / f".tmp-{uuid.uuid4().hex}"
+        with self.lock():  # as a writer's: locked from the start, so `data clean` leaves it
+            tmp.mkdir()
+            fd = _locked_fd(tmp / WRITER_LOCK)
+        try:
+            for name in meta["files"]:
+                os.link(other.episodes_dir / episode_id / name, tmp / name)
+            _write_json(tmp / "meta.json", _sealed(meta))
+            fsync_path(tmp / "meta.json")
+            with self.lock():
+                (tmp / WRITER_LOCK).unlink()
+                os.rename(tmp, self.episodes_dir / episode_id)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        finally:
+            os.close(fd)
 
     # -- reading ----------------------------------------------------------------------------------
     def episode_ids(self) -> list[str]:
@@ -397,6 +506,8 @@ class EpisodeStore:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise StoreError(f"{path}: not valid JSON ({exc}); episode {episode_id} is corrupt") from None
         problem = _meta_problem(meta)
+        if not problem and (self.info.get(SEALED_META) is True or SEAL in meta):  # an older store's are unsealed
+            problem = _seal_problem(meta)
         if problem:
             raise StoreError(f"{path}: {problem}; episode {episode_id} is corrupt")
         return meta
@@ -469,7 +580,7 @@ class EpisodeStore:
         path = self.root / HASH_CACHE
         merged = {k: v for k, v in (_read_hash_cache(path) | self._hashes).items() if (self.root / k).exists()}
         try:
-            write_atomically(path, lambda tmp: tmp.write_text(json.dumps({"files": merged}, sort_keys=True) + "\n"))
+            write_atomically(path, lambda tmp: tmp.write_text(standard_json({"files": merged}, sort_keys=True) + "\n"))
         except OSError:
             return
         self._hashes, self._hashes_changed = merged, False

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from crowdpilot.config import require
+from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.loop import Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
@@ -232,8 +233,15 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
     With a frame budget (bc's ``label_budget``, or ``seconds_per_iteration`` of driving) episodes are
     driven until those written in order meet the budget and the last is cut at it (the workers'
     episodes beyond it are stopped); which episodes and frames are kept depends on the seeds alone,
-    not on the workers.
+    not on the workers. The collection holds the store (``EpisodeStore.collection``): another
+    process's collection into it is refused, never recorded twice.
     """
+    with store.collection(f"{cfg.method} iteration {iteration}"):
+        return _collect_iteration(store, checkpoint, iteration, cfg, world, backend, on_episode)
+
+
+def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: int, cfg: DaggerConfig,
+                       world: WorldConfig, backend: Backend, on_episode: Callable[[], None] | None) -> list[str]:
     method = get_method(cfg.method)
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
@@ -496,7 +504,6 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
     stats (also written to ``out/iterations.json``). ``cache`` shares cached samples between runs on
     one store (the stem is frozen, so an episode's samples do not depend on the iteration)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     first = out / "policy-000.pt"
     if not first.exists():
         cfg_init = policy_config(read_checkpoint(init_checkpoint), init_checkpoint)  # a clear error if not one
@@ -504,6 +511,7 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         if size != held:
             raise CheckpointError(f"{init_checkpoint}: a policy of {size[0]}x{size[1]} images, and the store "
                                   f"{store.root} holds {held[0]}x{held[1]}; train the warm start on this store")
+        out.mkdir(parents=True, exist_ok=True)  # only once the warm start is known good: a refusal leaves nothing
         copy_checkpoint(init_checkpoint, first)
     model, _ = load_checkpoint(first)
     cache = {} if cache is None else cache
@@ -549,6 +557,6 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         del samples
         stats.append(iteration_stats(store, i, cfg.source) | {"collect_s": round(t1 - t0, 2),
                                                               "train_s": round(t2 - t1, 2)})
-        log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
-    log_path.write_text(json.dumps({"config": asdict(cfg), "iterations": stats}, indent=1))
+        log_path.write_text(standard_json({"config": asdict(cfg), "iterations": stats}, indent=1))
+    log_path.write_text(standard_json({"config": asdict(cfg), "iterations": stats}, indent=1))
     return stats
