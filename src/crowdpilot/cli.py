@@ -199,7 +199,7 @@ def _remove_if_empty(store) -> None:
         shutil.rmtree(root, ignore_errors=True)
 
 
-data_app = typer.Typer(no_args_is_help=True, help="Inspect and tidy episode stores.")
+data_app = typer.Typer(no_args_is_help=True, help="Inspect, tidy, import and export episode stores.")
 app.add_typer(data_app, name="data")
 
 
@@ -257,6 +257,80 @@ def data_export(
         task = progress.add_task(f"exporting {path}", total=len(store.episode_ids()))
         summary = export_lerobot(store, out, fps, on_episode=lambda done, n: progress.update(task, completed=done))
     console.print(f"{summary.episodes} episodes, {summary.frames} frames as a LeRobotDataset v3.0 in {summary.root}")
+
+
+@data_app.command("import")
+def data_import(
+    tub: Path = typer.Argument(..., help="a Donkeycar tub folder (manifest.json, catalog_*.catalog, images/)"),
+    path: Path = typer.Argument(..., help="episode store folder (created if new, appended to if not)"),
+    format: str = typer.Option("donkeycar", "--format", help="donkeycar: a Donkeycar tub v2"),
+    subtask: str = typer.Option(..., help="the sub-task mu* of every frame: path_following, confronting, "
+                                "pedestrian_following or crossing"),
+    calibration: Path = typer.Option(None, help="a car config (TOML, as for the robot): its max_steer_deg is the "
+                                     "steering at angle +-1, its max_speed_mps the speed at throttle 1"),
+    steer_deg_per_unit: float = typer.Option(None, help="degrees of steering at angle +-1 (default 50, or the "
+                                             "calibration's)"),
+    max_speed_mps: float = typer.Option(None, help="m/s at throttle 1 (default 1.5, or the calibration's)"),
+    max_gap_s: float = typer.Option(0.3, help="records further apart than this (s) start a new episode"),
+    label_pilot_frames: bool = typer.Option(False, help="the person's values are the training target of the "
+                                            "pilot's frames too (off: the pilot's frames teach only mu*)"),
+    width: int = typer.Option(None, help="a new store's image width (default: the tub's); images are resized"),
+    height: int = typer.Option(None, help="a new store's image height (default: the tub's)"),
+    fps: int = typer.Option(10, help="a new store's frame rate, Hz: the records nearest its ticks are kept"),
+) -> None:
+    """Import recordings of another format (a Donkeycar tub) as episodes; all of them or none."""
+    import dataclasses
+
+    from crowdpilot.data.donkeycar import TubCalibration, import_tub, read_tub, tub_image_size
+    from crowdpilot.data.store import EpisodeStore
+    from crowdpilot.errors import UnknownNameError
+    from crowdpilot.labels import SubTask
+    from crowdpilot.robot.calibration import load_car_config
+
+    if format != "donkeycar":
+        raise CrowdpilotError(f"--format {format!r}: 'donkeycar' (a Donkeycar tub v2)")
+    tasks = {t.slug: t for t in SubTask}
+    if subtask not in tasks:
+        raise UnknownNameError(f"--subtask {subtask!r}: one of {', '.join(tasks)}")
+    cal = TubCalibration.from_car(load_car_config(calibration)) if calibration else TubCalibration()
+    overrides = {"steer_deg_per_unit": steer_deg_per_unit, "max_speed_mps": max_speed_mps}
+    cal = dataclasses.replace(cal, **{k: v for k, v in overrides.items() if v is not None})
+    for option, value in (("--width", width), ("--height", height), ("--fps", fps)):
+        if value is not None and value <= 0:
+            raise CrowdpilotError(f"{option} {value}: a positive integer")
+    records = read_tub(tub)  # a bad tub is one line, before any store is made
+    made = not (path / "store.json").exists()
+    if made:
+        w, h = tub_image_size(records)
+        store = EpisodeStore.create(path, width or w, height or h, fps=fps)
+    else:
+        store = EpisodeStore.open(path)
+        asked = {"--width": width, "--height": height}
+        for option, value in asked.items():
+            key = option[2:]
+            if value is not None and value != store.info[key]:
+                raise CrowdpilotError(f"{option} {value}: {path} holds {key} {store.info[key]}")
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
+                      TimeElapsedColumn(), console=err, transient=True) as progress:
+            task = progress.add_task(f"importing {tub}", total=None)
+            summary = import_tub(store, records, tasks[subtask], cal, max_gap_s, label_pilot_frames,
+                                 on_frame=lambda done, n: progress.update(task, completed=done, total=n))
+    except BaseException:
+        if made:
+            _remove_if_empty(store)
+        raise
+    if summary.already_imported:
+        console.print(f"{tub}: already imported into {path} as {summary.episode_ids[0]}..{summary.episode_ids[-1]} "
+                      f"({summary.frames} frames); nothing new")
+        return
+    resized = (f"; images resized from {summary.resized_from[0]}x{summary.resized_from[1]} to "
+               f"{store.info['width']}x{store.info['height']}" if summary.resized_from else "")
+    console.print(f"{len(summary.episode_ids)} episodes ({summary.episode_ids[0]}..{summary.episode_ids[-1]}), "
+                  f"{summary.frames} frames at {store.info['fps']} Hz from {summary.records} records "
+                  f"(~{summary.tub_rate_hz:.0f} Hz; {summary.deleted} deleted records skipped); "
+                  f"{summary.learner_frames} pilot frames, {summary.interventions} takeover(s); centre view only"
+                  f"{resized}; in {path}", markup=False, highlight=False)
 
 
 @data_app.command("clean")

@@ -40,3 +40,8 @@ class RunError(CrowdpilotError, RuntimeError):
 class OutputError(CrowdpilotError, ValueError):
     """An output path cannot take the file: its folder is missing or not writable, it is a folder, or
     it is one of the command's own inputs (path named)."""
+
+
+class TubError(CrowdpilotError, ValueError):
+    """A Donkeycar tub to import is missing, malformed or holds a value out of range (file, line,
+    field and value named)."""

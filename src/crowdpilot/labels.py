@@ -57,3 +57,4 @@ class Source(enum.StrEnum):
     DAGGER = "dagger"  # DAgger: a beta mixture drove, the expert labelled every state
     HG_DAGGER = "hg_dagger"  # HG-DAgger: the learner drove, the expert's corrective segments were kept
     SIRIUS = "sirius"  # as lfi, pre-intervention steps down-weighted instead of relabelled
+    DONKEYCAR = "donkeycar"  # imported from a Donkeycar tub: a person drove, or the car's own pilot (learner)

@@ -4,7 +4,8 @@ What maps to what (docs/store.md has the table):
 
 - each store episode is one LeRobot episode, in store order; its frames are rows of
   ``data/chunk-000/file-000.parquet`` (many episodes a file, a new file past ``DATA_FILE_MB``);
-- each camera is a video feature ``observation.images.<camera>``; its episodes' H.264 packets are
+- each camera is a video feature ``observation.images.<camera>`` (the cameras the episodes hold:
+  the centre only for a store of one-camera episodes; a store mixing both is refused); its episodes' H.264 packets are
   copied, not re-encoded, one after another into ``videos/<key>/chunk-000/file-000.mp4`` (a new file
   past ``VIDEO_FILE_MB``), so the decoded pixels are the store's exactly; the episodes table gives
   each episode's ``from_timestamp`` and ``to_timestamp`` in its file;
@@ -64,13 +65,13 @@ def _video_key(camera: str) -> str:
     return f"observation.images.{camera}"
 
 
-def _features(width: int, height: int, fps: int) -> dict:
+def _features(width: int, height: int, fps: int, cameras: tuple[str, ...] = CAMERAS) -> dict:
     """info.json's ``features``: every column of the data files and every video."""
     video_info = {"video.height": height, "video.width": width, "video.codec": "h264", "video.pix_fmt": "yuv444p",
                   "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False}
     out: dict[str, dict] = {_video_key(c): {"dtype": "video", "shape": [height, width, 3],
                                             "names": ["height", "width", "channels"], "info": video_info}
-                            for c in CAMERAS}
+                            for c in cameras}
     out |= {
         "observation.state": {"dtype": "float32", "shape": [1], "names": ["speed_mps"]},
         "action": {"dtype": "float32", "shape": [2], "names": ACTION_NAMES},
@@ -229,6 +230,18 @@ def _write_tasks(path: Path) -> None:
                    path)
 
 
+def _common_cameras(store: EpisodeStore, episodes: list[str]) -> tuple[str, ...]:
+    """The cameras of the store's episodes, the same in every one (a LeRobot video feature has
+    frames in every episode); StoreError names the first episode that differs."""
+    first = store.cameras(episodes[0])
+    for ep in episodes[1:]:
+        if store.cameras(ep) != first:
+            raise StoreError(f"episode {ep}: holds the cameras {', '.join(store.cameras(ep))}, episode {episodes[0]} "
+                             f"{', '.join(first)}; a LeRobot dataset has the same cameras in every episode (export "
+                             "episodes of one kind from a store of their own)")
+    return first
+
+
 def export_lerobot(store: EpisodeStore, out: str | Path, fps: int | None = None, robot_type: str = "crowdpilot-car",
                    on_episode: Callable[[int, int], None] | None = None) -> ExportSummary:
     """Write ``store`` as a LeRobotDataset v3.0 in ``out`` (which must not exist); ``fps`` must be
@@ -247,18 +260,19 @@ def export_lerobot(store: EpisodeStore, out: str | Path, fps: int | None = None,
     if not episodes:
         raise StoreError(f"{store.root}: holds no episodes to export")
     store.verify_episodes(episodes)
+    cameras = _common_cameras(store, episodes)
     width, height = int(store.info["width"]), int(store.info["height"])
-    features = _features(width, height, rate)
+    features = _features(width, height, rate, cameras)
     schema = pa.schema([(k, _arrow_type(ft)) for k, ft in features.items() if ft["dtype"] != "video"])
     tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
     try:
         (tmp / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
         data_files = _Files(DATA_FILE_MB)
         writer: pq.ParquetWriter | None = None
-        videos = {c: _VideoConcat(tmp, c, rate) for c in CAMERAS}
+        videos = {c: _VideoConcat(tmp, c, rate) for c in cameras}
         rows: list[dict] = []
         columns: dict[str, list[np.ndarray]] = {k: [] for k in schema.names}
-        pixels = {c: np.zeros((3, 256), np.int64) for c in CAMERAS}
+        pixels = {c: np.zeros((3, 256), np.int64) for c in cameras}
         index = 0
         for k, ep in enumerate(episodes):
             meta = store.meta(ep)
@@ -305,7 +319,7 @@ def export_lerobot(store: EpisodeStore, out: str | Path, fps: int | None = None,
                    "data/chunk_index": data_files.chunk, "data/file_index": data_files.file,
                    "dataset_from_index": index, "dataset_to_index": index + n}
             ep_pixels = {}
-            for cam in CAMERAS:
+            for cam in cameras:
                 chunk, file, start, end = videos[cam].add(store.episodes_dir / ep / f"{cam}.mp4", n, ep)
                 key = _video_key(cam)
                 row |= {f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
@@ -315,7 +329,7 @@ def export_lerobot(store: EpisodeStore, out: str | Path, fps: int | None = None,
             row |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
             for name, v in values.items():
                 row |= {f"stats/{name}/{s}": x for s, x in _stats(v).items()}
-            for cam in CAMERAS:
+            for cam in cameras:
                 row |= {f"stats/{_video_key(cam)}/{s}": x for s, x in _image_stats(ep_pixels[cam], n).items()}
             row |= {"crowdpilot/episode_id": ep, "crowdpilot/source": str(meta.get("source", "")),
                     "crowdpilot/iteration": int(meta.get("iteration", 0) or 0),
@@ -332,7 +346,7 @@ def export_lerobot(store: EpisodeStore, out: str | Path, fps: int | None = None,
         pq.write_table(pa.Table.from_pylist(rows), tmp / EPISODES_PATH)
         _write_tasks(tmp / "meta" / "tasks.parquet")
         stats = {name: _stats(np.concatenate(parts)) for name, parts in columns.items()}
-        stats |= {_video_key(c): _image_stats(pixels[c], index) for c in CAMERAS}
+        stats |= {_video_key(c): _image_stats(pixels[c], index) for c in cameras}
         (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=1, allow_nan=False))
         info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
                 "total_frames": index, "total_tasks": len(SubTask), "chunks_size": CHUNK_SIZE,

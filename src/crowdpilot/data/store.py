@@ -12,7 +12,9 @@ Layout (``format_version`` 1)::
           frames.parquet          one row per frame (columns: FRAME_FIELDS)
           state.parquet           optional, simulator episodes only: one row per frame of what the
                                   simulator knew (sim.privileged.SceneTargets), for auxiliary training
-          left.mp4 center.mp4 right.mp4   the camera images, H.264 4:4:4, one frame per row
+          left.mp4 center.mp4 right.mp4   the camera images, H.264 4:4:4, one frame per row; an
+                                  episode whose meta.json lists fewer ``cameras`` (one imported
+                                  from a single-camera car) has only theirs, always the centre's
         .tmp-<uuid>/              an episode being written: never read; its ``.writer.lock`` is
                                   flocked by its writer for as long as the writer lives
 
@@ -175,10 +177,14 @@ def _meta_problem(meta: Any) -> str | None:
     n = meta.get("n_frames")
     if isinstance(n, bool) or not isinstance(n, int) or n < 0:
         return f"n_frames={n!r}, not a count of frames"
+    cameras = meta.get("cameras", list(CAMERAS))
+    if (not isinstance(cameras, list) or "center" not in cameras or len(set(cameras)) != len(cameras)
+            or not set(cameras) <= set(CAMERAS)):
+        return f"cameras={cameras!r}, not a list of distinct cameras among {', '.join(CAMERAS)} with the centre"
     files = meta.get("files")
     if not isinstance(files, dict):
         return "no files table"
-    for name in ("frames.parquet", *(f"{c}.mp4" for c in CAMERAS)):
+    for name in ("frames.parquet", *(f"{c}.mp4" for c in cameras)):
         if name not in files:
             return f"no entry for {name} in its files table"
     for name, entry in files.items():
@@ -190,10 +196,20 @@ def _meta_problem(meta: Any) -> str | None:
 
 class EpisodeWriter:
     """Writes one episode; ``add`` frames, then ``commit``. Leaving the ``with`` block without a
-    commit (an exception, say) removes the partial episode."""
+    commit (an exception, say) removes the partial episode.
 
-    def __init__(self, store: EpisodeStore, meta: dict[str, Any]):
+    ``cameras``: the views the episode holds (its meta.json lists them): all three, or fewer, the
+    centre always, for a car with fewer cameras (training then draws no sample of a missing view).
+    ``commit`` is ``finish`` (close and hash the files) then ``publish`` (take the next index and
+    rename the folder into place); :meth:`EpisodeStore.publish` makes several finished episodes
+    visible together under one lock, for an import that is all or nothing.
+    """
+
+    def __init__(self, store: EpisodeStore, meta: dict[str, Any], cameras: tuple[str, ...] = CAMERAS):
+        if "center" not in cameras or not set(cameras) <= set(CAMERAS) or len(set(cameras)) != len(cameras):
+            raise StoreError(f"cameras {cameras!r}: distinct cameras among {', '.join(CAMERAS)}, the centre always")
         self.store = store
+        self.cameras = tuple(c for c in CAMERAS if c in cameras)
         self.meta = dict(meta)
         self.tmp = store.episodes_dir / f".tmp-{uuid.uuid4().hex}"
         with store.lock():  # a cleaner holds the store lock too, so it never sees the folder unlocked
@@ -202,7 +218,7 @@ class EpisodeWriter:
         info = store.info
         self._videos: dict[str, Mp4Writer] = {}
         try:
-            for c in CAMERAS:
+            for c in self.cameras:
                 self._videos[c] = Mp4Writer(self.tmp / f"{c}.mp4", fps=info["fps"], crf=info["crf"], pix_fmt="yuv444p")
         except BaseException:
             self.abort()
@@ -210,13 +226,17 @@ class EpisodeWriter:
         self._rows: list[dict[str, Any]] = []
         self._state: list[dict[str, float]] = []
         self.episode_id: str | None = None
+        self._final: dict[str, Any] | None = None  # the meta.json of a finished episode, before its index
 
     def add(self, frame: Frame, images: dict[str, np.ndarray], state: SceneTargets | None = None) -> None:
         """Append one frame; ``state`` (what the simulator knew of it) is given for every frame of an
-        episode or for none."""
+        episode or for none; ``images`` holds one image per camera of the episode."""
         h, w = self.store.info["height"], self.store.info["width"]
-        for c in CAMERAS:
-            img = images[c]
+        for c in self.cameras:
+            img = images.get(c)
+            if img is None:
+                raise StoreError(f"{self.store.root}: frame {len(self._rows)} has no {c!r} image; the episode "
+                                 f"holds {', '.join(self.cameras)}")
             if img.shape != (h, w, 3) or img.dtype != np.uint8:
                 raise StoreError(f"{self.store.root}: camera {c!r} image {img.shape} {img.dtype}, "
                                  f"the store holds ({h}, {w}, 3) uint8")
@@ -232,6 +252,12 @@ class EpisodeWriter:
 
     def commit(self, **final_meta: Any) -> str:
         """Finish the files, hash them and make the episode visible; returns its id."""
+        self.finish(**final_meta)
+        with self.store.lock():
+            return self._publish_locked()
+
+    def finish(self, **final_meta: Any) -> None:
+        """Close the files and hash them; the episode stays invisible until published."""
         for v in self._videos.values():
             v.close()
         table = pa.Table.from_pylist(self._rows, schema=FRAME_SCHEMA)
@@ -243,17 +269,23 @@ class EpisodeWriter:
         for path in sorted(p for p in self.tmp.iterdir() if p.name != WRITER_LOCK):
             fsync_path(path)
             files[path.name] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
-        meta = {**self.meta, **final_meta, "n_frames": len(self._rows), "files": files,
-                "format_version": FORMAT_VERSION, "created_unix_s": time.time()}
-        with self.store.lock():
-            index = self.store.next_index()
-            episode_id = f"ep-{index:06d}"
-            meta["episode_id"], meta["episode_index"] = episode_id, index
-            _write_json(self.tmp / "meta.json", meta)
-            fsync_path(self.tmp / "meta.json")
-            (self.tmp / WRITER_LOCK).unlink()  # under the store lock: no cleaner looks in between
-            os.rename(self.tmp, self.store.episodes_dir / episode_id)
-            fsync_path(self.store.episodes_dir)
+        self._final = {**self.meta, **final_meta, "cameras": list(self.cameras), "n_frames": len(self._rows),
+                       "files": files, "format_version": FORMAT_VERSION, "created_unix_s": time.time()}
+
+    def _publish_locked(self) -> str:
+        """Give the finished episode the next index and rename it into place (the caller holds the
+        store lock); returns its id."""
+        if self._final is None:
+            raise StoreError(f"{self.tmp}: publish before finish")
+        meta = dict(self._final)
+        index = self.store.next_index()
+        episode_id = f"ep-{index:06d}"
+        meta["episode_id"], meta["episode_index"] = episode_id, index
+        _write_json(self.tmp / "meta.json", meta)
+        fsync_path(self.tmp / "meta.json")
+        (self.tmp / WRITER_LOCK).unlink()  # under the store lock: no cleaner looks in between
+        os.rename(self.tmp, self.store.episodes_dir / episode_id)
+        fsync_path(self.store.episodes_dir)
         self._unlock()
         self.episode_id = episode_id
         return episode_id
@@ -348,9 +380,16 @@ class EpisodeStore:
                 fcntl.flock(f, fcntl.LOCK_UN)
 
     # -- writing ----------------------------------------------------------------------------------
-    def writer(self, **meta: Any) -> EpisodeWriter:
-        """A writer for one episode; ``meta`` (scenario, region, seed, source, iteration...) is kept."""
-        return EpisodeWriter(self, meta)
+    def writer(self, cameras: tuple[str, ...] = CAMERAS, **meta: Any) -> EpisodeWriter:
+        """A writer for one episode of ``cameras`` (the centre always); ``meta`` (scenario, region,
+        seed, source, iteration...) is kept."""
+        return EpisodeWriter(self, meta, cameras)
+
+    def publish(self, writers: list[EpisodeWriter]) -> list[str]:
+        """Make finished episodes (``EpisodeWriter.finish``) visible, in order, under one hold of the
+        store lock: no reader or writer sees some of them without the others' indexes taken."""
+        with self.lock():
+            return [w._publish_locked() for w in writers]
 
     def next_index(self) -> int:
         ids = self.episode_ids()
@@ -497,11 +536,19 @@ class EpisodeStore:
             raise StoreError(f"{path}: no column {missing[0]!r}; episode {episode_id} is corrupt")
         return np.stack([table.column(c).to_numpy(zero_copy_only=False) for c in TARGET_FIELDS], axis=1)
 
+    def cameras(self, episode_id: str) -> tuple[str, ...]:
+        """The cameras the episode holds: all three, or fewer (the centre always) for an episode of a
+        car with fewer cameras, such as one imported from a Donkeycar tub."""
+        return tuple(self.meta(episode_id).get("cameras", CAMERAS))
+
     def images(self, episode_id: str, camera: str) -> np.ndarray:
         """(N, H, W, 3) uint8 frames of one camera."""
         if camera not in CAMERAS:
             raise StoreError(f"unknown camera {camera!r} (known: {', '.join(CAMERAS)})")
         meta = self.meta(episode_id)
+        held = meta.get("cameras", list(CAMERAS))
+        if camera not in held:
+            raise StoreError(f"episode {episode_id}: no {camera} camera (it holds {', '.join(held)})")
         path = self._checked(episode_id, f"{camera}.mp4", meta)
         try:
             frames = read_mp4(path)

@@ -1,7 +1,9 @@
 """Training samples from the episode store, with the backbone's frozen part applied once.
 
 Each stored frame gives up to six samples: the centre image and, with three-camera recovery, the
-side images with corrected steering; with mirroring, each of those flipped. Samples keep the
+side images with corrected steering; with mirroring, each of those flipped. An episode that holds
+the centre view only (``EpisodeStore.cameras``: one imported from a Donkeycar tub) gives no
+recovery samples, its centre image and its mirror only. Samples keep the
 sub-task label ``mu*`` (for ``D_h``, the meta-controller) and the action target (for ``D_g``, the
 head of that sub-task); what a frame teaches depends on its episode's source (see
 ``_episode_samples``).
@@ -189,7 +191,9 @@ def _episode_samples(store: EpisodeStore, episode_id: str, augment: AugmentConfi
     state = np.full((len(keep), len(TARGET_FIELDS)), np.nan) if state is None else state
     state = state[keep]
     steer, speed, meta_weight = steer[keep], speed[keep], meta_weight[keep]
-    cameras = ("left", "center", "right") if augment.side_cameras else ("center",)
+    # an episode without side views (a one-camera car's) gives centre samples only: no recovery labels
+    wanted = ("left", "center", "right") if augment.side_cameras else ("center",)
+    cameras = tuple(c for c in wanted if c in store.cameras(episode_id))
 
     def lit(images: np.ndarray) -> np.ndarray:
         if augment.photometric <= 0:

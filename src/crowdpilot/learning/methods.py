@@ -42,7 +42,8 @@ from crowdpilot.learning.backtrack import LearnerQueue, Queued, WeightFn, backtr
 
 # which frames teach the meta-controller, per episode source
 META_RULES: dict[str, str] = {Source.EXPERT: "all", Source.DAGGER: "all", Source.LFI: "disagreement",
-                              Source.SIRIUS: "disagreement", Source.HG_DAGGER: "expert_driven"}
+                              Source.SIRIUS: "disagreement", Source.HG_DAGGER: "expert_driven",
+                              Source.DONKEYCAR: "all"}
 
 
 def meta_mask(source: str, subtask_expert: np.ndarray, subtask_learner: np.ndarray,
