@@ -311,8 +311,9 @@ def data_import(
             if value is not None and value != store.info[key]:
                 raise CrowdpilotError(f"{option} {value}: {path} holds {key} {store.info[key]}")
     try:
+        # no bar where nobody watches: rich's would leave a blank line before an error
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
-                      TimeElapsedColumn(), console=err, transient=True) as progress:
+                      TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as progress:
             task = progress.add_task(f"importing {tub}", total=None)
             summary = import_tub(store, records, tasks[subtask], cal, max_gap_s, label_pilot_frames,
                                  on_frame=lambda done, n: progress.update(task, completed=done, total=n))
