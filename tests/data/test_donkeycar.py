@@ -175,7 +175,7 @@ def test_the_calibration_maps_full_steering_and_throttle(tmp_path, monkeypatch, 
         TubCalibration(steer_deg_per_unit=0.0)
     car = tmp_path / "car.toml"
     car.write_text("max_steer_deg = 35.0\nmax_speed_mps = 1.2\n[steering]\nchannel = 0\n[throttle]\nchannel = 1\n")
-    code, _ = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask",
+    code, _, _ = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask",
                     "path_following", "--calibration", str(car), "--max-speed-mps", "2.5", "--fps", "20")
     assert code == 0
     store = EpisodeStore.open(tmp_path / "s")
@@ -197,15 +197,18 @@ def test_importing_again_adds_nothing_and_other_settings_are_refused(at_tub_rate
         import_tub(store, TUB, SubTask.CONFRONTING)
 
 
-def _main(monkeypatch, capsys, *args) -> tuple[int, str]:
+def _main(monkeypatch, capsys, *args) -> tuple[int, str, str]:
+    """Run the CLI in this process: its exit code, stderr and stdout."""
     from crowdpilot import cli
 
     monkeypatch.setattr(sys, "argv", ["crowdpilot", *args])
+    code = 0
     try:
         cli.main()
     except SystemExit as exc:
-        return int(exc.code or 0), capsys.readouterr().err
-    return 0, capsys.readouterr().err
+        code = int(exc.code or 0)
+    captured = capsys.readouterr()
+    return code, captured.err, captured.out
 
 
 def _damaged(tmp_path: Path, kind: str) -> tuple[Path, str]:
@@ -249,26 +252,33 @@ def test_a_bad_tub_is_one_line_naming_the_file_and_leaves_the_store_as_it_was(tm
     store = EpisodeStore.create(tmp_path / "kept", W, H, fps=20)
     _three_camera_episode(store)  # an existing store with an episode in it
     before = sorted(p.name for p in store.episodes_dir.iterdir())
-    code, err = _main(monkeypatch, capsys, "data", "import", str(tub), str(store.root), "--subtask", "crossing")
+    code, err, _ = _main(monkeypatch, capsys, "data", "import", str(tub), str(store.root), "--subtask", "crossing")
     assert code == 2 and err.count("\n") == 1 and err.startswith("error: ") and words in err, err
     assert sorted(p.name for p in store.episodes_dir.iterdir()) == before  # no episode, no unfinished folder
-    code, err = _main(monkeypatch, capsys, "data", "import", str(tub), str(tmp_path / "new"), "--subtask", "crossing")
-    assert code == 2 and words in err and not (tmp_path / "new").exists()  # no empty store left behind
+    new = tmp_path / "new"
+    code, err, _ = _main(monkeypatch, capsys, "data", "import", str(tub), str(new), "--subtask", "crossing")
+    assert code == 2 and words in err and not new.exists()  # no empty store left behind
 
 
 def test_a_bad_subtask_or_format_is_one_line(tmp_path, monkeypatch, capsys):
-    code, err = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "parking")
+    code, err, _ = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "parking")
     assert code == 2 and "--subtask 'parking': one of path_following, confronting" in err
-    code, err = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "crossing",
+    code, err, _ = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "crossing",
                       "--format", "rosbag")
     assert code == 2 and "--format 'rosbag': 'donkeycar'" in err
     assert not (tmp_path / "s").exists()
 
 
 def test_the_command_says_what_it_did(tmp_path, monkeypatch, capsys):
-    code, _ = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "crossing",
-                    "--width", "64", "--height", "48")
+    code, _, out = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "crossing",
+                         "--width", "64", "--height", "48")
     assert code == 0
+    said = " ".join(out.split())
+    assert said.startswith("3 episodes (ep-000000..ep-000002), 30 frames at 10 Hz from 51 records (~20 Hz; 5 deleted "
+                           "records skipped); 4 pilot frames, 1 takeover(s); centre view only; images resized from "
+                           "80x60 to 64x48; in "), said
+    code, _, out = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "crossing")
+    assert code == 0 and "already imported" in out and "nothing new" in out
     store = EpisodeStore.open(tmp_path / "s")
     assert (store.info["width"], store.info["height"], store.info["fps"]) == (64, 48, 10)
     assert len(store.episode_ids()) == 3

@@ -276,7 +276,11 @@ def test_every_read_is_verified_and_names_the_episode_and_file(tmp_path, name):
      "no entry for left.mp4 in its files table"),
     (lambda m: {**m, "files": {**m["files"], "center.mp4": "abc"}},
      "files table entry 'center.mp4' is not its bytes and sha256"),
-], ids=["list", "empty", "n_frames", "no-files", "empty-files", "a-camera-missing", "bad-entry"])
+    (lambda m: {**m, "cameras": ["left", "right"]}, "cameras=['left', 'right'], not a list of distinct cameras"),
+    (lambda m: {**m, "cameras": "center"}, "cameras='center', not a list of distinct cameras"),
+    (lambda m: {**m, "cameras": ["center", "center"]}, "cameras=['center', 'center'], not a list of distinct"),
+], ids=["list", "empty", "n_frames", "no-files", "empty-files", "a-camera-missing", "bad-entry", "no-centre",
+        "cameras-not-a-list", "a-camera-twice"])
 def test_a_malformed_meta_json_is_a_corrupt_episode_never_an_unchecked_one(tmp_path, edit, words):
     import json
 
@@ -290,6 +294,49 @@ def test_a_malformed_meta_json_is_a_corrupt_episode_never_an_unchecked_one(tmp_p
     info = summarize(store, skip_corrupt=True)
     assert info["episodes"] == 1 and len(info["corrupt"]) == 1 and bad in info["corrupt"][0]
     assert store.verify(good)["n_frames"] == 4
+
+
+def test_an_episode_of_the_centre_view_only_keeps_and_names_its_cameras(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    three = write_episode(store, 3, 0)
+    with store.writer(cameras=("center",), source="donkeycar") as w:
+        for k, frame in enumerate(episode_frames(3)):
+            w.add(frame, {"center": synthetic_images(k)["center"]})
+        one = w.commit()
+    assert store.cameras(three) == ("left", "center", "right") and store.cameras(one) == ("center",)
+    meta = store.verify(one)
+    assert meta["cameras"] == ["center"] and set(meta["files"]) == {"frames.parquet", "center.mp4"}
+    np.testing.assert_array_equal(store.images(one, "center").shape, (3, H, W, 3))
+    with pytest.raises(StoreError, match=f"episode {one}: no left camera \\(it holds center\\)"):
+        store.images(one, "left")
+    with pytest.raises(StoreError, match="distinct cameras among left, center, right, the centre always"):
+        store.writer(cameras=("left", "right"))
+    with store.writer(cameras=("center",)) as w, pytest.raises(StoreError, match="frame 0 has no 'center' image"):
+        w.add(episode_frames(1)[0], {"left": synthetic_images(0)["left"]})
+    # an episode written before meta.json listed cameras holds all three
+    path = store.episodes_dir / three / "meta.json"
+    path.write_text(json.dumps({k: v for k, v in json.loads(path.read_text()).items() if k != "cameras"}))
+    assert store.cameras(three) == ("left", "center", "right") and store.images(three, "left").shape[0] == 3
+
+
+def test_finished_episodes_are_published_together_in_order_or_not_at_all(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", W, H)
+    writers = []
+    for seed in range(3):
+        w = store.writer(source="expert", seed=seed)
+        for k, frame in enumerate(episode_frames(2)):
+            w.add(frame, synthetic_images(k))
+        w.finish()
+        writers.append(w)
+    assert store.episode_ids() == [] and len(list(store.episodes_dir.glob(".tmp-*"))) == 3
+    assert store.publish(writers) == ["ep-000000", "ep-000001", "ep-000002"]
+    assert [store.meta(ep)["seed"] for ep in store.episode_ids()] == [0, 1, 2]
+    assert not list(store.episodes_dir.glob(".tmp-*"))
+    w = store.writer(source="expert", seed=9)
+    w.add(episode_frames(1)[0], synthetic_images(0))
+    w.finish()
+    w.abort()  # a finished episode that is never published leaves nothing
+    assert len(store.episode_ids()) == 3 and not list(store.episodes_dir.glob(".tmp-*"))
 
 
 def test_a_damaged_store_json_or_a_missing_episodes_folder_is_one_line(tmp_path):
