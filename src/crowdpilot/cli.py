@@ -213,8 +213,9 @@ def data_info(path: Path = typer.Argument(..., help="episode store folder"),
     info = summarize(store, skip_corrupt=skip_corrupt)
     console.print(f"{path}: format_version {info['format_version']}, {info['episodes']} episodes, "
                   f"{info['frames']} frames ({info['duration_s'] / 60:.1f} min at {store.info['fps']} Hz), "
-                  f"{store.info['width']}x{store.info['height']} x {len(store.info['cameras'])} cameras, "
-                  f"version {info['fingerprint']}")
+                  f"{store.info['width']}x{store.info['height']} x {len(store.info['cameras'])} cameras"
+                  + (f" ({info['centre_only']} episodes of the centre view only)" if info["centre_only"] else "")
+                  + f", version {info['fingerprint']}")
     table = Table("sub-task (mu*)", "episodes", "frames")
     for name, c in info["per_subtask"].items():
         table.add_row(name, str(c["episodes"]), str(c["frames"]))

@@ -260,6 +260,18 @@ def test_a_bad_tub_is_one_line_naming_the_file_and_leaves_the_store_as_it_was(tm
     assert code == 2 and words in err and not new.exists()  # no empty store left behind
 
 
+def test_a_deleted_record_needs_only_its_index(tmp_path):
+    tub, _ = _damaged(tmp_path, "missing image")
+    (tub / "images" / "6_cam_image_array_.jpg").unlink()  # record 6 is deleted: its image may go
+    path = tub / "catalog_0.catalog"
+    lines = path.read_text().splitlines()
+    lines[7] = json.dumps({"_index": 7, "user/angle": "junk"})  # and record 7's values may be junk
+    path.write_text("\n".join(lines) + "\n")
+    (tub / "images" / "44_cam_image_array_.jpg").write_bytes((TUB / "images" / "44_cam_image_array_.jpg").read_bytes())
+    read = read_tub(tub)
+    assert (len(read.records), read.deleted) == (51, 5) and read.sha256 != read_tub(TUB).sha256
+
+
 def test_a_bad_subtask_or_format_is_one_line(tmp_path, monkeypatch, capsys):
     code, err, _ = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "parking")
     assert code == 2 and "--subtask 'parking': one of path_following, confronting" in err
@@ -279,6 +291,8 @@ def test_the_command_says_what_it_did(tmp_path, monkeypatch, capsys):
                            "80x60 to 64x48; in "), said
     code, _, out = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "crossing")
     assert code == 0 and "already imported" in out and "nothing new" in out
+    code, _, out = _main(monkeypatch, capsys, "data", "info", str(tmp_path / "s"))
+    assert code == 0 and "(3 episodes of the centre view only)" in " ".join(out.split()) and "donkeycar" in out
     store = EpisodeStore.open(tmp_path / "s")
     assert (store.info["width"], store.info["height"], store.info["fps"]) == (64, 48, 10)
     assert len(store.episode_ids()) == 3

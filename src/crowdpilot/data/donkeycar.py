@@ -218,12 +218,17 @@ def _control(rec: dict, key: str, where: str, required: bool) -> float:
     return min(max(float(v), -1.0), 1.0)
 
 
-def _record(rec: Any, root: Path, where: str) -> TubRecord:
+def _index(rec: Any, where: str) -> int:
     if not isinstance(rec, dict):
         raise TubError(f"{where}: holds a {type(rec).__name__}, not a record object")
-    index, stamp = rec.get("_index"), rec.get("_timestamp_ms")
+    index = rec.get("_index")
     if isinstance(index, bool) or not isinstance(index, int) or index < 0:
         raise TubError(f"{where}: _index={index!r}, not a record index")
+    return index
+
+
+def _record(rec: dict, index: int, root: Path, where: str) -> TubRecord:
+    stamp = rec.get("_timestamp_ms")
     if isinstance(stamp, bool) or not isinstance(stamp, int | float) or not math.isfinite(stamp):
         raise TubError(f"{where}: _timestamp_ms={stamp!r}, not a time in milliseconds")
     mode = rec.get("user/mode", "user")
@@ -245,8 +250,9 @@ def _record(rec: Any, root: Path, where: str) -> TubRecord:
 
 
 def read_tub(path: str | Path) -> Tub:
-    """Read and check a whole tub (manifest, every catalog line, every kept record's image file);
-    TubError names the first problem's file, line and field."""
+    """Read and check a whole tub (manifest, every catalog line, every kept record's fields and
+    image file; of a deleted record only its index); TubError names the first problem's file, line
+    and field."""
     root = Path(path)
     _, names, catalogs = _manifest(root)
     digest = hashlib.sha256((root / "manifest.json").read_bytes())
@@ -268,17 +274,18 @@ def read_tub(path: str | Path) -> Tub:
             if not line.strip():
                 continue
             where = f"{path} line {number}"
-            rec = _record(_line(line, path, number, "a catalog record"), root, where)
-            if number == 1 and isinstance(start, int) and rec.index != start:
-                raise TubError(f"{where}: _index={rec.index}, its catalog manifest {sidecar.name} starts at {start}")
-            if rec.index in seen:
-                raise TubError(f"{where}: _index={rec.index} again (first at {seen[rec.index]})")
-            seen[rec.index] = where
+            rec = _line(line, path, number, "a catalog record")
+            index = _index(rec, where)
+            if number == 1 and isinstance(start, int) and index != start:
+                raise TubError(f"{where}: _index={index}, its catalog manifest {sidecar.name} starts at {start}")
+            if index in seen:
+                raise TubError(f"{where}: _index={index} again (first at {seen[index]})")
+            seen[index] = where
             n_records += 1
-            if rec.index in deleted:
+            if index in deleted:  # only its index matters: its image may be gone, its values junk
                 n_deleted += 1
                 continue
-            records.append(rec)
+            records.append(_record(rec, index, root, where))
     records.sort(key=lambda r: r.index)
     return Tub(root=root, records=records, n_records=n_records, deleted=n_deleted, sha256=digest.hexdigest())
 

@@ -575,7 +575,8 @@ class EpisodeStore:
 
 def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]:
     """Counts for ``crowdpilot data info``: episodes and frames per sub-task, who drove, iteration, and
-    episode source (the method that recorded it) and iteration.
+    episode source (the method that recorded it) and iteration; ``centre_only``: the episodes that
+    hold the centre view only.
 
     A corrupt episode raises StoreError naming it, unless ``skip_corrupt``, which lists and skips it.
     """
@@ -586,7 +587,7 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
     per_iteration: dict[int, dict[str, int]] = {}
     per_method: dict[tuple[str, int], dict[str, int]] = {}  # (episode source, iteration)
     corrupt: list[str] = []
-    episodes = frames = 0
+    episodes = frames = centre_only = 0
     for ep in store.episode_ids():
         try:
             meta = store.verify(ep, save=False)
@@ -598,6 +599,7 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
             corrupt.append(str(exc))
             continue
         episodes += 1
+        centre_only += meta.get("cameras", list(CAMERAS)) == ["center"]
         n = table.num_rows
         frames += n
         it = per_iteration.setdefault(int(meta.get("iteration", 0)), {"episodes": 0, "frames": 0})
@@ -618,7 +620,8 @@ def summarize(store: EpisodeStore, skip_corrupt: bool = False) -> dict[str, Any]
         per_source["learner"] += int(np.sum(driver == int(Driver.LEARNER)))
         per_source["intervention"] += int(np.sum(np.asarray(table.column("intervention"))))
     store.save_hashes()
-    return {"episodes": episodes, "frames": frames, "per_subtask": per_task, "per_source": per_source,
+    return {"episodes": episodes, "frames": frames, "centre_only": centre_only, "per_subtask": per_task,
+            "per_source": per_source,
             "per_iteration": dict(sorted(per_iteration.items())),
             "per_source_iteration": [{"source": k[0], "iteration": k[1], **v} for k, v in sorted(per_method.items())],
             "corrupt": corrupt,
