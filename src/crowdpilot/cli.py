@@ -277,7 +277,8 @@ def data_import(
                                             "pilot's frames too (off: the pilot's frames teach only mu*)"),
     width: int = typer.Option(None, help="a new store's image width (default: the tub's); images are resized"),
     height: int = typer.Option(None, help="a new store's image height (default: the tub's)"),
-    fps: int = typer.Option(10, help="a new store's frame rate, Hz: the records nearest its ticks are kept"),
+    fps: int = typer.Option(None, help="a new store's frame rate, Hz (default 10): the records nearest its ticks "
+                            "are kept"),
 ) -> None:
     """Import recordings of another format (a Donkeycar tub) as episodes; all of them or none."""
     import dataclasses
@@ -303,14 +304,14 @@ def data_import(
     made = not (path / "store.json").exists()
     if made:
         w, h = tub_image_size(records)
-        store = EpisodeStore.create(path, width or w, height or h, fps=fps)
+        store = EpisodeStore.create(path, width or w, height or h, fps=fps or 10)
     else:
         store = EpisodeStore.open(path)
-        asked = {"--width": width, "--height": height}
-        for option, value in asked.items():
+        for option, value in (("--width", width), ("--height", height), ("--fps", fps)):
             key = option[2:]
             if value is not None and value != store.info[key]:
-                raise CrowdpilotError(f"{option} {value}: {path} holds {key} {store.info[key]}")
+                raise CrowdpilotError(f"{option} {value}: {path} holds {key} {store.info[key]} (an existing store "
+                                      "keeps its size and rate)")
     try:
         # no bar where nobody watches: rich's would leave a blank line before an error
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),

@@ -279,6 +279,10 @@ def test_a_bad_subtask_or_format_is_one_line(tmp_path, monkeypatch, capsys):
                       "--format", "rosbag")
     assert code == 2 and "--format 'rosbag': 'donkeycar'" in err
     assert not (tmp_path / "s").exists()
+    EpisodeStore.create(tmp_path / "s", W, H, fps=10)
+    code, err, _ = _main(monkeypatch, capsys, "data", "import", str(TUB), str(tmp_path / "s"), "--subtask", "crossing",
+                         "--fps", "20")
+    assert code == 2 and "--fps 20: " in err and "holds fps 10" in err
 
 
 def test_the_command_says_what_it_did(tmp_path, monkeypatch, capsys):
