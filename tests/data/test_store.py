@@ -12,7 +12,7 @@ import av
 import numpy as np
 import pytest
 
-from crowdpilot.data.store import FORMAT_VERSION, FRAME_FIELDS, EpisodeStore, Frame, summarize
+from crowdpilot.data.store import FORMAT_VERSION, FRAME_FIELDS, EpisodeStore, Frame, _sealed, summarize
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver, SubTask
 
@@ -316,7 +316,7 @@ def test_an_episode_of_the_centre_view_only_keeps_and_names_its_cameras(tmp_path
         w.add(episode_frames(1)[0], {"left": synthetic_images(0)["left"]})
     # an episode written before meta.json listed cameras holds all three
     path = store.episodes_dir / three / "meta.json"
-    path.write_text(json.dumps({k: v for k, v in json.loads(path.read_text()).items() if k != "cameras"}))
+    path.write_text(json.dumps(_sealed({k: v for k, v in json.loads(path.read_text()).items() if k != "cameras"})))
     assert store.cameras(three) == ("left", "center", "right") and store.images(three, "left").shape[0] == 3
 
 
