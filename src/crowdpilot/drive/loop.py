@@ -1,9 +1,23 @@
 """The drive loop shared by the simulator and (later) the robot.
 
 Each step: the world gives an observation; the learner (if any) proposes a sub-task and an action;
-the expert gives ``mu*`` and its own action and, while the learner drives, its takeover gate is
-asked; the arbiter decides who drives and the executed action goes to the world; every step is
-handed to ``on_tick`` (a recorder) as a :class:`Tick`.
+the expert answers (see :mod:`crowdpilot.expert.contract`); the arbiter decides who drives and the
+executed action goes to the world; every step is handed to ``on_tick`` (a recorder) as a :class:`Tick`.
+
+The expert is one of two kinds:
+
+- **privileged** (the scripted expert): it gives ``mu*`` and its own action on every step and,
+  while the learner drives, its takeover gate is asked;
+- **intervening** (a person): it is polled after the learner, shown the frame and the learner's
+  decision (:class:`~crowdpilot.expert.contract.ExpertView`), and drives exactly while its
+  :class:`~crowdpilot.expert.contract.ExpertInput` says it holds control. The first step it holds
+  is the intervention. ``mu*`` is known only on steps where it names a sub-task (``None`` in the
+  tick otherwise), and its action only while it holds control. While collecting
+  (``assist_subtask``) the learner acts with the head of the sub-task named at the step before (a
+  person answers after seeing the step's decision). ``takeover="restart"`` ends the episode when it
+  hands back (the step it lets go is not recorded); ``"return"`` lets the learner drive on from
+  there. A person's override is never switched off (``gate`` does not apply), and ``beta`` needs
+  the expert's action on every step, so it is refused.
 
 Choices, as Algorithm 2 leaves them open:
 
@@ -29,6 +43,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from crowdpilot.config import require
+from crowdpilot.expert.contract import ExpertView, InterveningExpert, is_intervening
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, SubTask
 from crowdpilot.policy.model import PolicyOutput
@@ -50,13 +65,15 @@ class DriveConfig:
 
 @dataclass(frozen=True)
 class Tick:
-    """One step as a recorder sees it (actions are (steering_deg, speed_mps))."""
+    """One step as a recorder sees it (actions are (steering_deg, speed_mps)). With an intervening
+    expert ``subtask_expert`` is the sub-task it named (``None``: it named none) and
+    ``expert_action`` its action while it holds control (``None`` otherwise)."""
 
     index: int
     obs: dict[str, Any]
     info: dict[str, Any]
-    subtask_expert: SubTask
-    expert_action: tuple[float, float]
+    subtask_expert: SubTask | None
+    expert_action: tuple[float, float] | None
     learner: PolicyOutput | None  # mu's choice, and the action of the head that acted
     executed: tuple[float, float]
     driver: Driver
@@ -72,13 +89,22 @@ Learner = Callable[[Any, SubTask | None], PolicyOutput]
 Query = tuple[Any, SubTask | None]
 
 
-def drive_steps(env, seed: int, expert: ScriptedExpert, learner_drives: bool = True,
+Expert = ScriptedExpert | InterveningExpert
+
+
+def drive_steps(env, seed: int, expert: Expert, learner_drives: bool = True,
                 cfg: DriveConfig = DriveConfig(), on_tick: Callable[[Tick], None] | None = None,
                 options: dict | None = None) -> Generator[Query, PolicyOutput, dict]:
     """One episode as a generator: it yields each :data:`Query` the learner must answer and is sent
     the learner's :class:`PolicyOutput`; its return value is :func:`drive_episode`'s. Without
     ``learner_drives`` (the expert alone) it asks nothing. Several episodes run this way side by
     side (:func:`drive_side_by_side`) let one batched forward pass answer them all."""
+    intervening = is_intervening(expert)
+    if intervening and not learner_drives:
+        raise ValueError("an intervening expert takes over from a learner: drive with one (learner_drives)")
+    if intervening and cfg.beta > 0:
+        raise ValueError(f"drive.beta={cfg.beta}: the mixture needs the expert's action on every step, "
+                         "which an intervening expert does not give")
     expert.reset()
     obs, info = env.reset(seed=seed, options=options)
     driver = Driver.LEARNER if learner_drives else Driver.EXPERT
@@ -86,22 +112,38 @@ def drive_steps(env, seed: int, expert: ScriptedExpert, learner_drives: bool = T
     reasons: list[str] = []
     index = 0
     mixture = np.random.default_rng([seed, 0xBE7A])
+    named: SubTask | None = None  # what the intervening expert named at the step before
+    last_action: tuple[float, float] | None = None
     while True:
-        state = info["state"]
-        mu_star = info["subtask"]
-        expert_action = expert.act(state)
+        if intervening:
+            mu_star, expert_action = named, None  # this step's are known once it has answered
+        else:
+            state = info["state"]
+            mu_star = info["subtask"]
+            expert_action = expert.act(state)
         out, disagrees, intervention = None, False, False
         if learner_drives:
             # one forward pass: mu's choice, and the action of mu*'s head (mu's own when they agree)
             # or, unassisted, of the head mu chose
             # the centre frame (None from a world that renders nothing, for a learner that reads its state)
             out = yield obs.get("center"), (mu_star if cfg.assist_subtask else None)
-            disagrees = out.subtask != mu_star
-        if driver is Driver.LEARNER and cfg.gate:
+        if intervening:
+            said = expert.poll(ExpertView(index, obs, out, driver, last_action))
+            mu_star, expert_action, named = said.subtask, said.action, said.subtask
+            if driver is Driver.EXPERT and not said.holding:  # handed back
+                if cfg.takeover == "restart":  # the step it lets go of is not driven
+                    return dict(info, interventions=len(reasons), ended_by_takeover=True, takeover_reasons=reasons)
+                driver = Driver.LEARNER
+            if driver is Driver.LEARNER and said.holding:
+                driver, intervention = Driver.EXPERT, True
+                reasons.append(said.reason or "the expert took over")
+        elif driver is Driver.LEARNER and cfg.gate:
             verdict = expert.takeover(state, (out.steer_deg, out.speed_mps), expert_action)
             if verdict.fire:
                 driver, intervention, expert_until = Driver.EXPERT, True, state.t_s + cfg.correction_s
                 reasons.append(verdict.reason)
+        if out is not None:
+            disagrees = mu_star is not None and out.subtask != mu_star
         step_driver = driver
         if driver is Driver.LEARNER and cfg.beta > 0 and mixture.random() < cfg.beta:
             step_driver = Driver.EXPERT
@@ -111,19 +153,21 @@ def drive_steps(env, seed: int, expert: ScriptedExpert, learner_drives: bool = T
                          disagrees))
         obs, _, terminated, truncated, info = env.step(executed)
         index += 1
-        restart = intervention and cfg.takeover == "restart"
+        last_action = executed
+        # an intervening expert's episode under "restart" ends when it hands back (above)
+        restart = intervention and cfg.takeover == "restart" and not intervening
         if restart or terminated or truncated:
             return dict(info, interventions=len(reasons), ended_by_takeover=restart, takeover_reasons=reasons)
-        if driver is Driver.EXPERT and learner_drives and info["state"].t_s >= expert_until:
+        if not intervening and driver is Driver.EXPERT and learner_drives and info["state"].t_s >= expert_until:
             driver = Driver.LEARNER
             expert.reset()
 
 
-def drive_episode(env, seed: int, expert: ScriptedExpert, learner: Learner | None = None,
+def drive_episode(env, seed: int, expert: Expert, learner: Learner | None = None,
                   cfg: DriveConfig = DriveConfig(), on_tick: Callable[[Tick], None] | None = None,
                   options: dict | None = None) -> dict:
     """Run one episode; returns the final info, with ``interventions``, ``ended_by_takeover`` and
-    ``takeover_reasons`` (the gate's reason for each intervention, in order)."""
+    ``takeover_reasons`` (the gate's, or the intervening expert's, reason for each intervention, in order)."""
     return answer_steps(drive_steps(env, seed, expert, learner is not None, cfg, on_tick, options), learner)
 
 

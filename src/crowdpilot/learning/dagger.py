@@ -32,6 +32,7 @@ wall time of collection and training. Training gives the method's own samples at
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -42,10 +43,11 @@ import numpy as np
 import torch
 
 from crowdpilot.config import require
-from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
+from crowdpilot.data.store import CAMERAS, NAN, EpisodeStore, Frame
 from crowdpilot.drive.loop import Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
-from crowdpilot.errors import CheckpointError
+from crowdpilot.errors import CheckpointError, ConfigError
+from crowdpilot.expert.contract import InterveningExpert
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.augment import AugmentConfig
@@ -167,10 +169,13 @@ class EpisodeRecorder:
     def __call__(self, tick: Tick) -> None:
         t = tick.info["state"].t_s
         learner = tick.learner
+        # an intervening expert's silence stays in the store as it is: no action (NaN), no mu* (-1)
+        expert_steer, expert_speed = tick.expert_action if tick.expert_action is not None else (NAN, NAN)
         frame = Frame(timestamp_s=t, speed_mps=float(tick.obs["speed"][0]),
-                      expert_steer_deg=tick.expert_action[0], expert_speed_mps=tick.expert_action[1],
+                      expert_steer_deg=expert_steer, expert_speed_mps=expert_speed,
                       executed_steer_deg=tick.executed[0], executed_speed_mps=tick.executed[1],
-                      driver=int(tick.driver), subtask_expert=int(tick.subtask_expert),
+                      driver=int(tick.driver),
+                      subtask_expert=-1 if tick.subtask_expert is None else int(tick.subtask_expert),
                       intervention=tick.intervention, t_left_s=t, t_center_s=t, t_right_s=t)
         if learner is not None:
             frame.learner_steer_deg, frame.learner_speed_mps = learner.steer_deg, learner.speed_mps
@@ -202,9 +207,12 @@ def _collect_env(world: WorldConfig, width: int, height: int, regions: tuple[str
                      camera=CameraRig(width=width, height=height), world=world)
 
 
-def run_collect_job(job: CollectJob) -> tuple[list[Frame], dict[str, np.ndarray], dict]:
+def run_collect_job(job: CollectJob, expert: InterveningExpert | None = None
+                    ) -> tuple[list[Frame], dict[str, np.ndarray], dict]:
     """Drive one episode the way ``job.cfg.method`` does; returns (frames, images per camera, final
-    info with the frames' privileged ``targets``)."""
+    info with the frames' privileged ``targets``). The scripted expert watches, or ``expert`` (an
+    intervening one, a person: this process, one episode at a time), whose correction is its
+    ``correction_ticks``-th step of holding control (:class:`~crowdpilot.learning.methods.Backtracking`)."""
     method = get_method(job.cfg.method)
     env = worker_cache(("collect-env", job.world, job.width, job.height, job.cfg.regions),
                        lambda: _collect_env(job.world, job.width, job.height, job.cfg.regions))
@@ -212,9 +220,13 @@ def run_collect_job(job: CollectJob) -> tuple[list[Frame], dict[str, np.ndarray]
     if method.learner_drives:
         key = ("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.cfg.inference)
         learner = worker_cache(key, lambda: load_driver(job.checkpoint, job.cfg.inference))[0]
-    expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
-    rec = EpisodeRecorder(method.labeller(job.cfg.settings()))
-    final = drive_episode(env, job.seed, expert, learner, method.arbiter(job.cfg.settings(), job.iteration), rec,
+    settings = job.cfg.settings()
+    if expert is None:
+        expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    else:
+        settings = dataclasses.replace(settings, correction_ticks=expert.correction_ticks)
+    rec = EpisodeRecorder(method.labeller(settings))
+    final = drive_episode(env, job.seed, expert, learner, method.arbiter(settings, job.iteration), rec,
                           options={"scenario": job.scenario})
     images = {c: np.stack([im[c] for im in rec.images]) for c in CAMERAS}
     keep = ("region", "outcome", "ended_by_takeover")
@@ -223,9 +235,14 @@ def run_collect_job(job: CollectJob) -> tuple[list[Frame], dict[str, np.ndarray]
 
 def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: int, cfg: DaggerConfig,
                       world: WorldConfig = WorldConfig(), backend: Backend = Backend(),
-                      on_episode: Callable[[], None] | None = None) -> list[str]:
+                      on_episode: Callable[[], None] | None = None,
+                      expert: InterveningExpert | None = None, expert_name: str = "") -> list[str]:
     """Drive this iteration's episodes of ``cfg.method`` with the policy in ``checkpoint`` and store
     them in episode order (whatever order the workers finish in); returns the new episode ids.
+
+    With an intervening ``expert`` (a person at ``expert_name``'s device, kept as ``expert`` in each
+    episode's meta.json) the episodes run here one after another, whatever ``backend`` says, and the
+    scripted expert takes no part; a method that needs the expert's action on every step is refused.
 
     Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` (iteration 1's for every iteration
     with ``same_situations``) and scenario ``scenarios[k % n]``.
@@ -235,6 +252,9 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
     not on the workers.
     """
     method = get_method(cfg.method)
+    if expert is not None and method.privileged:
+        raise ConfigError(f"dagger.method={cfg.method!r}: labels every step with the expert's action, which an "
+                          "intervening expert (a person) does not give; use lfi, hg_dagger or sirius")
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
@@ -277,7 +297,8 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
                 continue
             labelled += n
             cut = n < len(frames)
-            with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed) as w:
+            who = {"expert": expert_name or type(expert).__name__} if expert is not None else {}
+            with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed, **who) as w:
                 for i in range(n):
                     w.add(frames[i], {c: images[c][i] for c in CAMERAS}, final["targets"][i])
                 new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
@@ -288,7 +309,11 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
                 on_episode()
 
     # with a budget, episodes are driven until the ones written in order meet it (the last cut there)
-    run_jobs(run_collect_job, episodes(), backend, on_result=write_in_order,
+    if expert is not None:  # a person drives one episode at a time, in this process
+        fn, backend = functools.partial(run_collect_job, expert=expert), Backend(kind="serial")
+    else:
+        fn = run_collect_job
+    run_jobs(fn, episodes(), backend, on_result=write_in_order,
              until=None if budget is None else (lambda: labelled >= budget))
     return new_ids
 
@@ -491,10 +516,13 @@ def fresh_layers(checkpoint: str | Path, seed: int) -> HierarchicalPolicy:
 def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path, cfg: DaggerConfig = DaggerConfig(),
                world: WorldConfig = WorldConfig(), augment: AugmentConfig = AugmentConfig(),
                log: Callable[[str], None] = print, cache: dict[str, CachedSamples] | None = None,
-               backend: Backend = Backend()) -> list[dict]:
+               backend: Backend = Backend(), expert: InterveningExpert | None = None,
+               expert_name: str = "") -> list[dict]:
     """Iterations 1..n of ``cfg.method`` from the behaviour-cloning checkpoint; returns the per-iteration
     stats (also written to ``out/iterations.json``). ``cache`` shares cached samples between runs on
-    one store (the stem is frozen, so an episode's samples do not depend on the iteration)."""
+    one store (the stem is frozen, so an episode's samples do not depend on the iteration). With an
+    intervening ``expert`` a person takes the scripted expert's place in every collection (see
+    :func:`collect_iteration`); training is the same."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     first = out / "policy-000.pt"
@@ -521,7 +549,8 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
                          | {k: earlier[k] for k in ("collect_s", "train_s") if k in earlier})
             continue
         t0 = time.perf_counter()
-        new = collect_iteration(store, out / f"policy-{i - 1:03d}.pt", i, cfg, world, backend)
+        new = collect_iteration(store, out / f"policy-{i - 1:03d}.pt", i, cfg, world, backend, expert=expert,
+                                expert_name=expert_name)
         t1 = time.perf_counter()
         log(f"{cfg.method} iteration {i}: {len(new)} new episodes ({t1 - t0:.0f} s)")
         episodes = training_episodes(store, cfg.source, i)

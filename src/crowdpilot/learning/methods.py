@@ -19,6 +19,13 @@ sirius      sirius     yes             yes (as lfi)   a*; the 15 steps before ke
                                                       action at weight 0.2
 ==========  =========  ==============  =============  ==============================================  =============
 
+With an intervening expert (a person, :mod:`crowdpilot.expert.contract`) the same labellers run on
+what it gives: its actions while it holds control, and ``mu*`` only where it names a sub-task. A
+frame given an action target where it named none goes to the head of the sub-task the
+meta-controller chose, which the person let stand; a frame that gets no target and no naming
+keeps NaN targets and sub-task -1 and teaches nothing. ``dagger`` and ``bc`` need the expert's
+action on every step (``privileged``) and are refused with one.
+
 Behaviour cloning (``bc``) collects more demonstrations; its per-iteration frame budget is matched
 to another method's expert-labelled frames (see :mod:`crowdpilot.learning.dagger`). DAgger's beta
 falls as ``beta0 * decay ** (i - 1)`` over iterations. HG-DAgger (Kelly et al. 2019) hands control
@@ -49,11 +56,12 @@ def meta_mask(source: str, subtask_expert: np.ndarray, subtask_learner: np.ndarr
               driver: np.ndarray) -> np.ndarray:
     """Frames of an episode of ``source`` whose ``mu*`` label teaches the meta-controller."""
     rule = META_RULES.get(source, "all")
+    named = subtask_expert >= 0  # an intervening expert names mu* only where it disagrees (-1 elsewhere)
     if rule == "disagreement":
-        return subtask_learner != subtask_expert
+        return (subtask_learner != subtask_expert) & named
     if rule == "expert_driven":
-        return driver == int(Driver.EXPERT)
-    return np.ones(len(subtask_expert), bool)
+        return (driver == int(Driver.EXPERT)) & named
+    return named
 
 
 class Labeller:
@@ -67,8 +75,16 @@ class Labeller:
         raise NotImplementedError
 
 
+def _routed(frame: Frame) -> None:
+    """A frame given an action target with no named sub-task (an intervening expert named none)
+    goes to the head the meta-controller chose, the one the expert let stand."""
+    if frame.subtask_expert < 0:
+        frame.subtask_expert = frame.subtask_learner
+
+
 def _expert_target(frame: Frame, tick: Tick) -> None:
     frame.target_steer_deg, frame.target_speed_mps = tick.expert_action
+    _routed(frame)
 
 
 def _label_around_interventions(queue: LearnerQueue, frames: list[Frame], tick: Tick,
@@ -88,20 +104,44 @@ def _label_around_interventions(queue: LearnerQueue, frames: list[Frame], tick: 
 
 class Backtracking(Labeller):
     """LfI: at an intervention, a* for its frame and Backtrack(delta, a*) for the queued steps;
-    with ``takeover="return"`` the expert's corrective steps after it are labelled with its actions."""
+    the frames the expert drives after it are labelled with its actions.
 
-    def __init__(self, length: int, weight: WeightFn):
+    The correction a* that the queued steps are relabelled towards is the expert's action on the
+    ``correction_ticks``-th step it holds control (the intervention is the first), or on its last
+    held step if it hands back or the episode ends sooner; the error is taken against the learner's
+    action at the intervention. 1 (the scripted expert's): its action at the intervention. A person's
+    inputs ramp from where the car was (a keyboard), so their first step is not yet the correction:
+    the queued targets are computed again on each of their first ``correction_ticks`` steps, the
+    last computation standing. The intervention frame itself always gets the action executed there.
+    """
+
+    def __init__(self, length: int, weight: WeightFn, correction_ticks: int = 1):
+        if correction_ticks < 1:
+            raise ValueError(f"correction_ticks={correction_ticks}: at least 1")
         self.queue = LearnerQueue(length)
-        self.length, self.weight = length, weight
+        self.length, self.weight, self.correction_ticks = length, weight, correction_ticks
+        self._delta: list[Queued] = []  # the queue as it was at the last intervention
+        self._learner_at_intervention = (0.0, 0.0)
+        self._held = 0  # steps the expert has held control since the intervention (while correcting)
 
     def __call__(self, frames: list[Frame], tick: Tick) -> None:
+        if not tick.intervention and 0 < self._held < self.correction_ticks and tick.driver is Driver.EXPERT:
+            self._held += 1
+            self._backtrack(frames, tick)
+        elif not tick.intervention:
+            self._held = 0
         _label_around_interventions(self.queue, frames, tick, self._relabel)
 
     def _relabel(self, frames: list[Frame], tick: Tick) -> None:
-        learner = (tick.learner.steer_deg, tick.learner.speed_mps)
-        for index, steer, speed in backtrack(self.queue.items(), learner, tick.expert_action, self.weight,
-                                             self.length):
+        self._delta, self._held = self.queue.items(), 1
+        self._learner_at_intervention = (tick.learner.steer_deg, tick.learner.speed_mps)
+        self._backtrack(frames, tick)
+
+    def _backtrack(self, frames: list[Frame], tick: Tick) -> None:
+        for index, steer, speed in backtrack(self._delta, self._learner_at_intervention, tick.expert_action,
+                                             self.weight, self.length):
             frames[index].target_steer_deg, frames[index].target_speed_mps = steer, speed
+            _routed(frames[index])
 
 
 class DownWeighting(Labeller):
@@ -119,6 +159,7 @@ class DownWeighting(Labeller):
         for q in self.queue.items():
             f = frames[q.frame]
             f.target_steer_deg, f.target_speed_mps, f.weight = q.steer_deg, q.speed_mps, self.weight
+            _routed(f)
 
 
 class ExpertSegments(Labeller):
@@ -146,6 +187,7 @@ class Method:
     learner_drives: bool
     arbiter: Callable[[MethodSettings, int], DriveConfig]  # (settings, iteration) -> DriveConfig
     labeller: Callable[[MethodSettings], Labeller]
+    privileged: bool = False  # needs the expert's action on every step: no intervening expert
 
 
 @dataclass(frozen=True)
@@ -160,6 +202,7 @@ class MethodSettings:
     dagger_beta_decay: float = 0.5
     sirius_steps: int = 15
     sirius_weight: float = 0.2
+    correction_ticks: int = 1  # the expert's steps of holding that make its correction (Backtracking)
 
 
 def _gated(takeover: str | None = None):
@@ -178,9 +221,10 @@ def _expert_only(s: MethodSettings, iteration: int) -> DriveConfig:
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("lfi", "LfI DAgger (ours)", Source.LFI, True, _gated(),
-           lambda s: Backtracking(s.backtrack_length, s.weight)),
-    Method("bc", "Behaviour cloning", Source.EXPERT, False, _expert_only, lambda s: EveryState()),
-    Method("dagger", "DAgger (beta schedule)", Source.DAGGER, True, _mixture, lambda s: EveryState()),
+           lambda s: Backtracking(s.backtrack_length, s.weight, s.correction_ticks)),
+    Method("bc", "Behaviour cloning", Source.EXPERT, False, _expert_only, lambda s: EveryState(), privileged=True),
+    Method("dagger", "DAgger (beta schedule)", Source.DAGGER, True, _mixture, lambda s: EveryState(),
+           privileged=True),
     Method("hg_dagger", "HG-DAgger", Source.HG_DAGGER, True, _gated("return"), lambda s: ExpertSegments()),
     Method("sirius", "Sirius-style down-weighting", Source.SIRIUS, True, _gated(),
            lambda s: DownWeighting(s.sirius_steps, s.sirius_weight)),
