@@ -40,3 +40,11 @@ class RunError(CrowdpilotError, RuntimeError):
 class OutputError(CrowdpilotError, ValueError):
     """An output path cannot take the file: its folder is missing or not writable, it is a folder, or
     it is one of the command's own inputs (path named)."""
+
+
+class DeviceError(CrowdpilotError, RuntimeError):
+    """An input device cannot be used: its library is not installed, or it has no display (what to do named)."""
+
+
+class ExpertStopped(CrowdpilotError):
+    """The person at an intervening expert's device stopped the session (closed its window, pressed Escape)."""
