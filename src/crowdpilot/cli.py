@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from crowdpilot.errors import CrowdpilotError
+from crowdpilot.errors import CrowdpilotError, ExpertStopped
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Teach a small robot car to drive among pedestrians by imitation.")
@@ -352,11 +352,17 @@ def dagger(
     method: str = typer.Option("lfi", help="lfi (Algorithm 2), or a baseline: dagger, hg_dagger, sirius"),
     workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
     ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    expert: str = typer.Option("scripted", help="who watches and takes over: 'scripted' (the privileged expert) or "
+                               "'keyboard' (you, at a keyboard or gamepad, in a window; the keyboard extra)"),
 ) -> None:
-    """Hierarchical learn-from-intervention DAgger (Algorithm 2), or a baseline on the same loop; resumable."""
+    """Hierarchical learn-from-intervention DAgger (Algorithm 2), or a baseline on the same loop; resumable.
+    With ``--expert keyboard`` you are the expert: hold Space (a gamepad's button 4) to take over,
+    arrows (sticks) to drive, hold 1-4 (buttons 0-3) to name the sub-task where the meta-controller
+    is wrong, Escape to stop; the episodes run one at a time at the car's 10 Hz."""
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.learning.bc import TrainConfig
     from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.learning.methods import get_method
     from crowdpilot.sim.scenarios import ScenarioConfig
     from crowdpilot.sim.world import WorldConfig
 
@@ -366,10 +372,31 @@ def dagger(
     cfg = DaggerConfig(method=method, iterations=iterations, episodes_per_iteration=episodes,
                        seconds_per_iteration=seconds, backtrack_length=backtrack_length, weight=weight,
                        takeover=takeover, train=TrainConfig(epochs=epochs))
+    if expert not in ("scripted", "keyboard"):
+        raise CrowdpilotError(f"--expert {expert!r}: 'scripted' or 'keyboard'")
+    if expert == "keyboard" and ray:
+        raise CrowdpilotError("--expert keyboard: you drive here, one episode at a time (no --ray)")
+    if expert == "keyboard" and get_method(method).privileged:
+        raise CrowdpilotError(f"--method {method} --expert keyboard: {method} labels every step with the expert's "
+                              "action, which a person does not give; use lfi, hg_dagger or sirius")
     store = EpisodeStore.open(data)
-    stats = run_dagger(store, init, out, cfg, WorldConfig(scenario=ScenarioConfig(n_background=pedestrians)),
-                       log=lambda line: err.print(line, markup=False, highlight=False),
-                       backend=_backend(workers, ray))
+    world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
+    person = None
+    if expert == "keyboard":
+        from crowdpilot.expert.keyboard import KeyboardConfig, KeyboardExpert
+
+        person = KeyboardExpert(KeyboardConfig(max_steer_deg=world.car.max_steer_deg,
+                                               max_speed_mps=world.car.max_speed_mps, fps=1.0 / world.car.dt_s))
+    try:
+        stats = run_dagger(store, init, out, cfg, world, backend=_backend(workers, ray), expert=person,
+                           expert_name=expert if person else "",
+                           log=lambda line: err.print(line, markup=False, highlight=False))
+    except ExpertStopped as exc:
+        console.print(f"{exc}; the episodes driven so far are in {data} (run the same command to go on)")
+        return
+    finally:
+        if person is not None:
+            person.close()
     table = Table("iteration", "episodes", "interventions", "added to D_h", "added to D_g (per sub-task)",
                   "expert-labelled frames")
     for row in stats:

@@ -127,3 +127,29 @@ def test_the_device_drives_learn_from_intervention_in_the_simulator(straight_reg
         assert frames[10 - k].target_steer_deg == pytest.approx((1 - k / 5) * 45.0)  # the third held step's 45 deg
     # handed back, the learner drove on (until a full-lock swerve's car left the path)
     assert len(frames) > 16 and all(f.driver == int(Driver.LEARNER) for f in frames[15:])
+
+
+def test_crowdpilot_dagger_with_the_keyboard_expert_stops_cleanly_on_escape(tmp_path):
+    """`crowdpilot dagger --expert keyboard` opens the window and drives the first episode; Escape
+    (posted before the command starts) ends the session with a line saying where the data is."""
+    from helpers import small_store
+    from typer.testing import CliRunner
+
+    from crowdpilot.cli import app
+    from crowdpilot.learning.bc import new_policy
+    from crowdpilot.policy.checkpoint import save_checkpoint
+    from crowdpilot.policy.model import PolicyConfig
+
+    store = small_store(tmp_path / "s")
+    save_checkpoint(tmp_path / "bc.pt", new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=8)))
+    pg.display.init()
+    pg.event.clear()
+    _key(pg.K_ESCAPE)
+    res = CliRunner().invoke(app, ["dagger", str(store.root), "--init", str(tmp_path / "bc.pt"), "--out",
+                                   str(tmp_path / "run"), "--expert", "keyboard", "--pedestrians", "0"])
+    assert res.exit_code == 0, res.output
+    assert "the person stopped the session" in res.output and "run the same command to go on" in res.output
+    assert len(store.episode_ids()) == 2  # the demonstrations only: the stopped episode was not stored
+    res = CliRunner().invoke(app, ["dagger", str(store.root), "--init", str(tmp_path / "bc.pt"), "--out",
+                                   str(tmp_path / "run"), "--expert", "keyboard", "--method", "dagger"])
+    assert res.exit_code != 0 and "a person does not give" in str(res.exception)

@@ -75,6 +75,7 @@ class KeyboardConfig:
 
 
 def _pygame():
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     try:
         import pygame
     except ImportError:
@@ -90,7 +91,6 @@ class KeyboardExpert:
         self.cfg = cfg
         self.correction_ticks = cfg.correction_ticks
         pg = self._pg = _pygame()
-        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
         try:
             pg.display.init()
         except pg.error as exc:
