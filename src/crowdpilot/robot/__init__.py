@@ -3,6 +3,6 @@
 So far: the pulse calibration (:mod:`crowdpilot.robot.calibration`), the Pololu Maestro driver
 (:mod:`crowdpilot.robot.maestro`), the Arduino bridge's host driver (:mod:`crowdpilot.robot.bridge`;
 its firmware is ``firmware/crowdpilot_bridge``) and neutral on every way out
-(:mod:`crowdpilot.robot.failsafe`). Cameras, ``crowdpilot drive`` and the intervening human expert
-are not written yet (issue 26).
+(:mod:`crowdpilot.robot.failsafe`). Cameras, ``crowdpilot drive`` and the transmitter as an
+intervening expert (:mod:`crowdpilot.expert.contract`) are not written yet (issue 26).
 """
