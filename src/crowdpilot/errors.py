@@ -45,3 +45,11 @@ class OutputError(CrowdpilotError, ValueError):
 class TubError(CrowdpilotError, ValueError):
     """A Donkeycar tub to import is missing, malformed or holds a value out of range (file, line,
     field and value named)."""
+
+
+class DeviceError(CrowdpilotError, RuntimeError):
+    """An input device cannot be used: its library is not installed, or it has no display (what to do named)."""
+
+
+class ExpertStopped(CrowdpilotError):
+    """The person at an intervening expert's device stopped the session (closed its window, pressed Escape)."""
