@@ -163,7 +163,7 @@ def test_no_reader_returns_damaged_data_without_saying_so(pristine, tmp_path, mo
             assert (root / HASH_CACHE).exists()
             time.sleep(0.02)  # past the file system's timestamp tick, so a change shows in mtime or ctime
         damaged = _damage(root, rng)
-        changed = {d for d in damaged if not (root / d).exists() or (root / d).read_bytes() != files[d]}
+        changed = {d for d in damaged if not (root / d).exists() or (root / d).read_bytes() != files.get(d)}
         where = f"trial {trial}: damaged {damaged}"
         out = tmp_path / f"t{trial}" / "export"
         for name, read in _readers(root, model, out).items():

@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from crowdpilot.config import require
-from crowdpilot.data.files import standard_json
+from crowdpilot.data.files import finite_or_null, standard_json
 from crowdpilot.drive.loop import DriveConfig, Query, Tick, answer_steps, drive_side_by_side, drive_steps
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
@@ -295,6 +295,7 @@ def evaluate_policies(policies: Sequence[tuple[str, int, str]], out_dir: str | P
         def record(index: int, recs: list[dict]) -> None:
             nonlocal finished
             for job, rec in zip(groups[index], recs, strict=True):
+                rec = finite_or_null(rec)  # as a resumed evaluation reads it back from the log
                 f.write(standard_json(rec) + "\n")
                 done[job.key] = rec
             f.flush()
