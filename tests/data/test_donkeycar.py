@@ -354,3 +354,12 @@ def test_a_store_of_imported_episodes_exports_its_centre_view_and_a_mixed_one_is
     with pytest.raises(StoreError, match="episode ep-000003: holds the cameras left, center, right"):
         export_lerobot(store, tmp_path / "mixed")
     assert not (tmp_path / "mixed").exists()
+
+
+def test_imported_episodes_are_demonstrations_that_dagger_fine_tunes_on(at_tub_rate):
+    from crowdpilot.learning.dagger import demonstration_stats, training_episodes
+
+    store, _ = at_tub_rate
+    imported = store.episode_ids()
+    assert imported and training_episodes(store, "lfi", 2) == imported
+    assert demonstration_stats(store)["episodes"] == len(imported)

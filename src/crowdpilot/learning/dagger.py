@@ -348,10 +348,16 @@ def method_episodes(store: EpisodeStore, source: str, iteration: int | None = No
     return out
 
 
+def is_demonstration(meta: dict) -> bool:
+    """Whether an episode (its meta.json) is a demonstration: the expert's before any iteration, or
+    a Donkeycar tub imported into the store (a person drove it)."""
+    return meta.get("source") in (Source.EXPERT, Source.DONKEYCAR) and meta.get("iteration", 0) == 0
+
+
 def training_episodes(store: EpisodeStore, source: str, iteration: int) -> list[str]:
     """What a method trains on after ``iteration``: the demonstrations and its own iterations so far."""
     return [ep for ep in store.episode_ids()
-            if (store.meta(ep).get("source") == Source.EXPERT and store.meta(ep).get("iteration", 0) == 0)
+            if is_demonstration(store.meta(ep))
             or (store.meta(ep).get("source") == source and 1 <= store.meta(ep).get("iteration", 0) <= iteration)]
 
 
@@ -406,8 +412,7 @@ def iteration_stats(store: EpisodeStore, iteration: int, source: str = Source.LF
 
 def demonstration_stats(store: EpisodeStore) -> dict:
     """Iteration 0 in the same terms: the demonstrations behaviour cloning started from."""
-    demos = [ep for ep in store.episode_ids()
-             if store.meta(ep).get("source") == Source.EXPERT and store.meta(ep).get("iteration", 0) == 0]
+    demos = [ep for ep in store.episode_ids() if is_demonstration(store.meta(ep))]
     c = _sum_counts(store, demos)
     return {"iteration": 0, "episodes": c["episodes"], "frames_driven": c["frames"], "added_d_h": c["d_h"],
             "added_d_g": c["d_g"], "interventions": 0, "expert_labelled_frames": c["expert_labelled_frames"]}
