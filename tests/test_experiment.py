@@ -7,6 +7,9 @@ import sys
 
 import pytest
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("test_experiment")
+
 TINY = """
 demo_episodes = 4
 demo_scenarios = ["path_following", "crossing"]

@@ -25,6 +25,9 @@ from crowdpilot.learning.dataset import cache_samples
 from crowdpilot.policy.checkpoint import load_checkpoint
 from crowdpilot.policy.model import PolicyConfig
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("data.test_donkeycar")
+
 TUB = Path(__file__).parents[1] / "fixtures" / "donkeycar" / "tub"
 W, H = 80, 60  # the fixture's images
 SESSION_0 = [i for i in range(20) if i not in (6, 7)]

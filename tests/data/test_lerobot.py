@@ -16,6 +16,9 @@ from crowdpilot.data.store import EpisodeStore, Frame
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver, SubTask
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("data.test_lerobot")
+
 W, H = 32, 24
 
 

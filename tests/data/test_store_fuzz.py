@@ -31,6 +31,9 @@ from crowdpilot.learning.dataset import cache_samples
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 from crowdpilot.sim.privileged import SceneTargets
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("data.test_store_fuzz")
+
 SEED = 2028
 TRIALS = 160
 W, H, N = 32, 24, 5

@@ -15,6 +15,9 @@ import torch
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import ConfigError
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("drive.test_parallel")
+
 
 @dataclass(frozen=True)
 class Job:

@@ -10,6 +10,9 @@ from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("evaluation.test_protocol")
+
 WORLD = WorldConfig(scenario=ScenarioConfig(n_background=0))
 
 

@@ -11,6 +11,9 @@ from crowdpilot.errors import RunError
 from crowdpilot.evaluation import figures
 from crowdpilot.evaluation.report import ReportPaths, against_warm_start, build_report
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("evaluation.test_report")
+
 POLICIES = ["policy-000", "policy-001"]
 ROADS = ["test-1", "test-2"]
 ROUTE_M = {"test-1": 18.2, "test-2": 26.0}  # walking times 14.0 s and 20.0 s at 1.3 m/s

@@ -11,6 +11,9 @@ from crowdpilot.learning.dataset import cache_samples
 from crowdpilot.policy.checkpoint import load_checkpoint
 from crowdpilot.policy.model import PolicyConfig
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("learning.test_bc")
+
 # 32x24 (the trunk at a quarter of the demo's 64x48 cost): the toy is learnable at this size
 W, H, BLOCK = 32, 24, 5
 CFG = PolicyConfig(image_height=H, image_width=W, crop_top=4, hidden=32, freeze_until="layer1", dropout=0.0)

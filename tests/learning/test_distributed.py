@@ -22,6 +22,9 @@ from crowdpilot.policy.checkpoint import load_checkpoint
 sys.path.insert(0, os.path.dirname(__file__))
 from test_bc import CFG, H, W, _toy_episodes  # noqa: E402
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("learning.test_distributed")
+
 # batch-norm statistics are per process on CPUs (PyTorch's SyncBatchNorm runs on GPUs only), so the
 # exact comparison trains a policy whose trainable part has none: the heads on the pooled stem (the toy's
 # policy has no dropout, whose masks are drawn per process, and trains in float32)

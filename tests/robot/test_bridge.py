@@ -38,6 +38,9 @@ from crowdpilot.robot.bridge import (
 from crowdpilot.robot.calibration import CarCalibration, ChannelCalibration
 from crowdpilot.robot.failsafe import neutral_on_exit
 
+# module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("robot.test_bridge")
+
 pytest.importorskip("serial")  # the robot extra (in dev)
 
 ROOT = Path(__file__).resolve().parents[2]
