@@ -55,8 +55,8 @@ def test_behaviour_cloning_pipeline(tmp_path):
     assert diff < 1e-4
     meta, steer, speed = onnx_session(onnx).run(None, {"frames": np.zeros((1, 48, 64, 3), np.uint8)})
     assert meta.shape == (1, 4) and steer.shape[:2] == (1, 4)
-    # a policy that also sees the image 0.2 s earlier: trained (by two processes under torchrun, each
-    # taking half of every batch), driven alone and exported the same way
+    # a policy that also sees the image 0.2 s earlier, trained by two processes under torchrun (each
+    # taking half of every batch)
     motion = tmp_path / "motion.pt"
     torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
     res = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29518", "-m", "crowdpilot.cli",
@@ -67,12 +67,7 @@ def test_behaviour_cloning_pipeline(tmp_path):
     assert res.stdout.count("checkpoint written to") == 1 and "2 processes" in res.stdout  # the first process only
     model, payload = load_checkpoint(motion)
     assert model.cfg.motion_gap == 2 and payload["training"]["processes"] == 2
-    res = _cli("eval", str(motion), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1")
-    assert res.returncode == 0 and "crossing" in res.stdout, res.stderr
-    res = _cli("export", str(motion), "--out", str(tmp_path / "motion.onnx"))
-    assert res.returncode == 0 and float(res.stdout.split("from PyTorch")[1].split()[0]) < 1e-4, res.stderr
-    meta, _, _ = onnx_session(tmp_path / "motion.onnx").run(None, {"frames": np.zeros((1, 48, 64, 6), np.uint8)})
-    assert meta.shape == (1, 4)
+    # (a motion policy driven and exported: tests/policy/test_motion.py, without the CLI's start-ups)
 
 
 def test_training_refuses_an_empty_store_and_a_foreign_checkpoint(tmp_path):
