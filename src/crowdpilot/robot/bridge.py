@@ -308,6 +308,11 @@ class Bridge:
             return self._rejection
 
     @property
+    def failure(self) -> str | None:
+        """Why the serial link failed (a read or write error), or None while it works."""
+        return self._failure
+
+    @property
     def seq(self) -> int:
         """The sequence number of the last command sent (0: none yet); it is also how many were sent
         until it wraps at 65535."""

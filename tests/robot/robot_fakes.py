@@ -1,0 +1,114 @@
+"""Byte-level stand-ins for the car's serial devices, shared by the robot tests: a pseudo-terminal
+whose far end the test reads with arrival times, and a fake bridge board speaking the line protocol."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import tty
+
+from crowdpilot.robot.bridge import frame
+
+NEUTRAL_Q = 6000  # 1500 us in quarter-microseconds
+
+
+class PtyLine:
+    """A pseudo-terminal: a driver opens ``port``; every chunk of bytes it writes is kept with the
+    time (time.monotonic) it arrived at the far end (``chunks``)."""
+
+    def __init__(self):
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.port = os.ttyname(slave)
+        self._slave = slave  # held open, so the line stays up while the driver reopens it
+        self.chunks: list[tuple[float, bytes]] = []
+        self._lock = threading.Lock()
+        self._stop = False
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        while not self._stop:
+            try:
+                data = os.read(self.master, 4096)
+            except OSError:
+                return
+            if not data:
+                return
+            with self._lock:
+                self.chunks.append((time.monotonic(), data))
+            self.received(data)
+
+    def received(self, data: bytes) -> None:
+        """A subclass's hook: what to do with the bytes (a fake device answers)."""
+
+    def data(self) -> bytes:
+        with self._lock:
+            return b"".join(c for _, c in self.chunks)
+
+    def maestro_targets(self) -> list[tuple[float, int, int]]:
+        """The Set Target commands received: (arrival time, channel, quarter-us), in order."""
+        with self._lock:
+            chunks = list(self.chunks)
+        out, buf, t_of = [], b"", []
+        for t, c in chunks:
+            buf += c
+            t_of += [t] * len(c)
+        i = 0
+        while i + 4 <= len(buf):
+            assert buf[i] == 0x84, f"byte {i}: {buf[i]:#x} is no Set Target"
+            out.append((t_of[i + 3], buf[i + 1], buf[i + 2] | buf[i + 3] << 7))
+            i += 4
+        return out
+
+    def wait(self, predicate, what: str, timeout_s: float = 3.0) -> None:
+        end = time.monotonic() + timeout_s
+        while not predicate():
+            assert time.monotonic() < end, f"timed out waiting for {what}"
+            time.sleep(0.002)
+
+    def close(self) -> None:
+        self._stop = True
+        for fd in (self._slave, self.master):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class FakeBoard(PtyLine):
+    """The bridge's side of the line protocol, as far as a watchdog needs it: an ``R`` report every
+    20 ms (mode auto, the transmitter centred) until :meth:`mute`; the host's lines are kept with
+    their arrival times (``lines``)."""
+
+    def __init__(self, period_s: float = 0.02, rc=(1500, 1500, 1900), mode: str = "A"):
+        self.lines: list[tuple[float, bytes]] = []
+        self._partial = b""
+        super().__init__()
+        self.period_s, self.rc, self.mode = period_s, rc, mode
+        self.muted = threading.Event()
+        self.last_report_s: float | None = None
+        threading.Thread(target=self._report, daemon=True).start()
+
+    def received(self, data: bytes) -> None:
+        now = time.monotonic()
+        self._partial += data
+        while b"\n" in self._partial:
+            line, self._partial = self._partial.split(b"\n", 1)
+            self.lines.append((now, line + b"\n"))
+
+    def _report(self) -> None:
+        while not self._stop and not self.muted.is_set():
+            s, t, m = self.rc
+            try:
+                os.write(self.master, frame(f"R,{self.mode},{s},{t},{m},1500,1500,00,0"))
+            except OSError:
+                return
+            self.last_report_s = time.monotonic()
+            time.sleep(self.period_s)
+
+    def mute(self) -> float:
+        """Stop reporting; returns the time of the last report written."""
+        self.muted.set()
+        time.sleep(self.period_s * 1.5)
+        return self.last_report_s
