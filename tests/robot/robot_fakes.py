@@ -8,6 +8,8 @@ import threading
 import time
 import tty
 
+import numpy as np
+
 from crowdpilot.robot.bridge import frame
 
 NEUTRAL_Q = 6000  # 1500 us in quarter-microseconds
@@ -112,3 +114,38 @@ class FakeBoard(PtyLine):
         self.muted.set()
         time.sleep(self.period_s * 1.5)
         return self.last_report_s
+
+
+def synthetic_image(seed: int, index: int, width: int, height: int) -> np.ndarray:
+    """Frame ``index`` of synthetic camera ``seed``: deterministic RGB bytes (seeded noise)."""
+    return np.random.default_rng([seed, index]).integers(0, 256, (height, width, 3), dtype=np.uint8)
+
+
+class SyntheticCapture:
+    """A camera backend (robot.cameras.Capture) with known timestamps: frame k is due at
+    ``start_s + offset_s + k / fps`` on time.monotonic, ``read()`` waits for it and returns
+    :func:`synthetic_image` stamped exactly then; after ``frames`` frames it is unplugged."""
+
+    def __init__(self, name: str, seed: int, start_s: float, offset_s: float = 0.0, fps: float = 30.0,
+                 frames: int | None = None, width: int = 32, height: int = 24):
+        self.name, self.seed, self.start_s, self.offset_s, self.fps = name, seed, start_s, offset_s, fps
+        self.frames, self.width, self.height = frames, width, height
+        self.index = 0
+        self.closed = False
+
+    def due_s(self, index: int) -> float:
+        return self.start_s + self.offset_s + index / self.fps
+
+    def read(self):
+        from crowdpilot.robot.cameras import CameraError
+
+        if self.frames is not None and self.index >= self.frames:
+            raise CameraError(f"camera {self.name}: unplugged")
+        due = self.due_s(self.index)
+        time.sleep(max(0.0, due - time.monotonic()))
+        image = synthetic_image(self.seed, self.index, self.width, self.height)
+        self.index += 1
+        return image, due
+
+    def close(self) -> None:
+        self.closed = True
