@@ -11,7 +11,10 @@ ENV_ID = "crowdpilot/Campus-v0"
 
 
 def _register_env() -> None:
-    import gymnasium as gym
+    try:
+        import gymnasium as gym
+    except ImportError:  # the car's light install: no simulator to register
+        return
 
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="crowdpilot.sim.env:CampusEnv", kwargs={"actions": "normalized"})

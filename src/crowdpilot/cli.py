@@ -625,6 +625,42 @@ def export_cmd(checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
     console.print(f"ONNX model written to {out}; largest difference from PyTorch {diff:.2e}")
 
 
+@app.command()
+def drive(
+    car: Path = typer.Option(..., help="the car config (TOML): calibration, [actuator], [cameras], [takeover]"),
+    policy: Path = typer.Option(..., help="the policy: an ONNX export (the car's light install), or a checkpoint"),
+    world: str = typer.Option("car", help="car: its cameras; sim: the simulator's cameras, the car's actuators"),
+    out: Path = typer.Option(None, help="episode store to record into (created if missing; none: drive only)"),
+    episodes: int = typer.Option(1, help="episodes to drive"),
+    seconds: float = typer.Option(60.0, help="length of an episode (s; 0: until Ctrl-C, the e-stop or a trip)"),
+    iteration: int = typer.Option(1, help="the DAgger iteration the episodes belong to (their key for dagger)"),
+    takeover: str = typer.Option("return", help="return: the policy drives on after you hand back; restart: "
+                                 "the episode ends"),
+    backtrack_length: int = typer.Option(10, help="L: the policy's steps relabelled before a takeover"),
+    scenario: str = typer.Option("mixed", help="--world sim: the scenario"),
+    region: str = typer.Option("train", help="--world sim: a region, or train / test"),
+    pedestrians: int = typer.Option(12, help="--world sim: background pedestrians, 0..20"),
+    seed: int = typer.Option(0, help="added to the episodes' keys (as dagger's --seed)"),
+) -> None:
+    """Drive with a policy at 10 Hz; take over with the transmitter (mode switch or a stick), name
+    the sub-task with 1-4 and Enter, stop with Enter alone or Ctrl-C. Neutral on every way out."""
+    from crowdpilot.robot.config import load_robot_config
+    from crowdpilot.robot.session import DriveOptions
+    from crowdpilot.robot.session import drive as drive_car
+
+    robot = load_robot_config(car)
+    opts = DriveOptions(world=world, episodes=episodes, seconds=seconds, iteration=iteration, seed=seed,
+                        takeover=takeover, backtrack_length=backtrack_length, scenario=scenario, region=region,
+                        pedestrians=pedestrians)
+    err.print(f"driving with {policy} through the {robot.actuator.driver} on {robot.actuator.port} "
+              f"({'simulator' if world == 'sim' else 'cameras'}); Enter: e-stop, 1-4 Enter: name the sub-task",
+              markup=False, highlight=False)
+    summaries = drive_car(robot, policy, out, opts, log=lambda line: err.print(line, markup=False, highlight=False))
+    written = [s["episode"] for s in summaries if "episode" in s]
+    if out is not None:
+        console.print(f"{len(written)} episodes written to {out}" + (f" ({', '.join(written)})" if written else ""))
+
+
 def _backend(workers: int, ray: str | None):
     from crowdpilot.drive.parallel import Backend
 

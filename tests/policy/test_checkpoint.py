@@ -90,6 +90,15 @@ def test_a_batch_under_onnx_runtime_gives_each_frame_the_bytes_it_gets_alone(tmp
     old = OnnxPolicy(tmp_path / "old.onnx", cfg.bins, motion_gap=motion_gap)
     assert old.session.get_inputs()[0].shape[0] == 1
     assert old.decide_batch(inputs, subtasks) == batched
+    # the export carries its config: the car loads it without the checkpoint (and without PyTorch)
+    from crowdpilot.errors import CheckpointError
+    from crowdpilot.policy.onnx import load_onnx_policy
+
+    car, info = load_onnx_policy(tmp_path / "p.onnx")
+    assert (info.bins, info.image_width, info.image_height, info.motion_gap) == (cfg.bins, 64, 48, motion_gap)
+    assert car.decide_batch(inputs, subtasks) == batched
+    with pytest.raises(CheckpointError, match="old.onnx: no crowdpilot policy config in the ONNX file's metadata"):
+        load_onnx_policy(tmp_path / "old.onnx")
 
 
 def test_checkpoints_are_replaced_atomically_from_a_file_beside_them(tmp_path, monkeypatch):

@@ -149,3 +149,61 @@ class SyntheticCapture:
 
     def close(self) -> None:
         self.closed = True
+
+
+def tiny_onnx_policy(path, width: int = 32, height: int = 24, steer_bin: int = 10, speed_bin: int = 4,
+                     nan: bool = False):
+    """A small ONNX policy in the export's form (uint8 frames (B, H, W, 3) in; meta, steer, speed
+    probabilities out; the crowdpilot config in its metadata), built with onnx's helpers instead of
+    PyTorch: it prefers sub-task 0 and ``steer_bin`` / ``speed_bin`` of the default bins (straight
+    at 1 m/s), nudged by the frame's mean; ``nan``: every probability NaN (a broken policy)."""
+    import dataclasses
+    import json
+
+    import onnx
+    from onnx import TensorProto, helper
+
+    from crowdpilot.policy.actions import ActionBins
+    from crowdpilot.policy.onnx import METADATA_KEY
+
+    bins = ActionBins()
+    ns, nv = bins.n_steer, bins.n_speed
+
+    def const(name, values, dims):
+        return helper.make_tensor(name, TensorProto.FLOAT, dims, np.asarray(values, np.float32).ravel().tolist())
+
+    def bias(n, peak):
+        b = np.zeros((4, n), np.float32)
+        b[:, peak] = 6.0
+        return b.ravel() * (np.nan if nan else 1.0)
+
+    meta_b = np.array([3.0, 0, 0, 0], np.float32) * (np.nan if nan else 1.0)
+    nodes = [helper.make_node("Cast", ["frames"], ["f"], to=TensorProto.FLOAT),
+             helper.make_node("ReduceMean", ["f"], ["m"], axes=[1, 2, 3], keepdims=0),
+             helper.make_node("Unsqueeze", ["m", "ax1"], ["m1"])]
+    inits = [helper.make_tensor("ax1", TensorProto.INT64, [1], [1])]
+    heads = (("meta", 4, meta_b), ("steer", 4 * ns, bias(ns, steer_bin)), ("speed", 4 * nv, bias(nv, speed_bin)))
+    for name, n, b in heads:
+        inits += [const(f"{name}_w", np.full(n, 1e-3), [1, n]), const(f"{name}_b", b, [n])]
+        nodes += [helper.make_node("MatMul", ["m1", f"{name}_w"], [f"{name}_z"]),
+                  helper.make_node("Add", [f"{name}_z", f"{name}_b"], [f"{name}_l"])]
+        if name == "meta":
+            nodes.append(helper.make_node("Softmax", ["meta_l"], ["meta"], axis=-1))
+        else:
+            width_n = ns if name == "steer" else nv
+            inits.append(helper.make_tensor(f"{name}_shape", TensorProto.INT64, [3], [-1, 4, width_n]))
+            nodes += [helper.make_node("Reshape", [f"{name}_l", f"{name}_shape"], [f"{name}_r"]),
+                      helper.make_node("Softmax", [f"{name}_r"], [name], axis=-1)]
+    graph = helper.make_graph(
+        nodes, "tiny", [helper.make_tensor_value_info("frames", TensorProto.UINT8, ["batch", height, width, 3])],
+        [helper.make_tensor_value_info("meta", TensorProto.FLOAT, ["batch", 4]),
+         helper.make_tensor_value_info("steer", TensorProto.FLOAT, ["batch", 4, ns]),
+         helper.make_tensor_value_info("speed", TensorProto.FLOAT, ["batch", 4, nv])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    entry = model.metadata_props.add()
+    entry.key = METADATA_KEY
+    entry.value = json.dumps({"bins": dataclasses.asdict(bins), "image_height": height, "image_width": width,
+                              "motion_gap": 0})
+    onnx.save(model, str(path))
+    return path

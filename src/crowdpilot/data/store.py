@@ -295,6 +295,16 @@ class EpisodeWriter:
         if state is not None:
             self._state.append(asdict(state))
 
+    def add_table(self, name: str, rows: list[dict[str, Any]]) -> None:
+        """Keep ``rows`` (one dict a frame, the same keys each) as ``<name>.parquet`` beside the frames:
+        what one kind of episode records besides the frame schema (the car's: ``robot``, see
+        ``crowdpilot.robot.world``); hashed and verified like every file of the episode."""
+        if name in ("frames", "state", *CAMERAS) or not name.isidentifier():
+            raise StoreError(f"table name {name!r}: a plain name other than frames, state and the cameras'")
+        if rows and len(rows) != len(self._rows):
+            raise StoreError(f"{self.store.root}: table {name!r} has {len(rows)} rows for {len(self._rows)} frames")
+        pq.write_table(pa.Table.from_pylist(rows), self.tmp / f"{name}.parquet", compression="zstd")
+
     def commit(self, **final_meta: Any) -> str:
         """Finish the files, hash them and make the episode visible; returns its id."""
         self.finish(**final_meta)
@@ -646,6 +656,18 @@ class EpisodeStore:
         if missing:
             raise StoreError(f"{path}: no column {missing[0]!r}; episode {episode_id} is corrupt")
         return np.stack([table.column(c).to_numpy(zero_copy_only=False) for c in TARGET_FIELDS], axis=1)
+
+    def table(self, episode_id: str, name: str) -> pa.Table | None:
+        """A table the episode keeps beside its frames (:meth:`EpisodeWriter.add_table`; the car's
+        ``robot``), verified, or None when it has none."""
+        meta = self.meta(episode_id)
+        if f"{name}.parquet" not in meta["files"]:
+            return None
+        path = self._checked(episode_id, f"{name}.parquet", meta)
+        try:
+            return pq.read_table(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise StoreError(f"{path}: unreadable ({exc}); episode {episode_id} is corrupt") from None
 
     def cameras(self, episode_id: str) -> tuple[str, ...]:
         """The cameras the episode holds: all three, or fewer (the centre always) for an episode of a

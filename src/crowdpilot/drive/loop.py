@@ -38,15 +38,17 @@ from __future__ import annotations
 
 from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, Union
 
 import numpy as np
 
 from crowdpilot.config import require
 from crowdpilot.expert.contract import ExpertView, InterveningExpert, is_intervening
-from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, SubTask
-from crowdpilot.policy.model import PolicyOutput
+from crowdpilot.policy.decision import PolicyOutput
+
+if TYPE_CHECKING:  # the simulator's expert: the car's light install has no simulator
+    from crowdpilot.expert.scripted import ScriptedExpert
 
 
 @dataclass(frozen=True)
@@ -89,7 +91,7 @@ Learner = Callable[[Any, SubTask | None], PolicyOutput]
 Query = tuple[Any, SubTask | None]
 
 
-Expert = ScriptedExpert | InterveningExpert
+Expert = Union["ScriptedExpert", InterveningExpert]
 
 
 def drive_steps(env, seed: int, expert: Expert, learner_drives: bool = True,
@@ -201,7 +203,7 @@ def drive_side_by_side(episodes: Sequence[Generator[Query, PolicyOutput, dict]],
     answered by one ``learner.decide_batch``; returns their final infos in order. Each episode has
     its own env and frame history, so it ends as it would alone, and with a learner whose batched
     answers equal its single ones (ONNX Runtime's, tested) so does every step."""
-    from crowdpilot.policy.runtime import FrameHistory
+    from crowdpilot.policy.onnx import FrameHistory
 
     finals: dict[int, dict] = {}
     histories = [FrameHistory(learner.motion_gap) for _ in episodes]

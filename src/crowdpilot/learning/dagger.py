@@ -44,9 +44,10 @@ import torch
 
 from crowdpilot.config import require
 from crowdpilot.data.files import standard_json
-from crowdpilot.data.store import CAMERAS, NAN, EpisodeStore, Frame
-from crowdpilot.drive.loop import Tick, drive_episode
+from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
+from crowdpilot.drive.loop import drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
+from crowdpilot.drive.recorder import EpisodeRecorder
 from crowdpilot.errors import CheckpointError, ConfigError
 from crowdpilot.expert.contract import InterveningExpert
 from crowdpilot.expert.scripted import ScriptedExpert
@@ -55,13 +56,12 @@ from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.backtrack import WEIGHTS
 from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
 from crowdpilot.learning.dataset import CachedSamples, cache_samples
-from crowdpilot.learning.methods import METHODS, Labeller, MethodSettings, get_method, meta_mask
+from crowdpilot.learning.methods import METHODS, MethodSettings, get_method, meta_mask
 from crowdpilot.policy.checkpoint import copy_checkpoint, load_checkpoint, policy_config, read_checkpoint
 from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.policy.runtime import INFERENCE, load_driver, prepacked_stem
 from crowdpilot.sim.env import CampusEnv
-from crowdpilot.sim.privileged import SceneTargets, scene_targets
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
@@ -156,35 +156,6 @@ class DaggerConfig:
                               takeover=self.takeover, correction_s=self.correction_s,
                               dagger_beta0=self.dagger_beta0, dagger_beta_decay=self.dagger_beta_decay,
                               sirius_steps=self.sirius_steps, sirius_weight=self.sirius_weight)
-
-
-class EpisodeRecorder:
-    """Collects one episode's ticks as store frames; the method's labeller sets their targets."""
-
-    def __init__(self, labeller: Labeller):
-        self.labeller = labeller
-        self.frames: list[Frame] = []
-        self.images: list[dict] = []
-        self.targets: list[SceneTargets] = []
-
-    def __call__(self, tick: Tick) -> None:
-        t = tick.info["state"].t_s
-        learner = tick.learner
-        # an intervening expert's silence stays in the store as it is: no action (NaN), no mu* (-1)
-        expert_steer, expert_speed = tick.expert_action if tick.expert_action is not None else (NAN, NAN)
-        frame = Frame(timestamp_s=t, speed_mps=float(tick.obs["speed"][0]),
-                      expert_steer_deg=expert_steer, expert_speed_mps=expert_speed,
-                      executed_steer_deg=tick.executed[0], executed_speed_mps=tick.executed[1],
-                      driver=int(tick.driver),
-                      subtask_expert=-1 if tick.subtask_expert is None else int(tick.subtask_expert),
-                      intervention=tick.intervention, t_left_s=t, t_center_s=t, t_right_s=t)
-        if learner is not None:
-            frame.learner_steer_deg, frame.learner_speed_mps = learner.steer_deg, learner.speed_mps
-            frame.subtask_learner = int(learner.subtask)
-        self.frames.append(frame)
-        self.images.append({c: tick.obs[c] for c in CAMERAS})
-        self.targets.append(scene_targets(tick.info["state"]))
-        self.labeller(self.frames, tick)
 
 
 @dataclass(frozen=True)

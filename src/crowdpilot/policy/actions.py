@@ -18,7 +18,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import erf
 
 from crowdpilot.config import require
 
@@ -75,6 +74,8 @@ def soft_labels(values: np.ndarray, centres: tuple[float, ...], sigma: float) ->
         out = np.zeros((len(values), len(centres)))
         out[np.arange(len(values)), np.clip(idx, 0, len(centres) - 1)] = 1.0
         return out
+    from scipy.special import erf  # only training makes labels: the car's light install has no SciPy to spare
+
     z = (edges[None, :] - values[:, None]) / (sigma * math.sqrt(2.0))
     cdf = 0.5 * (1.0 + erf(z))
     return np.diff(cdf, axis=1)

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from crowdpilot.policy.model import HierarchicalPolicy
+from crowdpilot.policy.onnx import onnx_session, write_policy_metadata  # noqa: F401  (onnx_session re-exported)
 
 
 class _Probabilities(nn.Module):
@@ -42,17 +43,8 @@ def export_onnx(model: HierarchicalPolicy, path: str | Path) -> Path:
                                 output_names=["meta", "steer", "speed"], verbose=False,
                                 dynamic_shapes={"frames": {0: torch.export.Dim("batch", min=1, max=1024)}})
     program.save(str(path))
+    write_policy_metadata(path, cfg)
     return path
-
-
-def onnx_session(path: str | Path, threads: int = 2):
-    """An ONNX Runtime CPU session with ``threads`` intra-op threads."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
 def onnx_probabilities(session, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

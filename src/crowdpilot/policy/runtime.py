@@ -18,7 +18,6 @@ Four runtimes, named in configs as ``inference``:
 
 from __future__ import annotations
 
-import collections
 import copy
 import warnings
 from pathlib import Path
@@ -28,8 +27,9 @@ import torch
 from torch import nn
 
 from crowdpilot.errors import ConfigError
-from crowdpilot.policy.export import onnx_for, onnx_session
+from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.model import HierarchicalPolicy, decide
+from crowdpilot.policy.onnx import FrameHistory, OnnxPolicy  # noqa: F401  (re-exported: their home before)
 
 INFERENCE = ("onnx", "torch", "torch-bf16", "torch-compile")
 
@@ -116,56 +116,6 @@ class _Bf16Graph(nn.Module):
             x = self.model.join_images(self.stem(x).to_dense()).to_mkldnn(torch.bfloat16)
         z = self.convs(x).to_dense().float().mean((2, 3))  # the trunk's global average pool
         return self.model.head_logits(z)
-
-
-class FrameHistory:
-    """The input of a policy that also sees an earlier image (``PolicyConfig.motion_gap``): each
-    camera frame (H, W, 3) pushed in comes out beside the one pushed ``gap`` calls before, as
-    (H, W, 6); until there is one, beside the episode's first. ``gap`` 0 passes frames through.
-    :meth:`reset` at the start of every episode (the drive loop calls the learner's ``reset``)."""
-
-    def __init__(self, gap: int):
-        self.gap = gap
-        self.frames: collections.deque = collections.deque(maxlen=gap + 1)
-
-    def reset(self) -> None:
-        self.frames.clear()
-
-    def __call__(self, frame: np.ndarray) -> np.ndarray:
-        if not self.gap:
-            return frame
-        self.frames.append(frame)
-        return np.concatenate([frame, self.frames[0]], axis=-1)
-
-
-class OnnxPolicy:
-    """The exported policy under ONNX Runtime, called like the drive loop's learner:
-    ``policy(frame, subtask) -> PolicyOutput`` with one camera frame (H, W, 3) (the deployment path;
-    ~2-3x faster than eager PyTorch); a ``motion_gap`` policy keeps the earlier frames it needs
-    (:meth:`reset` between episodes)."""
-
-    def __init__(self, path: str | Path, bins, threads: int = 1, decode: str = "peak", motion_gap: int = 0):
-        self.session = onnx_session(path, threads)
-        self.bins, self.decode, self.motion_gap = bins, decode, motion_gap
-        self.history = FrameHistory(motion_gap)
-        self._one_at_a_time = self.session.get_inputs()[0].shape[0] == 1  # an export with the batch fixed at 1
-
-    def reset(self) -> None:
-        self.history.reset()
-
-    def __call__(self, frame: np.ndarray, subtask=None):
-        return self.decide_batch(self.history(frame)[None], [subtask])[0]
-
-    def decide_batch(self, inputs: np.ndarray, subtasks) -> list:
-        """Decisions for a stack of inputs (B, H, W, C) uint8 (frames joined with their earlier ones
-        already), ``subtasks[i]`` acting for frame i as ``subtask`` does in ``__call__``."""
-        inputs = np.ascontiguousarray(inputs)
-        if self._one_at_a_time:
-            parts = [self.session.run(None, {"frames": inputs[i:i + 1]}) for i in range(len(inputs))]
-            meta, steer, speed = (np.concatenate([p[k] for p in parts]) for k in range(3))
-        else:
-            meta, steer, speed = self.session.run(None, {"frames": inputs})
-        return [decide(meta[i], steer[i], speed[i], self.bins, self.decode, g) for i, g in enumerate(subtasks)]
 
 
 class TorchPolicy:

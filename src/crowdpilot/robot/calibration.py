@@ -15,12 +15,10 @@ target it writes (:mod:`crowdpilot.robot.maestro`), so no caller can command mor
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crowdpilot.config import from_mapping, require
-from crowdpilot.errors import ConfigError
+from crowdpilot.config import require
 
 
 @dataclass(frozen=True)
@@ -118,12 +116,9 @@ class CarCalibration:
 
 
 def load_car_config(path: str | Path) -> CarCalibration:
-    """A car config file (TOML); ConfigError naming the file and the field on any mistake."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such car config") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return from_mapping(CarCalibration, data, source=str(path))
+    """A car config file's calibration (TOML; its ``[actuator]``, ``[cameras]`` and ``[takeover]``
+    tables are :func:`crowdpilot.robot.config.load_robot_config`'s); ConfigError naming the file
+    and the field on any mistake."""
+    from crowdpilot.robot.config import load_robot_config
+
+    return load_robot_config(path).calibration

@@ -294,9 +294,11 @@ def open_capture(name: str, source: str, width: int, height: int, fps: int) -> C
 
 
 def open_cameras(sources: Mapping[str, str], capture_size: tuple[int, int], fps: int, size: tuple[int, int],
-                 opener: Callable[[str, str, int, int, int], Capture] = open_capture) -> CarCameras:
+                 opener: Callable[[str, str, int, int, int], Capture] | None = None) -> CarCameras:
     """The rig of ``sources`` (camera name -> source string), captured at ``capture_size`` and ``fps``
-    and handed out at ``size`` (width, height); every camera opened is closed again if one fails."""
+    and handed out at ``size`` (width, height) by ``opener`` (:func:`open_capture`, looked up when
+    called); every camera opened is closed again if one fails."""
+    opener = opener or open_capture
     opened: dict[str, GrabbedCamera] = {}
     try:
         for name in CAMERAS:

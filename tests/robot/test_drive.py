@@ -1,0 +1,141 @@
+"""``crowdpilot drive``: the one drive loop with the car as its world. Hardware in the loop (the
+simulator's cameras, the bridge firmware's own core behind a pseudo-terminal in real time, a stick
+deflected at a known tick), a NaN policy stopping the car, and the car's config errors."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from robot_fakes import NEUTRAL_Q, PtyLine, SyntheticCapture, tiny_onnx_policy
+from test_bridge import LIMITS, Board, harness  # noqa: F401  (harness: the firmware core built for the host)
+
+from crowdpilot.data.store import EpisodeStore
+from crowdpilot.errors import CheckpointError, ConfigError, CrowdpilotError
+from crowdpilot.labels import Driver
+from crowdpilot.robot import cameras as cameras_mod
+from crowdpilot.robot.config import load_robot_config
+from crowdpilot.robot.session import DriveOptions, drive
+
+pytestmark = pytest.mark.xdist_group("robot.test_bridge")  # shares the built harness's worker
+
+CAR = """max_steer_deg = 50.0
+max_speed_mps = 1.5
+cap_us = 1750.0
+[steering]
+channel = 0
+min_us = 1100.0
+neutral_us = 1500.0
+max_us = 1900.0
+[throttle]
+channel = 1
+min_us = 1000.0
+neutral_us = 1500.0
+max_us = 2000.0
+[actuator]
+driver = "{driver}"
+port = "{port}"
+"""
+
+
+def car_file(tmp_path, driver: str, port: str):
+    path = tmp_path / "car.toml"  # (outside the folder of regions, which is tmp_path)
+    path.write_text(CAR.format(driver=driver, port=port))
+    return load_robot_config(path)
+
+
+def test_hardware_in_the_loop_a_stick_at_a_known_tick_is_the_takeover_and_the_last_L_frames_are_relabelled(
+        harness, tmp_path, straight_region):  # noqa: F811
+    board = Board(harness, *LIMITS, "--clock", "real")
+    try:
+        board.send("rc 1500 1500 1100")  # the switch in manual, then auto: armed
+        time.sleep(0.05)
+        board.send("rc 1500 1500 1900")
+        (tmp_path / "car").mkdir()
+        robot = car_file(tmp_path / "car", "bridge", board.port)
+        calls = {"n": 0}
+
+        def hook(learner):
+            def decide(frame, subtask):
+                k = calls["n"]
+                calls["n"] += 1
+                if k in (5, 7):  # the stick at tick 5, centred at tick 7 (the board hands back 500 ms later)
+                    steer = 1800 if k == 5 else 1500
+                    mark = len(board.tx())
+                    board.send(f"rc {steer} 1500 1900")
+                    board.wait(lambda: any(t.startswith(f"R,T,{steer},") for t in board.tx()[mark:]), "the report")
+                    time.sleep(0.005)  # and the host has read it
+                return learner(frame, subtask)
+            return decide
+
+        summaries = drive(robot, tiny_onnx_policy(tmp_path / "p.onnx"), tmp_path / "store",
+                          DriveOptions(world="sim", seconds=1.5, backtrack_length=3, pedestrians=0,
+                                       scenario="path_following", region=straight_region),
+                          log=lambda _: None, wrap_learner=hook, say=lambda _: None)
+    finally:
+        board.close()
+    (s,) = summaries
+    store = EpisodeStore.open(tmp_path / "store")
+    (ep,) = store.episode_ids()
+    meta = store.meta(ep)
+    assert (meta["source"], meta["iteration"], meta["seed"], meta["world"]) == ("lfi", 1, 1_000_000, "sim")
+    assert meta["n_frames"] == s["frames"] == 15 and meta["interventions"] == 1, s
+    f = store.frames(ep).to_pydict()
+    assert f["intervention"].index(True) == 5 and sum(f["intervention"]) == 1
+    held = [i for i, d in enumerate(f["driver"]) if d == int(Driver.EXPERT)]
+    assert held[0] == 5 and held == list(range(5, held[-1] + 1)) and held[-1] < 14  # handed back, drove on
+    # the person's correction: 1800 us is 3/4 of the way to 1900 (37.5 degrees), throttle at neutral
+    assert (f["expert_steer_deg"][5], f["expert_speed_mps"][5]) == (37.5, 0.0)
+    assert all(np.isnan(f["target_steer_deg"][i]) for i in (0, 1))  # L = 3: frames 2, 3, 4 relabelled
+    assert all(np.isfinite(f["target_steer_deg"][i]) for i in (2, 3, 4, 5))
+    assert f["target_steer_deg"][2] < f["target_steer_deg"][4] <= f["target_steer_deg"][5] == 37.5
+    robot_rows = store.table(ep, "robot").to_pydict()
+    assert robot_rows["rc_steer_us"][5] == 1800 and robot_rows["bridge_mode"][5] == "T"
+    assert robot_rows["bridge_mode"][2] == "A" and robot_rows["steer_us"][2] == 1500  # the policy: straight
+    assert robot_rows["throttle_us"][2] == 1667  # 1 m/s: two thirds of neutral..cap
+    assert all(0 < x < 0.05 for i, x in enumerate(robot_rows["latency_s"]) if i not in (5, 7)), robot_rows["latency_s"]
+    assert meta["timing"]["steps"] == 15 and meta["timing"]["latency_p50_ms"] < 50
+    # what reached the board: the policy's pulses, the person's while holding, neutral last
+    commands = [line for _, line in board.rx() if line.startswith(b"C,")]
+    assert any(c.startswith(b"C,1500,1667,") for c in commands) and any(c.startswith(b"C,1800,1500,") for c in commands)
+    assert commands[-1].startswith(b"C,1500,1500,")
+
+
+def synthetic_cameras(monkeypatch, start_s: float) -> None:
+    offsets = {"left": 0.0, "center": 0.004, "right": 0.011}
+    monkeypatch.setattr(cameras_mod, "open_capture",
+                        lambda name, source, w, h, fps: SyntheticCapture(name, 1, start_s, offsets[name]))
+
+
+def test_a_policy_that_gives_nan_stops_the_car_at_its_first_step(tmp_path, monkeypatch):
+    line = PtyLine()
+    try:
+        robot = car_file(tmp_path, "maestro", line.port)
+        synthetic_cameras(monkeypatch, time.monotonic())
+        said: list[str] = []
+        (s,) = drive(robot, tiny_onnx_policy(tmp_path / "nan.onnx", nan=True), tmp_path / "store",
+                     DriveOptions(seconds=5.0), log=lambda _: None, say=said.append)
+    finally:
+        line.close()
+    assert s["ended_by"].startswith("neutral: policy: the policy gave steering nan") and s["frames"] == 1
+    assert said == [s["ended_by"]]
+    targets = line.maestro_targets()
+    assert targets and all(q == NEUTRAL_Q for _, _, q in targets)  # nothing but neutral ever went out
+
+
+def test_the_car_configs_mistakes_are_one_line_naming_file_field_and_value(tmp_path):
+    with pytest.raises(ConfigError, match=r"car.toml: actuator.driver='vesc': one of bridge, maestro"):
+        car_file(tmp_path, "vesc", "/dev/ttyACM0")
+    path = tmp_path / "car.toml"
+    path.write_text(CAR.format(driver="bridge", port="/dev/x") + "[cameras]\nfps = 0\n")
+    with pytest.raises(ConfigError, match=r"car.toml: cameras.fps=0: must be positive"):
+        load_robot_config(path)
+    path.write_text(CAR.format(driver="bridge", port="/dev/x") + "[takeover]\nstick = 1\n")
+    with pytest.raises(ConfigError, match=r"car.toml: takeover: unknown field 'stick'"):
+        load_robot_config(path)
+    robot = car_file(tmp_path, "maestro", "/dev/x")
+    with pytest.raises(CheckpointError, match="none.onnx: no such ONNX file"):
+        drive(robot, tmp_path / "none.onnx", None, log=lambda _: None)
+    with pytest.raises(CrowdpilotError, match="--seconds -1.0: at least 0"):
+        DriveOptions(seconds=-1.0)
