@@ -661,6 +661,31 @@ def drive(
         console.print(f"{len(written)} episodes written to {out}" + (f" ({', '.join(written)})" if written else ""))
 
 
+car_app = typer.Typer(no_args_is_help=True, help="The real car: calibrate its channels, set up its Maestro.")
+app.add_typer(car_app, name="car")
+
+
+@car_app.command("calibrate")
+def car_calibrate(
+    out: Path = typer.Option(..., help="the car config to write (an existing one gives the defaults)"),
+    bridge: str = typer.Option(None, help="the Arduino bridge's port: read the pulses off the receiver"),
+    maestro: str = typer.Option(None, help="the Maestro's command port (written to [actuator]); pulses are typed"),
+) -> None:
+    """Walk through each channel's min, neutral and max pulses and the throttle cap; write the car config."""
+    from crowdpilot.robot.calibrate import calibrate
+
+    if bridge and maestro:
+        raise CrowdpilotError("--bridge and --maestro: the car drives through one of them")
+    if bridge:
+        from crowdpilot.robot.bridge import Bridge
+        from crowdpilot.robot.calibration import CarCalibration
+
+        with Bridge.open(bridge, CarCalibration(), check_limits=False) as board:
+            calibrate(out, sys.stdin, sys.stdout, board, bridge_port=bridge)
+    else:
+        calibrate(out, sys.stdin, sys.stdout, maestro_port=maestro or "")
+
+
 def _backend(workers: int, ray: str | None):
     from crowdpilot.drive.parallel import Backend
 

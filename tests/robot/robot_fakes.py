@@ -79,9 +79,10 @@ class PtyLine:
 
 
 class FakeBoard(PtyLine):
-    """The bridge's side of the line protocol, as far as a watchdog needs it: an ``R`` report every
-    20 ms (mode auto, the transmitter centred) until :meth:`mute`; the host's lines are kept with
-    their arrival times (``lines``)."""
+    """The bridge's side of the line protocol, as far as the watchdog and the calibration need it:
+    an ``R`` report every 20 ms of the receiver's pulses ``rc`` (settable; mode auto) until
+    :meth:`mute`, the status line in answer to ``Q``; the host's lines are kept with their arrival
+    times (``lines``)."""
 
     def __init__(self, period_s: float = 0.02, rc=(1500, 1500, 1900), mode: str = "A"):
         self.lines: list[tuple[float, bytes]] = []
@@ -98,6 +99,8 @@ class FakeBoard(PtyLine):
         while b"\n" in self._partial:
             line, self._partial = self._partial.split(b"\n", 1)
             self.lines.append((now, line + b"\n"))
+            if line.startswith(b"Q*"):  # the status line: protocol 1, the default limits and timeouts
+                os.write(self.master, frame("S,1,1000,1500,2000,1000,1500,2000,1750,0,200,200,100,0,0,0,0,0"))
 
     def _report(self) -> None:
         while not self._stop and not self.muted.is_set():
