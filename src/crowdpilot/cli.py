@@ -686,6 +686,41 @@ def car_calibrate(
         calibrate(out, sys.stdin, sys.stdout, maestro_port=maestro or "")
 
 
+@car_app.command("maestro")
+def car_maestro(
+    car: Path = typer.Option(..., help="the car config: its channels and neutral pulses"),
+    write: bool = typer.Option(False, help="write the settings that differ over USB (else check and say)"),
+    timeout_s: float = typer.Option(0.25, help="the serial timeout: a host silent this long sends the channels home"),
+) -> None:
+    """Check (or --write) the Maestro's USB settings that make a dead host mean neutral: USB Dual Port,
+    a serial timeout, each channel's home at its neutral pulse."""
+    from crowdpilot.robot.config import load_robot_config
+    from crowdpilot.robot.maestro_usb import MaestroUsb, MaestroUsbError, differences, instructions, wanted
+    from crowdpilot.robot.maestro_usb import write as write_settings
+
+    cal = load_robot_config(car).calibration
+    settings = wanted(cal, timeout_s)
+    try:
+        usb = MaestroUsb.find()
+        if write:
+            changed = write_settings(usb, settings)
+            for s, had in changed:
+                console.print(f"{s.name}: {s.say(had)} -> {s.say(s.value)}")
+            console.print(f"{usb.name}: {'settings written and applied' if changed else 'already set'}")
+            return
+        wrong = differences(usb, settings)
+    except MaestroUsbError as exc:
+        err.print(f"error: {exc}\n{instructions(cal, timeout_s)}", markup=False, highlight=False)
+        raise typer.Exit(2) from None
+    for s, have in wrong:
+        console.print(f"{s.name}: {s.say(have)}, the car needs {s.say(s.value)}")
+    if wrong:
+        console.print(f"run again with --write, or by hand:\n{instructions(cal, timeout_s)}", markup=False,
+                      highlight=False)
+        raise typer.Exit(1)
+    console.print(f"{usb.name}: the serial timeout and home positions are set")
+
+
 def _backend(workers: int, ray: str | None):
     from crowdpilot.drive.parallel import Backend
 
