@@ -36,6 +36,8 @@ max_us = 2000.0
 [actuator]
 driver = "{driver}"
 port = "{port}"
+[watchdog]
+stall_s = 0.19  # the longest allowed: a test machine's other work must not stop the car
 """
 
 
@@ -102,17 +104,21 @@ def test_hardware_in_the_loop_a_stick_at_a_known_tick_is_the_takeover_and_the_la
     assert commands[-1].startswith(b"C,1500,1500,")
 
 
-def synthetic_cameras(monkeypatch, start_s: float) -> None:
-    offsets = {"left": 0.0, "center": 0.004, "right": 0.011}
-    monkeypatch.setattr(cameras_mod, "open_capture",
-                        lambda name, source, w, h, fps: SyntheticCapture(name, 1, start_s, offsets[name]))
+def synthetic_cameras(monkeypatch) -> None:
+    offsets, opened = {"left": 0.0, "center": 0.004, "right": 0.011}, []  # the rig starts when it opens
+
+    def open_capture(name, source, w, h, fps):
+        opened.append(opened[0] if opened else time.monotonic())
+        return SyntheticCapture(name, 1, opened[0], offsets[name])
+
+    monkeypatch.setattr(cameras_mod, "open_capture", open_capture)
 
 
 def test_a_policy_that_gives_nan_stops_the_car_at_its_first_step(tmp_path, monkeypatch):
     line = PtyLine()
     try:
         robot = car_file(tmp_path, "maestro", line.port)
-        synthetic_cameras(monkeypatch, time.monotonic())
+        synthetic_cameras(monkeypatch)
         said: list[str] = []
         (s,) = drive(robot, tiny_onnx_policy(tmp_path / "nan.onnx", nan=True), tmp_path / "store",
                      DriveOptions(seconds=5.0), log=lambda _: None, say=said.append)

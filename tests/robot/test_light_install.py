@@ -37,8 +37,13 @@ sys.path.insert(0, {fakes!r})
 from robot_fakes import SyntheticCapture
 import crowdpilot.robot.cameras as cameras
 
-start, offsets = time.monotonic(), {{"left": 0.0, "center": 0.004, "right": 0.011}}
-cameras.open_capture = lambda name, source, w, h, fps: SyntheticCapture(name, 1, start, offsets[name])
+offsets, opened = {{"left": 0.0, "center": 0.004, "right": 0.011}}, []  # the rig starts when its first camera opens
+
+def open_capture(name, source, w, h, fps):
+    opened.append(opened[0] if opened else time.monotonic())
+    return SyntheticCapture(name, 1, opened[0], offsets[name])
+
+cameras.open_capture = open_capture
 sys.argv = ["crowdpilot", "drive", "--car", {car!r}, "--policy", {onnx!r}, "--out", {store!r}, "--seconds", "0"]
 from crowdpilot.cli import main
 try:
@@ -59,7 +64,7 @@ def test_the_robot_extra_lists_what_the_drive_path_needs():
 def test_drive_runs_without_torch_or_mujoco_and_the_e_stop_brings_neutral(tmp_path):
     line = PtyLine()
     car = tmp_path / "car.toml"
-    car.write_text(f'[actuator]\ndriver = "maestro"\nport = "{line.port}"\n')
+    car.write_text(f'[actuator]\ndriver = "maestro"\nport = "{line.port}"\n[watchdog]\nstall_s = 0.19\n')
     onnx = tiny_onnx_policy(tmp_path / "p.onnx")
     script = PROGRAM.format(heavy=HEAVY, fakes=str(Path(__file__).parent), car=str(car), onnx=str(onnx),
                             store=str(tmp_path / "store"))
@@ -68,8 +73,10 @@ def test_drive_runs_without_torch_or_mujoco_and_the_e_stop_brings_neutral(tmp_pa
                             stderr=subprocess.PIPE, text=True, env=env)
     try:
         # the policy drives straight at 1 m/s: throttle 1666.75 us; five steps of it, then Enter
-        line.wait(lambda: sum(1 for _, ch, q in line.maestro_targets() if ch == 1 and q == 6667) >= 5,
+        line.wait(lambda: proc.poll() is not None
+                  or sum(1 for _, ch, q in line.maestro_targets() if ch == 1 and q == 6667) >= 5,
                   "five commands", timeout_s=20)
+        assert proc.poll() is None, proc.communicate()[1]  # it stopped before being told to
         pressed = time.monotonic()
         proc.stdin.write("\n")
         proc.stdin.flush()
@@ -93,7 +100,10 @@ def test_drive_runs_without_torch_or_mujoco_and_the_e_stop_brings_neutral(tmp_pa
     assert len(frames["frame_index"]) >= 5
     robot = store.table(ep, "robot").to_pydict()
     for i in range(len(frames["frame_index"])):  # the skew recorded is the frames' own stamps' spread
-        stamps = [frames[f"t_{c}_s"][i] for c in ("left", "center", "right")]
-        assert robot["skew_s"][i] == pytest.approx(max(stamps) - min(stamps), abs=1e-9)
-        assert 0.0 <= robot["skew_s"][i] < 0.034  # three 30 fps cameras: within a frame of each other
+        left, center, right = (frames[f"t_{c}_s"][i] for c in ("left", "center", "right"))
+        assert robot["skew_s"][i] == pytest.approx(max(left, center, right) - min(left, center, right), abs=1e-9)
+        # the stamps are the cameras' own: 4 and 11 ms after the left camera's, give or take whole frames
+        for stamp, offset in ((center, 0.004), (right, 0.011)):
+            frames_apart = (stamp - left - offset) * 30
+            assert abs(frames_apart - round(frames_apart)) < 1e-6, (stamp, left, offset)
     assert store.meta(ep)["ended_by"] == "neutral: e-stop: e-stop from the terminal"

@@ -9,7 +9,9 @@ One TOML file (docs/robot.md, "The car config"): the calibration at the top leve
   ``center``: ``realsense``, ``realsense:<serial>`` or a V4L2 device), the capture size and rate,
   and how long a camera may give no fresh frame before the watchdog stops the car;
 - ``[takeover]``: how far a stick must leave its neutral pulse for the human to take over (the
-  bridge's own band is 150 us; a smaller one here takes over sooner, from the host).
+  bridge's own band is 150 us; a smaller one here takes over sooner, from the host);
+- ``[watchdog]``: how long the loop may give no command, and the bridge no report, before the
+  watchdog stops the car (:mod:`crowdpilot.robot.watchdog`).
 
 Validated on load; a mistake is one line naming the file, the field and the value.
 """
@@ -25,7 +27,7 @@ from crowdpilot.errors import ConfigError
 from crowdpilot.robot.calibration import CarCalibration
 
 DRIVERS = ("bridge", "maestro")
-TABLES = ("actuator", "cameras", "takeover")
+TABLES = ("actuator", "cameras", "takeover", "watchdog")
 
 
 @dataclass(frozen=True)
@@ -68,10 +70,25 @@ class TakeoverConfig:
 
 
 @dataclass(frozen=True)
+class WatchdogConfig:
+    # no command for this long stops the car; at most 0.19 s, so that neutral is out within 200 ms
+    # of the last command. A slower computer (inference spikes) needs more, a faster one less
+    stall_s: float = 0.15
+    link_timeout_s: float = 0.1  # no report from the bridge (every 20 ms) for this long stops the car
+
+    def __post_init__(self) -> None:
+        require(0.05 <= self.stall_s <= 0.19, "watchdog.stall_s", self.stall_s,
+                "within 0.05..0.19 s (neutral within 200 ms of the last command)")
+        require(0.03 <= self.link_timeout_s <= 0.19, "watchdog.link_timeout_s", self.link_timeout_s,
+                "within 0.03..0.19 s (the bridge reports every 20 ms)")
+
+
+@dataclass(frozen=True)
 class _Parts:
     actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
     takeover: TakeoverConfig = field(default_factory=TakeoverConfig)
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
 
 
 @dataclass(frozen=True)
@@ -82,6 +99,7 @@ class RobotConfig:
     actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
     takeover: TakeoverConfig = field(default_factory=TakeoverConfig)
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
     path: str = ""
 
 
@@ -102,4 +120,4 @@ def load_robot_config(path: str | Path) -> RobotConfig:
     data = read_toml(path)
     parts = from_mapping(_Parts, {k: data.pop(k) for k in TABLES if k in data}, source=str(path))
     calibration = from_mapping(CarCalibration, data, source=str(path))
-    return RobotConfig(calibration, parts.actuator, parts.cameras, parts.takeover, str(path))
+    return RobotConfig(calibration, parts.actuator, parts.cameras, parts.takeover, parts.watchdog, str(path))

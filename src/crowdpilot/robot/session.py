@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import select
 import sys
 import threading
 from collections.abc import Callable
@@ -92,25 +94,49 @@ def load_policy(path: str | Path, threads: int = 1):
 
 class TerminalControls:
     """Lines on ``stream`` (stdin): ``1``-``4`` name a sub-task through ``on_name``; any other line
-    calls ``on_stop`` (the e-stop); the end of input does nothing."""
+    calls ``on_stop`` (the e-stop); the end of input does nothing. A stream with a file descriptor
+    is read with ``os.read`` under ``select``, never through its buffer, so that leaving (``close``)
+    or the interpreter's exit never waits on a thread blocked in ``readline``."""
 
     def __init__(self, stream, on_name: Callable[[SubTask], None], on_stop: Callable[[], None]):
         self.stream, self.on_name, self.on_stop = stream, on_name, on_stop
+        self._stop = threading.Event()
+        try:
+            self._fd: int | None = stream.fileno()
+        except (AttributeError, OSError, ValueError):  # a StringIO (a test's), or a closed stdin
+            self._fd = None
         threading.Thread(target=self._run, name="crowdpilot-terminal", daemon=True).start()
 
+    def _line(self, text: str) -> None:
+        text = text.strip()
+        if text in ("1", "2", "3", "4"):
+            self.on_name(SubTask(int(text) - 1))
+        else:
+            self.on_stop()
+
     def _run(self) -> None:
-        while True:
+        if self._fd is None:
+            for line in iter(self.stream.readline, ""):
+                if self._stop.is_set():
+                    return
+                self._line(line)
+            return
+        pending = b""
+        while not self._stop.is_set():
             try:
-                line = self.stream.readline()
+                ready, _, _ = select.select([self._fd], [], [], 0.1)
+                data = os.read(self._fd, 1024) if ready else None
             except (OSError, ValueError):
                 return
-            if not line:
-                return
-            text = line.strip()
-            if text in ("1", "2", "3", "4"):
-                self.on_name(SubTask(int(text) - 1))
-            else:
-                self.on_stop()
+            if data == b"":
+                return  # the end of input
+            pending += data or b""
+            while b"\n" in pending:
+                line, pending = pending.split(b"\n", 1)
+                self._line(line.decode("utf-8", "replace"))
+
+    def close(self) -> None:
+        self._stop.set()
 
 
 def _open_actuator(robot: RobotConfig):
@@ -190,7 +216,8 @@ def drive(robot: RobotConfig, policy_path: str | Path, store_path: str | Path | 
             cameras = stack.enter_context(open_cameras(c.sources, (c.capture_width, c.capture_height), c.fps, size))
             source = CameraSource(cameras, c.timeout_s)
         naming = expert.name if isinstance(expert, TransmitterExpert) else (lambda g: None)
-        TerminalControls(stdin if stdin is not None else sys.stdin, naming, current.stop)
+        terminal = TerminalControls(stdin if stdin is not None else sys.stdin, naming, current.stop)
+        stack.callback(terminal.close)
         method = get_method("lfi")
         settings = MethodSettings(backtrack_length=opts.backtrack_length, weight=WEIGHTS["linear"],
                                   takeover=opts.takeover, correction_ticks=expert.correction_ticks)
@@ -202,8 +229,8 @@ def drive(robot: RobotConfig, policy_path: str | Path, store_path: str | Path | 
         for k in range(opts.episodes):
             if current.stopped:
                 break
-            dog = Watchdog([actuator], stall_s=0.15, **({"say": say} if say else {}))
-            dog.watch_actuator_links()
+            dog = Watchdog([actuator], stall_s=robot.watchdog.stall_s, **({"say": say} if say else {}))
+            dog.watch_actuator_links(robot.watchdog.link_timeout_s)
             if cameras is not None:
                 cameras.watch(dog, robot.cameras.timeout_s)
             current.watchdog = dog

@@ -129,7 +129,7 @@ class Watchdog:
         if newest_s is not None:
             self.watch_fresh(name, newest_s, timeout_s, Cause.LINK, thing=thing)
 
-    def watch_actuator_links(self) -> None:
+    def watch_actuator_links(self, timeout_s: float = LINK_TIMEOUT_S) -> None:
         """:meth:`watch_link` on every actuator that reports its link (the bridge: its ``failure``
         and its newest report); a Maestro answers only when asked, so its writes are its check."""
         for actuator in self.actuators:
@@ -138,7 +138,7 @@ class Watchdog:
                     report = a.latest
                     return None if report is None else report.received_s
                 self.watch_link(f"the bridge on {getattr(actuator, 'port', '?')}", lambda a=actuator: a.failure,
-                                newest, thing="report")
+                                newest, timeout_s, thing="report")
 
     # -- the loop's side ---------------------------------------------------------------------------
     @property
