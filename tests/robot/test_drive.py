@@ -145,3 +145,26 @@ def test_the_car_configs_mistakes_are_one_line_naming_file_field_and_value(tmp_p
         drive(robot, tmp_path / "none.onnx", None, log=lambda _: None)
     with pytest.raises(CrowdpilotError, match="--seconds -1.0: at least 0"):
         DriveOptions(seconds=-1.0)
+
+
+def test_a_camera_unplugged_mid_episode_stops_the_car_and_keeps_the_episode(tmp_path, monkeypatch):
+    line = PtyLine()
+    opened: list[float] = []
+
+    def open_capture(name, source, w, h, fps):  # the right camera gives 10 frames (a third of a second)
+        opened.append(opened[0] if opened else time.monotonic())
+        return SyntheticCapture(name, 1, opened[0], {"left": 0.0, "center": 0.004, "right": 0.011}[name],
+                                frames=10 if name == "right" else None)
+
+    monkeypatch.setattr(cameras_mod, "open_capture", open_capture)
+    try:
+        robot = car_file(tmp_path, "maestro", line.port)
+        (s,) = drive(robot, tiny_onnx_policy(tmp_path / "p.onnx"), tmp_path / "store", DriveOptions(seconds=5.0),
+                     log=lambda _: None, say=lambda _: None)
+    finally:
+        line.close()
+    assert s["ended_by"] == "neutral: camera: camera right: unplugged" and 1 <= s["frames"] <= 5
+    store = EpisodeStore.open(tmp_path / "store")
+    assert store.meta(s["episode"])["n_frames"] == s["frames"]
+    targets = line.maestro_targets()
+    assert [q for _, _, q in targets[-2:]] == [NEUTRAL_Q, NEUTRAL_Q] and any(q == 6667 for _, _, q in targets)

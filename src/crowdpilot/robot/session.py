@@ -116,10 +116,13 @@ class TerminalControls:
 
     def _run(self) -> None:
         if self._fd is None:
-            for line in iter(self.stream.readline, ""):
-                if self._stop.is_set():
-                    return
-                self._line(line)
+            try:
+                for line in iter(self.stream.readline, ""):
+                    if self._stop.is_set():
+                        return
+                    self._line(line)
+            except (OSError, ValueError):  # a stdin that cannot be read (closed, or a test runner's)
+                pass
             return
         pending = b""
         while not self._stop.is_set():

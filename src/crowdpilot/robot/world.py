@@ -33,8 +33,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from crowdpilot.robot.cameras import CAMERAS
-from crowdpilot.robot.watchdog import Watchdog
+from crowdpilot.robot.cameras import CAMERAS, CameraError
+from crowdpilot.robot.watchdog import Cause, Watchdog
 
 PERIOD_S = 0.1  # the paper's 10 Hz
 
@@ -153,7 +153,12 @@ class CarWorld:
             self.ended_by = trip.line
             obs, info = self._last
             return obs, 0.0, True, False, info
-        images, stamps, speed_read = self.source.read()
+        try:
+            images, stamps, speed_read = self.source.read()
+        except CameraError as exc:  # a camera that failed between the watchdog's polls: the same stop
+            self.ended_by = self.watchdog.trip(Cause.CAMERA, str(exc)).line
+            obs, info = self._last
+            return obs, 0.0, True, False, info
         obs, info = self._observe(images, stamps, speed_read)
         if self.source.ended:
             self.ended_by = self.source.ended
