@@ -24,6 +24,8 @@ class Job:
     seed: int
     fail: str = ""  # "", "runtime" or "config"
     sleep_s: float = 0.0
+    mark: str = ""  # a file the job creates before it returns
+    wait_for: str = ""  # a file the job waits for (then half a second more) before it computes
 
 
 _factory_calls = 0
@@ -39,6 +41,13 @@ def compute(job: Job) -> tuple[tuple[float, int], tuple[int, int]]:
     """((a seeded matrix product's sum, torch threads), (pid, cache builds in this process))."""
     assert worker_cache("test_parallel", _build) == "built"
     time.sleep(job.sleep_s)
+    if job.wait_for:
+        deadline = time.monotonic() + 30
+        while not Path(job.wait_for).exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.5)
+    if job.mark:
+        Path(job.mark).touch()
     if job.fail == "runtime":
         raise ValueError(f"bad seed {job.seed}")
     if job.fail == "config":
@@ -238,6 +247,42 @@ def test_until_is_asked_before_each_job_is_drawn():
 
     assert len(run_jobs(compute, jobs(), SERIAL, until=lambda: len(seen) >= 2)) == 2
     assert seen == [0, 1]
+
+
+def test_in_order_hands_on_results_in_job_order_until_the_budget_is_met(tmp_path, serial_values):
+    drawn, completed, kept = [], [], []
+
+    def jobs():  # endless; job 0 finishes after jobs 1-3, and every job after the fifth would run 30 s
+        for seed in itertools.count():
+            drawn.append(seed)
+            yield Job(seed, sleep_s=0.1 if seed < 6 else 30.0, mark=str(tmp_path / str(seed)),
+                      wait_for=str(tmp_path / "3") if seed == 0 else "")
+
+    start = time.monotonic()
+    results = run_jobs(compute, jobs(), LOCAL, on_result=lambda i, r: completed.append(i),
+                       in_order=lambda job, r: kept.append((job, r[0])), until=lambda: len(kept) >= 3)
+    assert time.monotonic() - start < 25  # the 30 s jobs were stopped, not waited for
+    assert results == []  # the ordered mode keeps nothing
+    assert completed.index(1) < completed.index(0)  # job 0 came back after the ones behind it ...
+    assert [job.seed for job, _ in kept] == [0, 1, 2]  # ... and was handed on first; job 3 (finished) never
+    assert [value for _, value in kept] == serial_values[:3]
+    assert len(drawn) <= 9  # the jobs held up behind job 0 and one per worker more (two of them slow)
+    assert multiprocessing.active_children() == []
+
+
+def test_in_order_on_one_process_draws_exactly_the_jobs_the_budget_keeps():
+    drawn, kept = [], []
+
+    def jobs():
+        for seed in itertools.count():
+            drawn.append(seed)
+            yield Job(seed)
+
+    assert run_jobs(compute, jobs(), SERIAL, in_order=lambda job, r: kept.append(job.seed),
+                    until=lambda: len(kept) >= 3) == []
+    assert kept == drawn == [0, 1, 2]
+    assert run_jobs(compute, jobs(), SERIAL, in_order=kept.append, until=lambda: True) == []  # met already
+    assert drawn == [0, 1, 2]  # nothing drawn
 
 
 @pytest.mark.parametrize("kwargs, field", [

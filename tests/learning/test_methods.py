@@ -246,6 +246,9 @@ def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_workers(warm_s
             assert m["interventions"] == int(store.frames(e).column("intervention").to_numpy().sum())
         assert not metas[-1]["ended_by_takeover"]
         runs[kind] = [(m["seed"], m["n_frames"]) for m in metas]
+        # run again, the stored frames meet the budget: nothing is driven or stored
+        assert collect_iteration(store, root / "bc.pt", 1, cfg, world, Backend(kind=kind, workers=2)) == []
+        assert [store.meta(e) for e in store.episode_ids()][-len(new):] == metas
     assert runs["serial"] == runs["local"] and len(runs["serial"]) >= 2
 
 

@@ -126,22 +126,17 @@ def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequen
                                   f"another setting ({first_difference(meta[field], want, field)}); a resume must "
                                   "ask for the same (or collect into another store)")
     new_ids: list[str] = []
-    pending: dict[int, tuple] = {}
+    extra = {"noise": tag} if tag else {}
 
-    def write_in_order(index: int, result: tuple) -> None:
-        pending[index] = result
-        while len(new_ids) in pending:
-            job = jobs[len(new_ids)]
-            frames, images, final = pending.pop(len(new_ids))
-            extra = {"noise": tag} if tag else {}
-            with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed, **setting,
-                              **extra) as writer:
-                for i, frame in enumerate(frames):
-                    writer.add(frame, {c: images[c][i] for c in CAMERAS}, final["targets"][i])
-                    if on_frame:
-                        on_frame()
-                new_ids.append(writer.commit(region=final["region"], outcome=final["outcome"],
-                                             metrics=final["metrics"]))
+    def write(job: DemoJob, result: tuple) -> None:
+        frames, images, final = result
+        with store.writer(source=SOURCE, iteration=0, scenario=job.scenario, seed=job.seed, **setting,
+                          **extra) as writer:
+            for i, frame in enumerate(frames):
+                writer.add(frame, {c: images[c][i] for c in CAMERAS}, final["targets"][i])
+                if on_frame:
+                    on_frame()
+            new_ids.append(writer.commit(region=final["region"], outcome=final["outcome"], metrics=final["metrics"]))
 
-    run_jobs(run_demo_job, jobs, backend, on_result=write_in_order)
+    run_jobs(run_demo_job, jobs, backend, in_order=write)  # stored in episode order as they finish
     return new_ids

@@ -90,19 +90,26 @@ def worker_cache(key: Hashable, factory: Callable[[], T]) -> T:
 
 def run_jobs(fn: Callable[[J], R], jobs: Iterable[J], backend: Backend = Backend(),
              on_result: Callable[[int, R], None] | None = None,
-             until: Callable[[], bool] | None = None) -> list[R]:
-    """Run ``fn(job)`` for every job; returns the results in job order.
+             until: Callable[[], bool] | None = None,
+             in_order: Callable[[J, R], None] | None = None) -> list[R]:
+    """Run ``fn(job)`` for every job; returns the results in job order (with ``in_order``, which
+    takes each result, an empty list: none is kept).
 
     ``jobs`` is drawn lazily, a job only when a worker is about to be free (one queued beyond the
     workers), so it may be an endless generator when ``until`` is given: ``until()`` is asked before
     each job is started, and once it returns True no job is started again and those still running
-    are stopped and dropped (their results never reported, None in the returned list). A caller that
-    keeps results in job order up to a budget (``until``: "the budget is met") then drives only what
-    it keeps and at most a job per worker more, whatever the workers' speed.
+    are stopped and dropped (their results never reported, None in the returned list).
+
+    ``in_order(job, result)`` is the ordered mode: it is called in the caller's process with each
+    result in job order (a result that finishes early waits for those before it), and ``until()``
+    is asked before each call: once it holds, no result is handed on. A caller that keeps results
+    in job order up to a budget (``in_order`` writes them and counts, ``until``: "the budget is
+    met") so gets the same results whichever backend ran them, and drives only what it keeps and
+    at most a job per worker more, whatever the workers' speed.
 
     ``fn`` must be a module-level function and the jobs and results picklable. ``on_result(index, result)`` is
-    called in the caller's process as each job finishes (in completion order), e.g. to advance a progress bar or
-    write the result to disk. A job's CrowdpilotError is re-raised as is (a note names the job); any other
+    called in the caller's process as each job finishes (in completion order, before ``in_order``), e.g. to
+    advance a progress bar. A job's CrowdpilotError is re-raised as is (a note names the job); any other
     exception becomes ``RuntimeError("rollout job I (JOB) failed: ...")``. On an error or KeyboardInterrupt the
     remaining jobs are cancelled and the workers stopped; no worker outlives the call. A SIGTERM to the caller
     (when run_jobs runs in its main thread) stops the workers and raises ``SystemExit(143)``; a local worker
@@ -119,13 +126,17 @@ def run_jobs(fn: Callable[[J], R], jobs: Iterable[J], backend: Backend = Backend
     """
     queue = _Queue(jobs, until)
     results: dict[int, Any] = {}
+    ordered = _InOrder(queue, in_order) if in_order is not None else None
 
     def finished(index: int, result: Any) -> None:
-        results[index] = result
         if on_result is not None:
             on_result(index, result)
+        if ordered is None:
+            results[index] = result
+        else:
+            ordered.put(index, result)
 
-    if queue.empty():
+    if queue.stopped() or queue.empty():
         return []
     workers = backend.workers or os.cpu_count() or 1
     if queue.size is not None:
@@ -136,7 +147,7 @@ def run_jobs(fn: Callable[[J], R], jobs: Iterable[J], backend: Backend = Backend
         _run_local(fn, queue, workers, backend.threads_per_worker, finished)
     else:
         _run_serial(fn, queue, backend.threads_per_worker, finished)
-    return [results.get(index) for index in range(queue.drawn)]
+    return [] if ordered is not None else [results.get(index) for index in range(queue.drawn)]
 
 
 _NO_JOB = object()
@@ -178,6 +189,31 @@ class _Queue:
 
     def job(self, index: int) -> Any:
         return self._drawn[index]
+
+
+class _InOrder:
+    """run_jobs's ordered mode: results handed to ``take(job, result)`` in job order, each once
+    those before it are; none once ``until()`` holds (the budget is met: later results are not wanted)."""
+
+    def __init__(self, queue: _Queue, take: Callable[[Any, Any], None]):
+        self._queue = queue
+        self._take = take
+        self._pending: dict[int, Any] = {}  # results that finished before one ahead of them
+        self._next = 0  # the index of the next result to hand on
+        self._closed = False
+
+    def put(self, index: int, result: Any) -> None:
+        if self._closed:
+            return
+        self._pending[index] = result
+        while self._next in self._pending:
+            if self._queue.stopped():
+                self._closed = True
+                self._pending.clear()
+                return
+            result = self._pending.pop(self._next)
+            self._take(self._queue.job(self._next), result)
+            self._next += 1
 
 
 def _reraise(index: int, job: Any, exc: BaseException, cause: BaseException | None = None) -> NoReturn:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 import time
 from collections.abc import Callable
@@ -267,64 +268,71 @@ def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: i
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
-    budget = frame_budget(cfg, iteration, world)
+    first_seed = cfg.seed + 1_000_000 * (1 if cfg.same_situations else iteration)
+    # a resumed iteration's stored episodes (a prefix in seed order: written in order) count first
+    budget = FrameBudget.of(frame_budget(cfg, iteration, world), sum(
+        m["n_frames"] for (src, it, seed), m in stored.items()
+        if (src, it) == (source, iteration) and seed >= first_seed))
     if method.learner_drives and cfg.inference == "onnx":
         onnx_for(checkpoint)  # once here, not in every worker
-    new_ids: list[str] = []
-    labelled = 0
-    jobs: list[CollectJob] = []  # drawn so far, by run_jobs index
 
     def episodes():
-        """This iteration's episodes not yet stored, in seed order (as many as the budget takes)."""
-        nonlocal labelled
-        k = 0
-        while budget is not None or k < cfg.episodes_per_iteration:
-            seed = cfg.seed + 1_000_000 * (1 if cfg.same_situations else iteration) + k
-            scenario = scenarios[k % len(scenarios)].value
-            k += 1
-            if (source, iteration, seed) in stored:  # a resumed iteration: stored in order, so a prefix
-                labelled += stored[(source, iteration, seed)]["n_frames"]
-                continue
-            if budget is not None and labelled >= budget:
-                return
-            jobs.append(CollectJob(str(checkpoint), cfg, iteration, seed, scenario, world, store.info["width"],
-                                   store.info["height"]))
-            yield jobs[-1]
+        """This iteration's episodes not yet stored, in seed order (endless with a budget: drawn until it is met)."""
+        count = itertools.count() if budget.left is not None else range(cfg.episodes_per_iteration)
+        for k in count:
+            if (source, iteration, first_seed + k) not in stored:
+                yield CollectJob(str(checkpoint), cfg, iteration, first_seed + k, scenarios[k % len(scenarios)].value,
+                                 world, store.info["width"], store.info["height"])
 
-    pending: dict[int, tuple] = {}
-    written = 0
+    new_ids: list[str] = []
+    who = {"expert": expert_name or type(expert).__name__} if expert is not None else {}
 
-    def write_in_order(index: int, result: tuple) -> None:
-        nonlocal written, labelled
-        pending[index] = result
-        while written in pending:
-            frames, images, final = pending.pop(written)
-            job = jobs[written]
-            written += 1
-            n = len(frames) if budget is None else min(len(frames), budget - labelled)
-            if n <= 0:
-                continue
-            labelled += n
-            cut = n < len(frames)
-            who = {"expert": expert_name or type(expert).__name__} if expert is not None else {}
-            with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed, **who) as w:
-                for i in range(n):
-                    w.add(frames[i], {c: images[c][i] for c in CAMERAS}, final["targets"][i])
-                new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
-                                        interventions=sum(f.intervention for f in frames[:n]),
-                                        ended_by_takeover=final["ended_by_takeover"] and not cut,
-                                        method=method.name, truncated_at_budget=cut))
-            if on_episode:
-                on_episode()
+    def write(job: CollectJob, result: tuple) -> None:
+        frames, images, final = result
+        n = budget.take(len(frames))
+        if n == 0:
+            return  # nothing driven: no episode
+        cut = n < len(frames)
+        with store.writer(source=source, iteration=iteration, scenario=job.scenario, seed=job.seed, **who) as w:
+            for i in range(n):
+                w.add(frames[i], {c: images[c][i] for c in CAMERAS}, final["targets"][i])
+            new_ids.append(w.commit(region=final["region"], outcome=final["outcome"],
+                                    interventions=sum(f.intervention for f in frames[:n]),
+                                    ended_by_takeover=final["ended_by_takeover"] and not cut,
+                                    method=method.name, truncated_at_budget=cut))
+        if on_episode:
+            on_episode()
 
-    # with a budget, episodes are driven until the ones written in order meet it (the last cut there)
     if expert is not None:  # a person drives one episode at a time, in this process
         fn, backend = functools.partial(run_collect_job, expert=expert), Backend(kind="serial")
     else:
         fn = run_collect_job
-    run_jobs(fn, episodes(), backend, on_result=write_in_order,
-             until=None if budget is None else (lambda: labelled >= budget))
+    # written in seed order as they finish; with a budget, driven until the written ones meet it (the last cut there)
+    run_jobs(fn, episodes(), backend, in_order=write, until=budget.met)
     return new_ids
+
+
+@dataclass
+class FrameBudget:
+    """The frames an iteration may still store: ``None``, no budget (whole episodes)."""
+
+    left: int | None
+
+    @classmethod
+    def of(cls, frames: int | None, stored: int) -> FrameBudget:
+        """A budget of ``frames`` (or none) of which ``stored`` are already stored."""
+        return cls(None if frames is None else frames - stored)
+
+    def take(self, n: int) -> int:
+        """How many of an episode's ``n`` frames to keep (all, or what is left), counted off."""
+        if self.left is None:
+            return n
+        n = max(0, min(n, self.left))
+        self.left -= n
+        return n
+
+    def met(self) -> bool:
+        return self.left is not None and self.left <= 0
 
 
 def frame_budget(cfg: DaggerConfig, iteration: int, world: WorldConfig) -> int | None:
