@@ -50,7 +50,7 @@ def main() -> None:
     from crowdpilot.experiment import ExperimentConfig, _jsonable, _merged, check_validation_roads, open_run
     from crowdpilot.labels import Source
     from crowdpilot.learning.bc import new_policy, train_bc
-    from crowdpilot.learning.dagger import cache_episodes
+    from crowdpilot.learning.dataset import cache_episodes
 
     run = open_run(args.run)
     store = EpisodeStore.open(args.run / "data")

@@ -73,7 +73,8 @@ def main() -> None:
     from crowdpilot.evaluation.protocol import EXPERT, evaluate_policies
     from crowdpilot.evaluation.stats import paired_change, wilson_interval
     from crowdpilot.experiment import check_validation_roads, open_run
-    from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.learning.dagger import run_dagger
+    from crowdpilot.learning.dagger_config import DaggerConfig
 
     names = [n.strip() for n in args.variants.split(",") if n.strip()]
     unknown = [n for n in names if n not in VARIANTS]

@@ -452,7 +452,8 @@ def dagger(
     is wrong, Escape to stop; the episodes run one at a time at the car's 10 Hz."""
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.learning.bc import TrainConfig
-    from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.learning.dagger import run_dagger
+    from crowdpilot.learning.dagger_config import DaggerConfig
     from crowdpilot.learning.methods import get_method
 
     if method == "bc":

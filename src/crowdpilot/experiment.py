@@ -49,7 +49,7 @@ from crowdpilot.evaluation.protocol import EXPERT, SUCCESS_SCENARIOS, ProtocolCo
 from crowdpilot.expert.noise import SteeringNoise
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.bc import TrainConfig
-from crowdpilot.learning.dagger import DaggerConfig
+from crowdpilot.learning.dagger_config import DaggerConfig
 from crowdpilot.learning.methods import METHODS
 from crowdpilot.policy.model import PolicyConfig
 from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
@@ -374,7 +374,7 @@ def stage_collect(ctx: Context) -> None:
 
 def stage_bc(ctx: Context) -> None:
     from crowdpilot.learning.bc import epoch_batches, new_policy, train_bc
-    from crowdpilot.learning.dagger import cache_episodes
+    from crowdpilot.learning.dataset import cache_episodes
 
     run, log, progress = ctx.run, ctx.log, ctx.progress
     cfg = run.cfg
@@ -398,7 +398,7 @@ def stage_bc(ctx: Context) -> None:
 
 def _dagger_growth(store, stats: list[dict]) -> dict:
     from crowdpilot.labels import SubTask
-    from crowdpilot.learning.dagger import demonstration_stats
+    from crowdpilot.learning.aggregate import demonstration_stats
 
     rows, d_h, d_g = [], 0, {g.slug: 0 for g in SubTask}
     for s in [demonstration_stats(store), *stats]:
@@ -425,7 +425,7 @@ def _meta_mistakes(ctx: Context, folder: Path, source: str) -> dict:
     """Every policy of ``folder`` over the same frames: all of ``source``'s learner frames (see
     :func:`~crowdpilot.evaluation.offline.meta_mistakes`)."""
     from crowdpilot.evaluation.offline import meta_mistakes
-    from crowdpilot.learning.dagger import method_episodes
+    from crowdpilot.learning.aggregate import method_episodes
     from crowdpilot.policy.checkpoint import load_checkpoint
 
     store = _store(ctx.run)

@@ -360,7 +360,7 @@ def test_a_store_of_imported_episodes_exports_its_centre_view_and_a_mixed_one_is
 
 
 def test_imported_episodes_are_demonstrations_that_dagger_fine_tunes_on(at_tub_rate):
-    from crowdpilot.learning.dagger import demonstration_stats, training_episodes
+    from crowdpilot.learning.aggregate import demonstration_stats, training_episodes
 
     store, _ = at_tub_rate
     imported = store.episode_ids()

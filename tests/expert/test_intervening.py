@@ -12,9 +12,10 @@ from crowdpilot.drive.loop import DriveConfig, drive_episode
 from crowdpilot.errors import ConfigError
 from crowdpilot.expert.contract import ExpertInput, ExpertView, InterveningExpert
 from crowdpilot.labels import Driver, SubTask
+from crowdpilot.learning.aggregate import episode_counts
 from crowdpilot.learning.backtrack import WEIGHTS
-from crowdpilot.learning.dagger import EpisodeRecorder, episode_counts
 from crowdpilot.learning.methods import Backtracking, meta_mask
+from crowdpilot.learning.rollouts import EpisodeRecorder
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.scene import CameraRig
@@ -180,7 +181,8 @@ def test_without_a_takeover_or_a_naming_nothing_is_labelled(straight_region, tmp
 
 
 def test_a_person_cannot_stand_in_for_every_step_labels(straight_region, tmp_path):
-    from crowdpilot.learning.dagger import DaggerConfig, collect_iteration
+    from crowdpilot.learning.dagger_config import DaggerConfig
+    from crowdpilot.learning.rollouts import collect_iteration
 
     env = _env(straight_region)
     with pytest.raises(ValueError, match="beta"):
@@ -197,10 +199,12 @@ def test_a_person_cannot_stand_in_for_every_step_labels(straight_region, tmp_pat
 def test_an_iteration_driven_by_a_person_is_stored_and_trained_on_like_the_scripted_experts(tmp_path):
     """collect_iteration with a person: their episodes are keyed as the scripted expert's (resumable),
     say who the expert was, and are what the next training reads."""
+    from crowdpilot.learning.aggregate import training_episodes
     from crowdpilot.learning.augment import AugmentConfig
     from crowdpilot.learning.bc import new_policy
-    from crowdpilot.learning.dagger import DaggerConfig, collect_iteration, training_episodes
+    from crowdpilot.learning.dagger_config import DaggerConfig
     from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.learning.rollouts import collect_iteration
     from crowdpilot.policy.checkpoint import save_checkpoint
     from crowdpilot.policy.model import PolicyConfig
 

@@ -12,8 +12,8 @@ from crowdpilot.expert.contract import ExpertView, InterveningExpert  # noqa: E4
 from crowdpilot.expert.keyboard import KeyboardConfig, KeyboardExpert  # noqa: E402
 from crowdpilot.labels import Driver, SubTask  # noqa: E402
 from crowdpilot.learning.backtrack import WEIGHTS  # noqa: E402
-from crowdpilot.learning.dagger import EpisodeRecorder  # noqa: E402
 from crowdpilot.learning.methods import Backtracking  # noqa: E402
+from crowdpilot.learning.rollouts import EpisodeRecorder  # noqa: E402
 from crowdpilot.policy.model import PolicyOutput  # noqa: E402
 
 COLOURS = {"left": (200, 0, 0), "center": (0, 200, 0), "right": (0, 0, 200)}

@@ -7,9 +7,10 @@ from crowdpilot.drive.loop import DriveConfig, drive_episode
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.labels import Driver, SubTask
+from crowdpilot.learning.aggregate import iteration_stats
 from crowdpilot.learning.backtrack import WEIGHTS
-from crowdpilot.learning.dagger import EpisodeRecorder, iteration_stats
 from crowdpilot.learning.methods import Backtracking
+from crowdpilot.learning.rollouts import EpisodeRecorder
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.scene import CameraRig
@@ -88,7 +89,8 @@ def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
     from crowdpilot.data.collect import collect_expert
     from crowdpilot.learning.augment import AugmentConfig
     from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
-    from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.learning.dagger import run_dagger
+    from crowdpilot.learning.dagger_config import DaggerConfig
     from crowdpilot.learning.dataset import cache_samples
     from crowdpilot.policy.model import PolicyConfig
     from crowdpilot.sim.scenarios import Scenario
@@ -131,7 +133,8 @@ def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_
         from crowdpilot.drive.parallel import Backend
         from crowdpilot.learning.augment import AugmentConfig
         from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
-        from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+        from crowdpilot.learning.dagger import run_dagger
+        from crowdpilot.learning.dagger_config import DaggerConfig
         from crowdpilot.learning.dataset import cache_samples
         from crowdpilot.policy.model import PolicyConfig
         from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
@@ -186,7 +189,7 @@ def test_caching_episodes_verifies_them_first(tmp_path):
     from crowdpilot.errors import StoreError
     from crowdpilot.learning.augment import AugmentConfig
     from crowdpilot.learning.bc import new_policy
-    from crowdpilot.learning.dagger import cache_episodes
+    from crowdpilot.learning.dataset import cache_episodes
     from crowdpilot.policy.model import PolicyConfig
 
     store = small_store(tmp_path / "s")
@@ -202,7 +205,8 @@ def test_caching_episodes_verifies_them_first(tmp_path):
 
 def test_a_warm_start_of_another_image_size_is_refused_before_anything_runs(tmp_path):
     from crowdpilot.errors import CheckpointError
-    from crowdpilot.learning.dagger import DaggerConfig, run_dagger
+    from crowdpilot.learning.dagger import run_dagger
+    from crowdpilot.learning.dagger_config import DaggerConfig
     from crowdpilot.policy.checkpoint import save_checkpoint
     from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 

@@ -10,8 +10,10 @@ from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
-from crowdpilot.learning.dagger import DaggerConfig, EpisodeRecorder, episode_counts
+from crowdpilot.learning.aggregate import episode_counts
+from crowdpilot.learning.dagger_config import DaggerConfig
 from crowdpilot.learning.methods import METHODS, DownWeighting, MethodSettings, get_method, meta_mask
+from crowdpilot.learning.rollouts import EpisodeRecorder
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.scene import CameraRig
@@ -136,8 +138,9 @@ def warm_start(tmp_path_factory):
 
 @pytest.mark.parametrize("name", list(METHODS))
 def test_every_method_runs_one_short_iteration_end_to_end(name, warm_start, tmp_path):
+    from crowdpilot.learning.aggregate import training_episodes
     from crowdpilot.learning.bc import TrainConfig
-    from crowdpilot.learning.dagger import run_dagger, training_episodes
+    from crowdpilot.learning.dagger import run_dagger
 
     root, world, augment = warm_start
     shutil.copytree(root / "s", tmp_path / "s")
@@ -170,7 +173,7 @@ def test_every_method_runs_one_short_iteration_end_to_end(name, warm_start, tmp_
 
 
 def test_collection_over_worker_processes_stores_what_a_serial_run_stores(warm_start, tmp_path):
-    from crowdpilot.learning.dagger import collect_iteration
+    from crowdpilot.learning.rollouts import collect_iteration
 
     root, world, _ = warm_start
     cfg = DaggerConfig(iterations=1, episodes_per_iteration=3, scenarios=("crossing", "path_following"),
@@ -194,40 +197,40 @@ def test_collection_over_worker_processes_stores_what_a_serial_run_stores(warm_s
 def test_own_samples_are_raised_to_their_share_and_never_lowered():
     import torch
 
-    from crowdpilot.learning.dagger import _balanced
     from crowdpilot.learning.dataset import CachedSamples
+    from crowdpilot.learning.weighting import balanced
 
     n = 10
     samples = CachedSamples(torch.zeros(n, 1, 1, 1), torch.zeros(n, dtype=torch.int64), torch.zeros(n),
                             torch.zeros(n), torch.ones(n), torch.ones(n))
     own = [False] * 8 + [True] * 2
-    out = _balanced(samples, own, 0.5)
+    out = balanced(samples, own, 0.5)
     assert out.weight[8:].sum() == pytest.approx(out.weight[:8].sum()) and (out.weight[:8] == 1).all()
-    assert (_balanced(samples, own, 0.1).weight == 1).all()  # 2 of 10 is above 0.1 already
-    assert (_balanced(samples, own, 0.0).weight == 1).all()
+    assert (balanced(samples, own, 0.1).weight == 1).all()  # 2 of 10 is above 0.1 already
+    assert (balanced(samples, own, 0.0).weight == 1).all()
 
 
 def test_own_samples_drawn_at_their_share_keep_their_weights():
     import torch
 
     from crowdpilot.learning.bc import TrainConfig, epoch_order
-    from crowdpilot.learning.dagger import _draws
+    from crowdpilot.learning.weighting import draws
 
     n = 1000
     own = [False] * 980 + [True] * 20
-    rate = _draws(own, 0.5)
+    rate = draws(own, 0.5)
     assert rate[980:].sum() == pytest.approx(0.5) and rate[:980].sum() == pytest.approx(0.5)
     assert torch.all(rate[980:] == rate[980]) and torch.all(rate[:980] == rate[0])  # even within each part
     order = epoch_order(np.zeros(n, np.int64), TrainConfig(samples_per_epoch=4000), 0, rate.numpy()).numpy()
     drawn_own = int((order >= 980).sum())
     assert len(order) == 4000 and abs(drawn_own - 2000) < 120  # half the draws, where a permutation gives 2%
     assert len(set(order[order >= 980])) == 20  # every own sample seen, ~100 times each
-    assert _draws(own, 0.01) is None  # 2% is above 1% already: drawn as they come
-    assert _draws(own, 0.0) is None and _draws([True] * n, 0.5) is None
+    assert draws(own, 0.01) is None  # 2% is above 1% already: drawn as they come
+    assert draws(own, 0.0) is None and draws([True] * n, 0.5) is None
 
 
 def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_workers(warm_start, tmp_path):
-    from crowdpilot.learning.dagger import collect_iteration, frame_budget
+    from crowdpilot.learning.rollouts import collect_iteration, frame_budget
 
     root, world, _ = warm_start
     runs = {}
@@ -253,7 +256,7 @@ def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_workers(warm_s
 
 
 def test_same_situations_drive_iteration_ones_episodes_in_every_iteration(warm_start, tmp_path):
-    from crowdpilot.learning.dagger import collect_iteration
+    from crowdpilot.learning.rollouts import collect_iteration
 
     root, world, _ = warm_start
     seeds, frames = {}, {}
@@ -351,6 +354,7 @@ def test_the_iterations_share_is_given_by_weight_or_by_draws(share_by, warm_star
 
     from crowdpilot.errors import ConfigError
     from crowdpilot.learning import dagger
+    from crowdpilot.learning.aggregate import training_episodes
     from crowdpilot.learning.bc import TrainConfig
 
     root, world, augment = warm_start
@@ -369,7 +373,7 @@ def test_the_iterations_share_is_given_by_weight_or_by_draws(share_by, warm_star
     dagger.run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
                       cache=cache, backend=Backend(kind="serial"))
     (weight, draw), = seen
-    own = torch.tensor([store.meta(e)["iteration"] >= 1 for e in dagger.training_episodes(store, cfg.source, 1)
+    own = torch.tensor([store.meta(e)["iteration"] >= 1 for e in training_episodes(store, cfg.source, 1)
                         for _ in range(len(cache[e]))])
     assert 0 < int(own.sum()) < len(own) / 2  # the iteration's samples are the smaller part
     if share_by == "weight":
@@ -383,8 +387,8 @@ def test_the_iterations_share_is_given_by_weight_or_by_draws(share_by, warm_star
 def test_own_action_targets_get_their_share_of_each_head_and_the_meta_term_is_unchanged():
     import torch
 
-    from crowdpilot.learning.dagger import _action_weighted
     from crowdpilot.learning.dataset import CachedSamples
+    from crowdpilot.learning.weighting import action_weighted
 
     # sub-task 0: 6 demonstration targets, 2 own; sub-task 1: 3 demonstration targets, 1 own, and an
     # own meta-only sample (no target); sub-task 2: demonstrations only
@@ -394,29 +398,30 @@ def test_own_action_targets_get_their_share_of_each_head_and_the_meta_term_is_un
     steer[12] = float("nan")
     samples = CachedSamples(torch.zeros(15, 1, 1, 1), subtask, steer, torch.zeros(15), torch.ones(15),
                             torch.ones(15))
-    out = _action_weighted(samples, own, 0.5)
+    out = action_weighted(samples, own, 0.5)
     w = out.weight
     assert w[6:8].sum() == pytest.approx(w[:6].sum()) and (w[:6] == 1).all()  # head 0: half its weight
     assert w[11] == pytest.approx(w[8:11].sum())  # head 1: its one own target weighs as its three others
     assert w[12] == 1 and out.meta_weight[12] == 1  # no target: untouched
     assert (w[13:] == 1).all()
     assert torch.allclose(out.weight * out.meta_weight, samples.weight * samples.meta_weight)  # meta term as it was
-    assert torch.equal(_action_weighted(samples, own, 0.0).weight, samples.weight)
-    assert torch.equal(_action_weighted(samples, own, 0.2).weight[8:], samples.weight[8:])  # 1 of 4 is above 0.2
+    assert torch.equal(action_weighted(samples, own, 0.0).weight, samples.weight)
+    assert torch.equal(action_weighted(samples, own, 0.2).weight[8:], samples.weight[8:])  # 1 of 4 is above 0.2
 
 
 def test_with_d_h_off_the_iterations_teach_no_meta_controller_and_drop_what_taught_nothing_else():
     import torch
 
-    from crowdpilot.learning.dagger import DaggerConfig, _without_meta
+    from crowdpilot.learning.dagger_config import DaggerConfig
     from crowdpilot.learning.dataset import CachedSamples
+    from crowdpilot.learning.weighting import without_meta
 
     # 3 demonstration samples, then own: two with an action target, one meta-only (no target)
     own = [False] * 3 + [True] * 3
     steer = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, float("nan")])
     samples = CachedSamples(torch.zeros(6, 1, 1, 1), torch.zeros(6, dtype=torch.int64), steer, torch.zeros(6),
                             torch.full((6,), 2.0), torch.ones(6))
-    out = _without_meta(samples, own)
+    out = without_meta(samples, own)
     assert out.meta_weight.tolist() == [1, 1, 1, 0, 0, 0]
     assert out.weight.tolist() == [2, 2, 2, 2, 2, 0]  # the meta-only sample leaves the loss's normaliser
     assert samples.meta_weight.tolist() == [1] * 6  # not changed in place

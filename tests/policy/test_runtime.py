@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from crowdpilot.errors import ConfigError
-from crowdpilot.learning.dagger import DaggerConfig
+from crowdpilot.learning.dagger_config import DaggerConfig
 from crowdpilot.policy import runtime
 from crowdpilot.policy.checkpoint import save_checkpoint
 from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig, act

@@ -287,3 +287,23 @@ def cache_samples(store: EpisodeStore, episode_ids: Sequence[str], model: Hierar
         meta_weight=torch.from_numpy(np.concatenate(metas).astype(np.float32)),
         targets=torch.from_numpy(np.concatenate(states).astype(np.float32)),
     )
+
+
+def cache_episodes(store: EpisodeStore, episodes: list[str], model: HierarchicalPolicy, augment: AugmentConfig,
+                   seed: int, cache: dict[str, CachedSamples], on_episode: Callable[[], None] | None = None,
+                   agreements: float = 0.0) -> CachedSamples:
+    """The samples of ``episodes``, cached per episode in ``cache`` (episode k's flip noise is drawn
+    from ``seed + k``, so every caller caches the same samples; one ``cache`` serves one value of
+    ``agreements``, see :func:`cache_samples`). Their stem features
+    are lazy (:class:`LazyFeatures`): computed when training first
+    draws them, kept in ``cache`` for the next iterations. The episodes not cached yet are verified
+    against their recorded hashes first (StoreError names a corrupt one)."""
+    store.verify_episodes([ep for ep in episodes if ep not in cache])  # one save of the hash cache, not one each
+    stem = prepacked_stem(model) if any(ep not in cache for ep in episodes) else None  # once, not per episode
+    for ep in episodes:
+        if ep not in cache:
+            cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]), stem=stem,
+                                      agreements=agreements, lazy=True)
+        if on_episode:
+            on_episode()
+    return CachedSamples.concat([cache[e] for e in episodes])

@@ -27,7 +27,7 @@ keeps NaN targets and sub-task -1 and teaches nothing. ``dagger`` and ``bc`` nee
 action on every step (``privileged``) and are refused with one.
 
 Behaviour cloning (``bc``) collects more demonstrations; its per-iteration frame budget is matched
-to another method's expert-labelled frames (see :mod:`crowdpilot.learning.dagger`). DAgger's beta
+to another method's expert-labelled frames (see :func:`crowdpilot.learning.rollouts.frame_budget`). DAgger's beta
 falls as ``beta0 * decay ** (i - 1)`` over iterations. HG-DAgger (Kelly et al. 2019) hands control
 back after the expert's correction and keeps only those corrective segments. The Sirius-style
 ablation (after Liu et al. 2022) changes only the relabelling of LfI: pre-intervention steps keep
