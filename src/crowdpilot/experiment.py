@@ -40,7 +40,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from crowdpilot import library_versions
+from crowdpilot import library_versions, seeds
 from crowdpilot.config import first_difference, from_mapping, require
 from crowdpilot.data.files import standard_json
 from crowdpilot.drive.parallel import Backend
@@ -59,7 +59,7 @@ FORMAT_VERSION = 1
 STAGES = ("collect", "bc", "dagger", "evaluate", "baselines", "report")
 # the layout of the validation roads (the training regions held out): no demonstration or DAgger
 # episode draws it (check_validation_roads), and it is not the test roads' either
-VALIDATION_LAYOUT_SEED = 424_242
+VALIDATION_LAYOUT_SEED = seeds.VALIDATION_LAYOUT
 # every policy's meta-controller runs on every second learner frame of the run (growth.json's
 # meta_mistakes): all of them took 80 s at the demo's size (4 policies, 9,000 frames), half 40
 META_EVERY = 2
@@ -79,7 +79,7 @@ class ExperimentConfig:
     # steering impulses while the expert demonstrates (expert.noise; the labels stay the expert's)
     demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
     pedestrians: int = 12  # background walkers per episode, 0..20
-    seed: int = 0
+    seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
     # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
     # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained.
     # 64x48 images (128x96 in --config full): on a 2-core CPU without bfloat16 units the 128x96 demo
@@ -142,7 +142,7 @@ class ExperimentConfig:
     # :func:`check_validation_roads`); settings are chosen on them, never on the test roads
     # (`crowdpilot evaluate RUN --roads validation`, benchmarks/ablation.py)
     validation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(
-        roads=("train",), attempts=6, scenarios=("confronting", "crossing"), seed=60_000,
+        roads=("train",), attempts=6, scenarios=("confronting", "crossing"), seed=seeds.VALIDATION,
         layout_seed=VALIDATION_LAYOUT_SEED, clips_per_policy=0))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
@@ -387,6 +387,7 @@ def stage_bc(ctx: Context) -> None:
         done[0] += 1
         progress("caching demonstrations", done[0], len(demos))
 
+    # the samples' seed is DAgger's: its iterations reuse this cache, and an episode has one set of samples
     samples = cache_episodes(store, demos, model, cfg.augment, cfg.dagger.seed, ctx.cache, on_episode=episode)
     steps = epoch_batches(cfg.bc, len(samples))
     rows = train_bc(model, samples, run.root / "bc.pt", cfg.bc, store.fingerprint(demos),

@@ -42,3 +42,14 @@ def test_relabelling_on_a_hand_made_queue():
                    (12, pytest.approx(-12.5), pytest.approx(0.6))]
     clipped = backtrack([Queued(0, -45.0, 0.1)], (0.0, 1.0), (-50.0, 0.0), lambda k, L: 1.0, length=1)
     assert clipped == [(0, -50.0, 0.0)]
+
+
+def test_relabelled_targets_are_clipped_to_the_cars_limits():
+    from crowdpilot.learning.methods import MethodSettings, get_method
+    from crowdpilot.sim.car import CarConfig
+
+    car = CarConfig(max_steer_deg=30.0, max_speed_mps=0.8)
+    out = backtrack([Queued(0, -25.0, 0.7), Queued(1, 25.0, 0.7)], (0.0, 0.5), (-40.0, 1.0), lambda k, L: 1.0,
+                    length=2, car=car)
+    assert out == [(0, -30.0, 0.8), (1, -15.0, 0.8)]  # the car's +-30 deg and 0.8 m/s, not the defaults
+    assert get_method("lfi").labeller(MethodSettings(car=car)).car == car  # what LfI's labeller clips to

@@ -111,6 +111,10 @@ def test_interrupted_training_resumes_to_the_same_weights(store, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         train_bc(part, samples, tmp_path / "part.pt", TrainConfig(epochs=3, seed=1), "data-v1", on_batch=interrupt)
     assert load_checkpoint(tmp_path / "part.pt")[1]["training"]["epoch"] == 1
+    with pytest.raises(CheckpointError, match=r"part.pt: trained with another training config \(train.lr: 0.001 there, "
+                                              r"0.01 now\)"):  # not resumed under other settings
+        train_bc(new_policy(CFG, seed=1), samples, tmp_path / "part.pt", TrainConfig(epochs=3, seed=1, lr=0.01),
+                 "data-v1")
     resumed = new_policy(CFG, seed=99)  # weights come from the checkpoint
     rows = train_bc(resumed, samples, tmp_path / "part.pt", TrainConfig(epochs=3, seed=1), "data-v1")
     assert [r["epoch"] for r in rows] == [1, 2, 3]
@@ -118,6 +122,9 @@ def test_interrupted_training_resumes_to_the_same_weights(store, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(CheckpointError, match="exists for other data"):
         train_bc(new_policy(CFG), samples, tmp_path / "part.pt", TrainConfig(epochs=3), "data-v2")
+    # a finished checkpoint asked for more epochs is refused, not returned as it was
+    with pytest.raises(CheckpointError, match=r"train.epochs: 3 there, 4 now"):
+        train_bc(new_policy(CFG, seed=1), samples, tmp_path / "part.pt", TrainConfig(epochs=4, seed=1), "data-v1")
 
 
 def test_epoch_order_balances_subtasks_when_asked():

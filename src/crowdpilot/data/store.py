@@ -73,9 +73,9 @@ from crowdpilot.data.video import Mp4Writer, read_mp4
 from crowdpilot.errors import StoreError
 from crowdpilot.labels import Driver
 from crowdpilot.sim.privileged import TARGET_FIELDS, SceneTargets
+from crowdpilot.sim.scene import CAMERAS
 
 FORMAT_VERSION = 1
-CAMERAS = ("left", "center", "right")
 NAN = float("nan")
 HASH_CACHE = ".sha256-cache.json"
 # store.json and every meta.json carry the SHA-256 of their own content under this key; store.json's

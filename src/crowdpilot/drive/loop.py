@@ -42,6 +42,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from crowdpilot import seeds
 from crowdpilot.config import require
 from crowdpilot.expert.contract import ExpertView, InterveningExpert, is_intervening
 from crowdpilot.expert.scripted import ScriptedExpert
@@ -111,7 +112,7 @@ def drive_steps(env, seed: int, expert: Expert, learner_drives: bool = True,
     expert_until = -1.0
     reasons: list[str] = []
     index = 0
-    mixture = np.random.default_rng([seed, 0xBE7A])
+    mixture = seeds.mixture(seed)
     named: SubTask | None = None  # what the intervening expert named at the step before
     last_action: tuple[float, float] | None = None
     while True:

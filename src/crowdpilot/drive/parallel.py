@@ -311,16 +311,19 @@ def _sigterm_stops_pool() -> Iterator[None]:
         signal.signal(signal.SIGTERM, before)
 
 
-def _stop_pool(pool: ProcessPoolExecutor, futures: dict[Future, int]) -> None:
-    """Cancel the queued jobs and kill the workers still running one."""
+def _stop_pool(pool: ProcessPoolExecutor, futures: dict[Future, int], before: set) -> None:
+    """Cancel the queued jobs and kill the workers still running one: the pool's own (Python >= 3.14),
+    else this process's children that were not there before the pool (``before``), i.e. its workers,
+    those still starting too."""
     for future in futures:
         future.cancel()
-    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+    terminate = getattr(pool, "terminate_workers", None)
     if terminate is not None:
         terminate()
         return
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        process.terminate()
+    for process in multiprocessing.active_children():
+        if process not in before:
+            process.terminate()
 
 
 def _run_local(fn: Callable, queue: _Queue, workers: int, threads: int,
@@ -351,6 +354,7 @@ def _from_file(path: str) -> Any:
 
 def _pool_loop(fn: Callable, queue: _Queue, workers: int, threads: int,
                finished: Callable[[int, Any], None]) -> None:
+    before = set(multiprocessing.active_children())  # the caller's own children, which _stop_pool leaves
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
                                initargs=(threads, os.getpid()))
     folder = tempfile.mkdtemp(prefix="crowdpilot-results-")
@@ -374,10 +378,10 @@ def _pool_loop(fn: Callable, queue: _Queue, workers: int, threads: int,
                 submit()  # before the caller handles the result (e.g. writes an episode), so the worker goes on
                 finished(index, result)
             if futures and queue.stopped():
-                _stop_pool(pool, futures)  # until() holds: the jobs still running are not wanted
+                _stop_pool(pool, futures, before)  # until() holds: the jobs still running are not wanted
                 futures.clear()
     except BaseException:
-        _stop_pool(pool, futures)
+        _stop_pool(pool, futures, before)
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

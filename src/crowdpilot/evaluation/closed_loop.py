@@ -2,8 +2,9 @@
 nobody takes over, and each episode ends in its outcome.
 
 This is the quick check after behaviour cloning (``crowdpilot eval``): success per scenario on
-training and on test regions. The paper's full protocol (successful attempts per road, time
-without intervention) builds on the drive loop with the expert's gate.
+training and on test regions, through the one drive loop with the gate off. The paper's full
+protocol (successful attempts per road, time without intervention) runs the same loop with the
+expert's gate.
 """
 
 from __future__ import annotations
@@ -11,6 +12,9 @@ from __future__ import annotations
 import collections
 from collections.abc import Callable, Sequence
 
+from crowdpilot import seeds
+from crowdpilot.drive.loop import DriveConfig, drive_episode
+from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.policy.runtime import TorchPolicy
 from crowdpilot.sim.env import CampusEnv
@@ -19,24 +23,22 @@ from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
 
-def policy_episode(env: CampusEnv, model: HierarchicalPolicy, seed: int, options: dict | None = None) -> dict:
-    """One episode driven by ``model``; returns the final info (outcome, metrics) plus how often the
+def policy_episode(env: CampusEnv, model: HierarchicalPolicy, seed: int, options: dict | None = None,
+                   world: WorldConfig = WorldConfig()) -> dict:
+    """One episode driven by ``model`` through the drive loop, nobody taking over (the scripted
+    expert only gives ``mu*``); returns the final info (outcome, metrics) plus how often the
     meta-controller agreed with ``mu*``."""
-    policy = TorchPolicy(model)  # act() on each frame, with the earlier frames a motion_gap policy sees
-    obs, info = env.reset(seed=seed, options=options)
-    agree = steps = 0
-    while True:
-        out = policy(obs["center"])
-        agree += out.subtask == info["subtask"]
-        steps += 1
-        obs, _, terminated, truncated, info = env.step((out.steer_deg, out.speed_mps))
-        if terminated or truncated:
-            info["meta_agreement"] = agree / steps
-            return info
+    agreed: list[bool] = []  # per step: the meta-controller named mu*
+    final = drive_episode(env, seed, ScriptedExpert(car=world.car, scenario=world.scenario),
+                          TorchPolicy(model),  # with the earlier frames a motion_gap policy sees
+                          DriveConfig(gate=False, assist_subtask=False),
+                          lambda tick: agreed.append(not tick.meta_disagrees), options=options)
+    final["meta_agreement"] = sum(agreed) / len(agreed)
+    return final
 
 
 def evaluate(model: HierarchicalPolicy, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
-             seed: int = 10_000, world: WorldConfig = WorldConfig(),
+             seed: int = seeds.CLOSED_LOOP, world: WorldConfig = WorldConfig(),
              on_episode: Callable[[str, dict], None] | None = None) -> dict[str, dict]:
     """Per scenario: episodes, successes, the outcome counts and the mean meta-controller agreement."""
     cfg = model.cfg
@@ -48,7 +50,7 @@ def evaluate(model: HierarchicalPolicy, scenarios: Sequence[Scenario], regions: 
             outcomes: collections.Counter = collections.Counter()
             agreement = 0.0
             for k in range(episodes):
-                info = policy_episode(env, model, seed + k, options={"scenario": scenario.value})
+                info = policy_episode(env, model, seed + k, {"scenario": scenario.value}, world)
                 outcomes[info["outcome"]] += 1
                 agreement += info["meta_agreement"]
                 if on_episode:

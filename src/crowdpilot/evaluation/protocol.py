@@ -41,6 +41,7 @@ from collections.abc import Callable, Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from crowdpilot import seeds
 from crowdpilot.config import require
 from crowdpilot.data.files import finite_or_null, standard_json
 from crowdpilot.drive.loop import DriveConfig, Query, Tick, answer_steps, drive_side_by_side, drive_steps
@@ -65,7 +66,7 @@ class ProtocolConfig:
     roads: tuple[str, ...] = ("test",)  # region names or the split "test"
     attempts: int = 20
     scenarios: tuple[str, ...] = SUCCESS_SCENARIOS + TWI_SCENARIOS
-    seed: int = 50_000
+    seed: int = seeds.EVALUATION
     layout_seed: int = 7
     walking_speed_mps: float = 1.3
     clips_per_policy: int = 1  # the first attempt of the first success scenario on the first road
@@ -250,7 +251,7 @@ def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: Protocol
                     clip = None
                     if clips_dir is not None and r == 0 and scenario == cfg.scenarios[0] and k < cfg.clips_per_policy:
                         clip = str(clips_dir / f"{name}-{road}-{scenario}-{k}.mp4")
-                    jobs.append(Attempt(str(ckpt), name, iteration, road, scenario, k, cfg.seed + 1000 * r + k,
+                    jobs.append(Attempt(str(ckpt), name, iteration, road, scenario, k, seeds.attempt(cfg.seed, r, k),
                                         cfg.layout_seed, cfg.walking_speed_mps, world, clip, cfg.inference,
                                         oracle_subtask))
     return jobs

@@ -25,6 +25,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from crowdpilot.sim.car import CarConfig
+
 WeightFn = Callable[[int, int], float]
 
 
@@ -75,9 +77,9 @@ class LearnerQueue:
 
 
 def backtrack(queue: list[Queued], learner_now: tuple[float, float], expert_now: tuple[float, float],
-              weight: WeightFn, length: int, max_steer_deg: float = 50.0,
-              max_speed_mps: float = 1.5) -> list[tuple[int, float, float]]:
-    """Relabelled targets (frame, steer_deg, speed_mps) for the queued steps, oldest first."""
+              weight: WeightFn, length: int, car: CarConfig = CarConfig()) -> list[tuple[int, float, float]]:
+    """Relabelled targets (frame, steer_deg, speed_mps) for the queued steps, oldest first, clipped to
+    the ``car``'s limits (steering within +-max_steer_deg, speed within 0..max_speed_mps)."""
     e_steer = expert_now[0] - learner_now[0]
     e_speed = expert_now[1] - learner_now[1]
     out = []
@@ -85,6 +87,6 @@ def backtrack(queue: list[Queued], learner_now: tuple[float, float], expert_now:
     for i, q in enumerate(queue):
         k = n - i  # steps before the intervention
         w = weight(k, length)
-        out.append((q.frame, min(max(q.steer_deg + w * e_steer, -max_steer_deg), max_steer_deg),
-                    min(max(q.speed_mps + w * e_speed, 0.0), max_speed_mps)))
+        out.append((q.frame, min(max(q.steer_deg + w * e_steer, -car.max_steer_deg), car.max_steer_deg),
+                    min(max(q.speed_mps + w * e_speed, 0.0), car.max_speed_mps)))
     return out

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import json
 import logging
 import math
 import time
@@ -27,7 +28,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from crowdpilot.config import require, require_positive
+from crowdpilot import seeds
+from crowdpilot.config import first_difference, require, require_positive
+from crowdpilot.data.files import standard_json
 from crowdpilot.errors import CheckpointError
 from crowdpilot.labels import SubTask
 from crowdpilot.learning.conv_grad import matmul_weight_grads
@@ -191,7 +194,7 @@ def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int, draw: np.ndar
     sub-task balance, when asked).
     """
     n = len(subtask)
-    rng = np.random.default_rng(cfg.seed * 1000 + epoch)
+    rng = np.random.default_rng(seeds.epoch(cfg.seed, epoch))
     if cfg.balance == "none" and draw is None:
         order = rng.permutation(n)
         return torch.from_numpy(order[:cfg.samples_per_epoch] if cfg.samples_per_epoch else order)
@@ -305,6 +308,7 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         training = payload.get("training", {})
         if policy_config(payload, out) != model.cfg or payload.get("dataset_fingerprint") != dataset_fingerprint:
             raise CheckpointError(f"{out}: exists for other data or another config; delete it or write elsewhere")
+        _check_training_config(out, training.get("config"), cfg)
         load_weights(model, payload["state_dict"])
         if training.get("complete"):
             return training.get("log", [])
@@ -313,6 +317,19 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
     with matmul_weight_grads(model) if cfg.matmul_weight_grad else contextlib.nullcontext():
         _train_epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw)
     return rows
+
+
+def _check_training_config(out: Path, recorded: dict | None, cfg: TrainConfig) -> None:
+    """CheckpointError if ``out`` was trained (or begun) with another training config than ``cfg``:
+    a finished one would be returned unchanged, a begun one resumed under other settings. ``bf16``
+    is the machine's choice, not compared; checkpoints that recorded no config are not checked."""
+    if recorded is None:
+        return
+    have = {k: v for k, v in json.loads(standard_json(recorded)).items() if k != "bf16"}
+    want = {k: v for k, v in json.loads(standard_json(asdict(cfg))).items() if k != "bf16"}
+    if have != want:
+        raise CheckpointError(f"{out}: trained with another training config ({first_difference(have, want, 'train')}); "
+                              "delete it or write elsewhere")
 
 
 def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, cfg: TrainConfig,
@@ -334,7 +351,7 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
                 step = torch.nn.SyncBatchNorm.convert_sync_batchnorm(step)
             step = torch.nn.parallel.DistributedDataParallel(step)
         for epoch in range(start, cfg.epochs):
-            torch.manual_seed(cfg.seed * 1000 + epoch)
+            torch.manual_seed(seeds.epoch(cfg.seed, epoch))
             order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)  # the same on every process
             model.train()
             totals: dict[str, float] = {}

@@ -11,6 +11,7 @@ from crowdpilot.learning.backtrack import WEIGHTS
 from crowdpilot.learning.bc import TrainConfig
 from crowdpilot.learning.methods import METHODS, MethodSettings, get_method
 from crowdpilot.policy.runtime import INFERENCE
+from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.scenarios import Scenario
 
 FINE_TUNE_FROM = ("previous", "warm_start", "scratch")
@@ -98,8 +99,9 @@ class DaggerConfig:
     def source(self) -> str:
         return get_method(self.method).source.value
 
-    def settings(self) -> MethodSettings:
+    def settings(self, car: CarConfig = CarConfig()) -> MethodSettings:
+        """The methods' settings for driving ``car`` (its limits clip the backtracked targets)."""
         return MethodSettings(backtrack_length=self.backtrack_length, weight=WEIGHTS[self.weight],
                               takeover=self.takeover, correction_s=self.correction_s,
                               dagger_beta0=self.dagger_beta0, dagger_beta_decay=self.dagger_beta_decay,
-                              sirius_steps=self.sirius_steps, sirius_weight=self.sirius_weight)
+                              sirius_steps=self.sirius_steps, sirius_weight=self.sirius_weight, car=car)

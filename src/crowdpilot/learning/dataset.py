@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from crowdpilot import seeds
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.labels import Source
 from crowdpilot.learning.augment import (
@@ -302,7 +303,7 @@ def cache_episodes(store: EpisodeStore, episodes: list[str], model: Hierarchical
     stem = prepacked_stem(model) if any(ep not in cache for ep in episodes) else None  # once, not per episode
     for ep in episodes:
         if ep not in cache:
-            cache[ep] = cache_samples(store, [ep], model, augment, seed=seed + int(ep[3:]), stem=stem,
+            cache[ep] = cache_samples(store, [ep], model, augment, seed=seeds.episode_samples(seed, ep), stem=stem,
                                       agreements=agreements, lazy=True)
         if on_episode:
             on_episode()

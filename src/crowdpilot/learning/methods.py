@@ -46,6 +46,7 @@ from crowdpilot.drive.loop import DriveConfig, Tick
 from crowdpilot.errors import UnknownNameError
 from crowdpilot.labels import Driver, Source
 from crowdpilot.learning.backtrack import LearnerQueue, Queued, WeightFn, backtrack
+from crowdpilot.sim.car import CarConfig
 
 # which frames teach the meta-controller, per episode source
 META_RULES: dict[str, str] = {Source.EXPERT: "all", Source.DAGGER: "all", Source.LFI: "disagreement",
@@ -116,11 +117,12 @@ class Backtracking(Labeller):
     last computation standing. The intervention frame itself always gets the action executed there.
     """
 
-    def __init__(self, length: int, weight: WeightFn, correction_ticks: int = 1):
+    def __init__(self, length: int, weight: WeightFn, correction_ticks: int = 1, car: CarConfig = CarConfig()):
         if correction_ticks < 1:
             raise ValueError(f"correction_ticks={correction_ticks}: at least 1")
         self.queue = LearnerQueue(length)
         self.length, self.weight, self.correction_ticks = length, weight, correction_ticks
+        self.car = car  # its limits clip the relabelled targets
         self._delta: list[Queued] = []  # the queue as it was at the last intervention
         self._learner_at_intervention = (0.0, 0.0)
         self._held = 0  # steps the expert has held control since the intervention (while correcting)
@@ -140,7 +142,7 @@ class Backtracking(Labeller):
 
     def _backtrack(self, frames: list[Frame], tick: Tick) -> None:
         for index, steer, speed in backtrack(self._delta, self._learner_at_intervention, tick.expert_action,
-                                             self.weight, self.length):
+                                             self.weight, self.length, self.car):
             frames[index].target_steer_deg, frames[index].target_speed_mps = steer, speed
             _routed(frames[index])
 
@@ -204,6 +206,7 @@ class MethodSettings:
     sirius_steps: int = 15
     sirius_weight: float = 0.2
     correction_ticks: int = 1  # the expert's steps of holding that make its correction (Backtracking)
+    car: CarConfig = CarConfig()  # the car driven: its limits clip backtracked targets
 
 
 def _gated(takeover: str | None = None):
@@ -222,7 +225,7 @@ def _expert_only(s: MethodSettings, iteration: int) -> DriveConfig:
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("lfi", "LfI DAgger (ours)", Source.LFI, True, _gated(),
-           lambda s: Backtracking(s.backtrack_length, s.weight, s.correction_ticks)),
+           lambda s: Backtracking(s.backtrack_length, s.weight, s.correction_ticks, s.car)),
     Method("bc", "Behaviour cloning", Source.EXPERT, False, _expert_only, lambda s: EveryState(), privileged=True),
     Method("dagger", "DAgger (beta schedule)", Source.DAGGER, True, _mixture, lambda s: EveryState(),
            privileged=True),

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from crowdpilot import library_versions
+from crowdpilot import library_versions, seeds
 from crowdpilot.config import require, require_positive
 from crowdpilot.data.files import standard_json, write_atomically
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
@@ -51,7 +51,7 @@ class PretrainConfig:
 
     episodes: int = 80  # expert episodes in the training regions, cycling through the four scenarios
     every: int = 3  # keep every n-th frame of an episode (all three cameras of it)
-    seed: int = 70_000  # episode k has seed + k
+    seed: int = seeds.PRETRAIN  # episode k has seed + k
     regions: tuple[str, ...] = ("train",)
     held_out: int = 4  # the last episodes, kept out of training to measure the parts' IoU
     steps: int = 3_000

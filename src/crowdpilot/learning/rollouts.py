@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdpilot import seeds
 from crowdpilot.data.store import CAMERAS, NAN, EpisodeStore, Frame
 from crowdpilot.drive.loop import Tick, drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
@@ -99,7 +100,7 @@ def run_collect_job(job: CollectJob, expert: InterveningExpert | None = None
     if method.learner_drives:
         key = ("policy", job.checkpoint, Path(job.checkpoint).stat().st_mtime_ns, job.cfg.inference)
         learner = worker_cache(key, lambda: load_driver(job.checkpoint, job.cfg.inference))[0]
-    settings = job.cfg.settings()
+    settings = job.cfg.settings(job.world.car)
     if expert is None:
         expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
     else:
@@ -145,7 +146,7 @@ def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: i
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
-    first_seed = cfg.seed + 1_000_000 * (1 if cfg.same_situations else iteration)
+    first_seed = seeds.iteration_episode(cfg.seed, 1 if cfg.same_situations else iteration, 0)
     # a resumed iteration's stored episodes (a prefix in seed order: written in order) count first
     budget = FrameBudget.of(frame_budget(cfg, iteration, world), sum(
         m["n_frames"] for (src, it, seed), m in stored.items()

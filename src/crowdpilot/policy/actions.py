@@ -21,6 +21,9 @@ import numpy as np
 from scipy.special import erf
 
 from crowdpilot.config import require
+from crowdpilot.sim.car import CarConfig
+
+_CAR = CarConfig()
 
 
 def _even(lo: float, hi: float, n: int) -> tuple[float, ...]:
@@ -31,8 +34,9 @@ def _even(lo: float, hi: float, n: int) -> tuple[float, ...]:
 class ActionBins:
     """Bin centres for steering (degrees) and speed (m/s), and the soft-label widths."""
 
-    steer_centres_deg: tuple[float, ...] = _even(-50.0, 50.0, 21)
-    speed_centres_mps: tuple[float, ...] = _even(0.0, 1.5, 7)
+    # over the car's range (CarConfig's defaults: +-50 deg, 0..1.5 m/s)
+    steer_centres_deg: tuple[float, ...] = _even(-_CAR.max_steer_deg, _CAR.max_steer_deg, 21)
+    speed_centres_mps: tuple[float, ...] = _even(0.0, _CAR.max_speed_mps, 7)
     steer_sigma_deg: float = 4.0
     speed_sigma_mps: float = 0.12
 
