@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-EVAL = ("eval", "missing.pt")  # checked before the checkpoint is read
+EVAL = ("drive", "missing.pt")  # checked before the checkpoint is read
 
 # (how the input is given, the input, the words the one line must hold)
 CASES = [
@@ -226,7 +226,7 @@ FILE_CASES = [
      "no episodes/ folder beside store.json; the store is damaged"),
     # item 12: an older store's non-standard JSON (Infinity) is read as written; a folder is no checkpoint
     ("Infinity in an older meta.json", _older_store, ("data", "info", "{tmp}/store"), 0, "2 episodes, 12 frames"),
-    ("a folder as the checkpoint", _folder, ("eval", "{tmp}/ck"), 2, "ck: is a folder, not a checkpoint file"),
+    ("a folder as the checkpoint", _folder, ("drive", "{tmp}/ck"), 2, "ck: is a folder, not a checkpoint file"),
     ("a folder to export", _folder, ("export", "{tmp}/ck", "--out", "{tmp}/p.onnx"), 2,
      "ck: is a folder, not a checkpoint file"),
 ]

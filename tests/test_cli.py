@@ -109,3 +109,50 @@ def test_train_refuses_an_unwritable_out_before_it_trains(tmp_path, monkeypatch,
     assert len(stderr.strip().splitlines()) == 1 and words in stderr and "Traceback" not in stderr
     named = tmp_path / "q.pt.csv" if case == "log a folder" else out
     assert stderr.startswith(f"error: --out{' log' if case == 'log a folder' else ''} {named}: ")
+
+
+def test_collect_and_train_default_to_the_experiments_settings(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    from helpers import small_store
+
+    from crowdpilot.data import collect
+    from crowdpilot.experiment import ExperimentConfig
+    from crowdpilot.learning import bc, dataset
+
+    exp = ExperimentConfig()
+    seen = {}
+
+    def collected(store, scenarios, regions, episodes, seed, world, rig, **kwargs):
+        seen["collect"] = (rig.width, rig.height, tuple(s.value for s in scenarios), episodes, seed, world)
+        return []
+
+    monkeypatch.setattr(collect, "collect_expert", collected)
+    code, stderr = _main(monkeypatch, capsys, "collect", "--out", str(tmp_path / "new"))
+    assert code == 0, stderr
+    assert seen["collect"] == (exp.policy.image_width, exp.policy.image_height, exp.demo_scenarios,
+                               exp.demo_episodes, exp.seed, exp.world)
+
+    def cached(store, episodes, model, augment, **kwargs):
+        seen["augment"] = augment
+        return list(range(6))  # six samples, as far as the command counts them
+
+    def trained(model, samples, out, cfg, fingerprint, **kwargs):
+        seen["train"] = (model.cfg, cfg)
+        return [{"epoch": 1}]
+
+    monkeypatch.setattr(dataset, "cache_samples", cached)
+    monkeypatch.setattr(bc, "train_bc", trained)
+    store = small_store(tmp_path / "s")
+    code, stderr = _main(monkeypatch, capsys, "train", str(store.root), "--out", str(tmp_path / "p.pt"))
+    assert code == 0, stderr
+    policy, train = seen["train"]
+    assert policy == dataclasses.replace(exp.policy, image_width=32, image_height=24, crop_top=4)  # the campus stem
+    assert train == exp.bc and seen["augment"] == exp.augment  # lighting augmentation on
+
+
+def test_the_old_name_of_drive_still_works_and_says_so(monkeypatch, capsys):
+    code, stderr = _main(monkeypatch, capsys, "eval", "missing.pt", "--episodes", "0")
+    assert code == 2
+    assert stderr.splitlines() == ["note: `crowdpilot eval` is now `crowdpilot drive` (the old name goes in a later "
+                                   "release)", "error: --episodes 0: must be at least 1"]

@@ -31,7 +31,8 @@ def test_behaviour_cloning_pipeline(tmp_path):
     res = _cli("collect", "--out", str(store), "--episodes", "2", "--scenarios", "path_following,crossing",
                "--width", "64", "--height", "48", "--pedestrians", "0")
     assert res.returncode == 0, res.stderr
-    res = _cli("train", str(store), "--out", str(ckpt), "--epochs", "1", "--freeze-until", "layer3")
+    res = _cli("train", str(store), "--out", str(ckpt), "--epochs", "1", "--weights", "none", "--freeze-until",
+               "layer3")
     assert res.returncode == 0, res.stderr
     assert "checkpoint written to" in res.stdout and "trains from scratch" in res.stderr
     model, payload = load_checkpoint(ckpt)
@@ -39,7 +40,7 @@ def test_behaviour_cloning_pipeline(tmp_path):
     assert payload["training"]["complete"] and payload["dataset_fingerprint"]
     # as many torch threads as this process has: the rounding, and so a 1-epoch policy's path, depends on it
     threads = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
-    res = _cli("eval", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1", env=threads)
+    res = _cli("drive", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1", env=threads)
     assert res.returncode == 0, res.stderr
     # one row, for the one crossing episode in test-1, and it is what evaluate() gives for that episode
     [(split, scenario, success, outcomes, agreement)] = _table_rows(res.stdout)
@@ -60,8 +61,9 @@ def test_behaviour_cloning_pipeline(tmp_path):
     motion = tmp_path / "motion.pt"
     torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
     res = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29518", "-m", "crowdpilot.cli",
-                          "train", str(store), "--out", str(motion), "--epochs", "1", "--freeze-until", "layer3",
-                          "--motion-gap", "2", "--no-side-cameras", "--no-flip"], capture_output=True, text=True,
+                          "train", str(store), "--out", str(motion), "--epochs", "1", "--weights", "none",
+                          "--freeze-until", "layer3", "--motion-gap", "2", "--no-side-cameras", "--no-flip"],
+                         capture_output=True, text=True,
                          timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.count("checkpoint written to") == 1 and "2 processes" in res.stdout  # the first process only
@@ -77,7 +79,7 @@ def test_training_refuses_an_empty_store_and_a_foreign_checkpoint(tmp_path):
     res = _cli("train", str(tmp_path / "empty"), "--out", str(tmp_path / "x.pt"))
     assert res.returncode == 2 and "holds no episodes" in res.stderr
     (tmp_path / "junk.pt").write_bytes(b"junk")
-    res = _cli("eval", str(tmp_path / "junk.pt"))
+    res = _cli("drive", str(tmp_path / "junk.pt"))
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "not a crowdpilot checkpoint" in res.stderr
 
 

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from crowdpilot import seeds
 from crowdpilot.errors import CrowdpilotError, ExpertStopped, StoreError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -24,6 +29,37 @@ METRIC_ROWS = (("outcome", "{}"), ("time_s", "{:.1f}"), ("path_length_m", "{:.2f
                ("mean_abs_jerk_mps3", "{:.2f}"), ("max_abs_jerk_mps3", "{:.2f}"))
 
 
+# options several commands share: one name and help each. An option whose default is None takes
+# the experiment's (crowdpilot.experiment.ExperimentConfig, what `crowdpilot demo` runs): one set of defaults
+Workers = Annotated[int, typer.Option(help="rollout processes (0: one per core)")]
+Ray = Annotated[str | None, typer.Option(help="run rollouts on this Ray cluster (address, 'auto' or 'local')")]
+Pedestrians = Annotated[int | None, typer.Option(help="background pedestrians, 0..20 (default: the experiment's)")]
+Width = Annotated[int | None, typer.Option(help="camera image width, pixels (default: the experiment's)")]
+Height = Annotated[int | None, typer.Option(help="camera image height, pixels (default: the experiment's)")]
+
+
+@functools.cache
+def _defaults() -> Any:
+    """The experiment's configuration, the defaults of the options left out (imported only then:
+    it brings torch)."""
+    from crowdpilot.experiment import ExperimentConfig
+
+    return ExperimentConfig()
+
+
+def _or_default(value: Any, default: Callable[[Any], Any]) -> Any:
+    """``value``, or ``default(the experiment's config)`` when the option was left out (None)."""
+    return default(_defaults()) if value is None else value
+
+
+def _progress(count: str | None = "{task.completed:.0f}/{task.total}", transient: bool = True,
+              disable: bool = False) -> Progress:
+    """A progress display on stderr: each task's description, bar, ``count`` (None: none) and time."""
+    columns = [TextColumn("{task.description}"), BarColumn(), *([TextColumn(count)] if count else []),
+               TimeElapsedColumn()]
+    return Progress(*columns, console=err, transient=transient, disable=disable)
+
+
 def _check_seed(seed: int) -> None:
     if seed < 0:
         raise CrowdpilotError(f"--seed {seed}: a seed is a non-negative integer")
@@ -34,11 +70,14 @@ def _check_finite(option: str, value: float) -> None:
         raise CrowdpilotError(f"{option} {value}: expected a finite number")
 
 
-def _world(pedestrians: int):
-    """The world of a command's ``--pedestrians`` (a range error names the option, not the config field)."""
+def _world(pedestrians: int | None):
+    """The world of a command's ``--pedestrians`` (None: the experiment's; a range error names the
+    option, not the config field)."""
     from crowdpilot.sim.scenarios import MAX_BACKGROUND, ScenarioConfig
     from crowdpilot.sim.world import WorldConfig
 
+    if pedestrians is None:
+        return WorldConfig()  # the library's crowd, the experiment's too (ExperimentConfig.pedestrians)
     if not 0 <= pedestrians <= MAX_BACKGROUND:
         raise CrowdpilotError(f"--pedestrians {pedestrians}: within 0..{MAX_BACKGROUND}")
     return WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
@@ -63,15 +102,15 @@ def _metrics_table(rows: list[tuple[str, dict]]) -> Table:
     return table
 
 
-def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrians: int, width: int, height: int,
-             cameras: bool) -> dict:
+def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrians: int | None, width: int | None,
+             height: int | None, cameras: bool) -> dict:
     from crowdpilot.expert import ScriptedExpert
     from crowdpilot.expert.rollout import expert_episode
     from crowdpilot.sim.env import CampusEnv
     from crowdpilot.sim.scene import CameraRig
 
     world = _world(pedestrians)
-    rig = CameraRig(width=width, height=height)
+    rig = CameraRig(**{k: v for k, v in (("width", width), ("height", height)) if v is not None})
     env = CampusEnv(scenario=scenario, region=region, render_cameras=cameras, camera=rig, world=world)
     expert = ScriptedExpert(car=world.car, scenario=world.scenario)
     writer = composer = None
@@ -83,8 +122,7 @@ def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrian
             raise CrowdpilotError(f"--out {out}: the video must be an .mp4 file")
         writer, composer = Mp4Writer(out), FrameComposer()
     try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f} steps"),
-                      TimeElapsedColumn(), console=err, transient=True) as progress:
+        with _progress("{task.completed:.0f} steps") as progress:
             task = progress.add_task(f"{scenario} in {region}, seed {seed}", total=None)
 
             def on_frame(obs: dict, info: dict, action, executed) -> None:
@@ -107,9 +145,9 @@ def sim(
     region: str = typer.Option("train-1", help="a region name (see `crowdpilot regions`), or train / test"),
     seed: int = typer.Option(0, help="episode seed: fixes the layout, the people and their timing"),
     out: Path = typer.Option(None, help="write an MP4 of the episode here"),
-    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
-    width: int = typer.Option(128, help="camera image width, pixels"),
-    height: int = typer.Option(96, help="camera image height, pixels"),
+    pedestrians: Pedestrians = None,
+    width: int = typer.Option(None, help="camera image width, pixels (default: CameraRig's, for viewing)"),
+    height: int = typer.Option(None, help="camera image height, pixels (default: CameraRig's)"),
     cameras: bool = typer.Option(True, help="render the three cameras (off: state only, map-only video)"),
 ) -> None:
     """The expert drives one episode; prints its metrics and optionally writes a video."""
@@ -142,7 +180,7 @@ def tour(out: Path = typer.Option(Path("crowdpilot-tour"), help="folder for the 
     rows = []
     for scenario in Scenario:
         path = out / f"{scenario.value}.mp4"
-        rows.append((scenario.value, _run_sim(scenario.value, region, seed, path, 12, 128, 96, True)))
+        rows.append((scenario.value, _run_sim(scenario.value, region, seed, path, None, None, None, True)))
     console.print(_metrics_table(rows))
     console.print(f"videos written to {out}/")
 
@@ -150,16 +188,15 @@ def tour(out: Path = typer.Option(Path("crowdpilot-tour"), help="folder for the 
 @app.command()
 def collect(
     out: Path = typer.Option(..., help="episode store folder (created if new, appended to if not)"),
-    episodes: int = typer.Option(20, help="episodes to record"),
-    scenarios: str = typer.Option("path_following,confronting,pedestrian_following,crossing,mixed",
-                                  help="comma-separated scenarios, cycled through"),
-    regions: str = typer.Option("train", help="comma-separated regions or a split (train, test)"),
-    seed: int = typer.Option(0, help="seed of the first episode; episode k uses seed + k"),
-    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
-    width: int = typer.Option(128, help="camera image width, pixels"),
-    height: int = typer.Option(96, help="camera image height, pixels"),
-    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
-    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    episodes: int = typer.Option(None, help="episodes to record (default: the experiment's)"),
+    scenarios: str = typer.Option(None, help="comma-separated scenarios, cycled through (default: the experiment's)"),
+    regions: str = typer.Option(None, help="comma-separated regions or a split (default: the experiment's)"),
+    seed: int = typer.Option(seeds.DEMONSTRATIONS, help="seed of the first episode; episode k uses seed + k"),
+    pedestrians: Pedestrians = None,
+    width: Width = None,
+    height: Height = None,
+    workers: Workers = 0,
+    ray: Ray = None,
     noise_rate: float = typer.Option(0.0, help="steering impulses per second injected while the expert "
                                                 "drives (labels stay the expert's; 0: none)"),
 ) -> None:
@@ -171,20 +208,23 @@ def collect(
     from crowdpilot.sim.scenarios import Scenario
     from crowdpilot.sim.scene import CameraRig
 
-    if not 1 <= episodes <= MAX_EPISODES:
+    if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
         raise CrowdpilotError(f"--episodes {episodes}: within 1..{MAX_EPISODES:,}")
     _check_seed(seed)
     _check_finite("--noise-rate", noise_rate)
     noise = SteeringNoise(rate_per_s=noise_rate)
-    chosen = [Scenario.parse(name) for name in _names("--scenarios", scenarios)]
-    region_list = resolve_regions(_names("--regions", regions))
+    scenario_names = _names("--scenarios", scenarios) if scenarios is not None else None
+    region_names = _names("--regions", regions) if regions is not None else None
+    chosen = [Scenario.parse(n) for n in _or_default(scenario_names, lambda d: d.demo_scenarios)]
+    region_list = resolve_regions(list(_or_default(region_names, lambda d: d.demo_regions)))
     world = _world(pedestrians)
-    rig = CameraRig(width=width, height=height)
+    episodes = _or_default(episodes, lambda d: d.demo_episodes)
+    rig = CameraRig(width=_or_default(width, lambda d: d.policy.image_width),
+                    height=_or_default(height, lambda d: d.policy.image_height))
     made = not out.exists()
     store = EpisodeStore.create(out, rig.width, rig.height)
     try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f} frames"),
-                      TimeElapsedColumn(), console=err, transient=True) as progress:
+        with _progress("{task.completed:.0f} frames") as progress:
             task = progress.add_task(f"recording {episodes} expert episodes", total=None)
             ids = collect_expert(store, chosen, region_list, episodes, seed, world, rig,
                                  on_frame=lambda: progress.advance(task), backend=_backend(workers, ray), noise=noise)
@@ -266,8 +306,7 @@ def data_export(
     if format != "lerobot":
         raise CrowdpilotError(f"--format {format!r}: 'lerobot' (LeRobotDataset v3.0)")
     store = EpisodeStore.open(path)
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
-                  TimeElapsedColumn(), console=err, transient=True) as progress:
+    with _progress() as progress:
         task = progress.add_task(f"exporting {path}", total=len(store.episode_ids()))
         summary = export_lerobot(store, out, fps, on_episode=lambda done, n: progress.update(task, completed=done))
     console.print(f"{summary.episodes} episodes, {summary.frames} frames as a LeRobotDataset v3.0 in {summary.root}")
@@ -327,8 +366,7 @@ def data_import(
                                       "keeps its size and rate)")
     try:
         # no bar where nobody watches: rich's would leave a blank line before an error
-        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
-                      TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as progress:
+        with _progress(disable=not err.is_terminal) as progress:
             task = progress.add_task(f"importing {tub}", total=None)
             summary = import_tub(store, records, tasks[subtask], cal, max_gap_s, label_pilot_frames,
                                  on_frame=lambda done, n: progress.update(task, completed=done, total=n))
@@ -362,29 +400,32 @@ def data_clean(path: Path = typer.Argument(..., help="episode store folder")) ->
 def train(
     data: Path = typer.Argument(..., help="episode store to learn from"),
     out: Path = typer.Option(..., help="checkpoint to write (its per-epoch log goes to OUT.csv)"),
-    epochs: int = typer.Option(8, help="passes over the samples"),
-    backbone: str = typer.Option("resnet18", help="any torchvision classification model by name"),
-    weights: str = typer.Option(None, help="'campus' (the stem pretrained on the campus, shipped), 'imagenet' "
-                                "(torchvision's weights API) or a .pth file; none: scratch"),
-    freeze_until: str = typer.Option("layer3", help="last frozen stage (its outputs are cached), or 'none'"),
-    motion_gap: int = typer.Option(0, help="steps (0.1 s) back to an earlier image the policy also sees; 0: none"),
+    epochs: int = typer.Option(None, help="passes over the samples (default: the experiment's bc.epochs)"),
+    samples_per_epoch: int = typer.Option(None, help="samples drawn per epoch, 0: all (default: the experiment's)"),
+    backbone: str = typer.Option(None, help="any torchvision classification model by name (default: the "
+                                 "experiment's, resnet18)"),
+    weights: str = typer.Option(None, help="'campus' (the stem pretrained on the campus, shipped; the experiment's), "
+                                "'imagenet' (torchvision's weights API), a .pth file, or 'none' (scratch)"),
+    freeze_until: str = typer.Option(None, help="last frozen stage (its outputs are cached), or 'none' (default: "
+                                     "the experiment's)"),
+    motion_gap: int = typer.Option(None, help="steps (0.1 s) back to an earlier image the policy also sees; 0: none"),
     crop_top: int = typer.Option(None, help="image rows cropped off the top (sky); default: a sixth of the height"),
-    side_cameras: bool = typer.Option(True, help="three-camera recovery samples"),
-    flip: bool = typer.Option(True, help="mirrored samples"),
+    side_cameras: bool = typer.Option(None, help="three-camera recovery samples (default: the experiment's, on)"),
+    flip: bool = typer.Option(None, help="mirrored samples (default: the experiment's, on)"),
+    photometric: float = typer.Option(None, help="per-sample lighting change, 0: none (default: the experiment's)"),
     one_hot: bool = typer.Option(False, help="one-hot action targets instead of the soft ones"),
     seed: int = typer.Option(0, help="training seed"),
 ) -> None:
-    """Hierarchical behaviour cloning (Algorithm 1): the meta-controller and the four sub-task policies.
+    """Hierarchical behaviour cloning (Algorithm 1): the meta-controller and the four sub-task policies,
+    with the experiment's network, augmentation and training settings unless told otherwise.
     Under ``torchrun --nproc-per-node N`` every batch is shared by N processes (DistributedDataParallel;
     gloo on CPUs, NCCL on GPUs) and the first writes the checkpoint and the logs."""
     import dataclasses
 
     from crowdpilot.data.store import EpisodeStore
-    from crowdpilot.learning.augment import AugmentConfig
-    from crowdpilot.learning.bc import TrainConfig, epoch_batches, init_process_group_from_env, new_policy, train_bc
+    from crowdpilot.learning.bc import epoch_batches, init_process_group_from_env, new_policy, train_bc
     from crowdpilot.learning.dataset import cache_samples
     from crowdpilot.policy.checkpoint import check_output_file
-    from crowdpilot.policy.model import PolicyConfig
 
     _check_seed(seed)
     rank, size = init_process_group_from_env()
@@ -394,26 +435,28 @@ def train(
     episodes = store.episode_ids()
     if not episodes:
         raise CrowdpilotError(f"{data}: holds no episodes; record some with `crowdpilot collect`")
-    policy_cfg = PolicyConfig(backbone=backbone, weights=weights, freeze_until=freeze_until,
-                              image_height=store.info["height"], image_width=store.info["width"],
-                              crop_top=store.info["height"] // 6 if crop_top is None else crop_top,
-                              motion_gap=motion_gap)
-    train_cfg = TrainConfig(epochs=epochs, seed=seed, one_hot=one_hot)
-    augment = AugmentConfig(side_cameras=side_cameras, flip=flip)
+    exp = _defaults()
+    height = store.info["height"]
+    policy_cfg = dataclasses.replace(exp.policy, image_height=height, image_width=store.info["width"],
+                                     crop_top=height // 6 if crop_top is None else crop_top, **_given(
+                                         backbone=backbone, freeze_until=freeze_until, motion_gap=motion_gap))
+    if weights is not None:
+        policy_cfg = dataclasses.replace(policy_cfg, weights=None if weights == "none" else weights)
+    train_cfg = dataclasses.replace(exp.bc, seed=seed, one_hot=one_hot,
+                                    **_given(epochs=epochs, samples_per_epoch=samples_per_epoch))
+    augment = dataclasses.replace(exp.augment, **_given(side_cameras=side_cameras, flip=flip, photometric=photometric))
     model = new_policy(policy_cfg, seed)
-    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
-               TimeElapsedColumn())
-    with Progress(*columns, console=err, transient=True, disable=rank != 0) as progress:
+    with _progress("{task.completed:.0f}/{task.total:.0f}", disable=rank != 0) as progress:
         task = progress.add_task("verifying the episodes (SHA-256)", total=len(episodes))
         store.verify_episodes(episodes, on_episode=lambda: progress.advance(task))
-        if weights is None and rank == 0:  # after the checks, so a refusal is the only line
-            progress.console.print(f"no pretrained weights: {backbone} trains from scratch (pass --weights imagenet "
-                                   "or a file)")
+        if policy_cfg.weights is None and rank == 0:  # after the checks, so a refusal is the only line
+            progress.console.print(f"no pretrained weights: {policy_cfg.backbone} trains from scratch (pass "
+                                   "--weights campus, imagenet or a file)")
         task = progress.add_task("decoding and augmenting", total=len(episodes))
         samples = cache_samples(store, episodes, model, augment, seed=seed, lazy=True,
                                 on_episode=lambda: progress.advance(task))
         steps = epoch_batches(train_cfg, len(samples))
-        task = progress.add_task(f"training on {len(samples)} samples", total=steps * epochs)
+        task = progress.add_task(f"training on {len(samples)} samples", total=steps * train_cfg.epochs)
         rows = train_bc(model, samples, out, train_cfg, store.fingerprint(episodes),
                         on_batch=lambda e, b: progress.update(task, completed=e * steps + b + 1))
     if rank != 0:
@@ -427,22 +470,30 @@ def train(
                   + (f"; {size} processes" if size > 1 else ""))
 
 
+def _given(**options: Any) -> dict[str, Any]:
+    """The options given on the command line (those left out, None, keep the experiment's value)."""
+    return {k: v for k, v in options.items() if v is not None}
+
+
 @app.command()
 def dagger(
     data: Path = typer.Argument(..., help="episode store with the demonstrations; new episodes are added to it"),
     init: Path = typer.Option(..., help="behaviour-cloning checkpoint (policy 0)"),
     out: Path = typer.Option(..., help="run folder: policy-000.pt .. policy-NNN.pt and iterations.json"),
-    iterations: int = typer.Option(5, help="learn-from-intervention iterations"),
-    episodes: int = typer.Option(10, help="learner episodes per iteration"),
-    seconds: float = typer.Option(0.0, help="drive this long per iteration instead (s; 0: --episodes whole episodes)"),
-    backtrack_length: int = typer.Option(10, help="L: learner steps relabelled before an intervention"),
-    weight: str = typer.Option("linear", help="backtrack weight: linear, exponential or logarithmic"),
-    takeover: str = typer.Option("restart", help="restart: episode ends after the correction; return: hand back"),
-    epochs: int = typer.Option(2, help="fine-tuning epochs per iteration"),
-    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
-    method: str = typer.Option("lfi", help="lfi (Algorithm 2), or a baseline: dagger, hg_dagger, sirius"),
-    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
-    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    iterations: int = typer.Option(None, help="learn-from-intervention iterations (default: the experiment's)"),
+    episodes: int = typer.Option(None, help="learner episodes per iteration, whole (given alone, it sets "
+                                 "--seconds 0)"),
+    seconds: float = typer.Option(None, help="drive this long per iteration (s; 0: --episodes whole episodes; "
+                                  "default: the experiment's)"),
+    backtrack_length: int = typer.Option(None, help="L: learner steps relabelled before an intervention"),
+    weight: str = typer.Option(None, help="backtrack weight: linear, exponential or logarithmic"),
+    takeover: str = typer.Option(None, help="restart: episode ends after the correction; return: hand back"),
+    epochs: int = typer.Option(None, help="fine-tuning epochs per iteration (default: the experiment's)"),
+    pedestrians: Pedestrians = None,
+    method: str = typer.Option(None, help="lfi (Algorithm 2; the experiment's), or a baseline: dagger, hg_dagger, "
+                               "sirius"),
+    workers: Workers = 0,
+    ray: Ray = None,
     expert: str = typer.Option("scripted", help="who watches and takes over: 'scripted' (the privileged expert) or "
                                "'keyboard' (you, at a keyboard or gamepad, in a window; the keyboard extra)"),
 ) -> None:
@@ -450,19 +501,24 @@ def dagger(
     With ``--expert keyboard`` you are the expert: hold Space (a gamepad's button 4) to take over,
     arrows (sticks) to drive, hold 1-4 (buttons 0-3) to name the sub-task where the meta-controller
     is wrong, Escape to stop; the episodes run one at a time at the car's 10 Hz."""
+    import dataclasses
+
     from crowdpilot.data.store import EpisodeStore
-    from crowdpilot.learning.bc import TrainConfig
     from crowdpilot.learning.dagger import run_dagger
-    from crowdpilot.learning.dagger_config import DaggerConfig
     from crowdpilot.learning.methods import get_method
 
+    method = _or_default(method, lambda d: d.dagger.method)
     if method == "bc":
         raise CrowdpilotError("--method bc: behaviour cloning at equal labels needs LfI's budget; "
                               "run it with `crowdpilot baselines RUN`")
     world = _world(pedestrians)
-    cfg = DaggerConfig(method=method, iterations=iterations, episodes_per_iteration=episodes,
-                       seconds_per_iteration=seconds, backtrack_length=backtrack_length, weight=weight,
-                       takeover=takeover, train=TrainConfig(epochs=epochs))
+    exp = _defaults()
+    if episodes is not None and seconds is None:  # a number of episodes asked for, not the experiment's driving time
+        seconds = 0.0
+    train = dataclasses.replace(exp.dagger.train, **_given(epochs=epochs))
+    cfg = dataclasses.replace(exp.dagger, method=method, train=train, **_given(
+        iterations=iterations, episodes_per_iteration=episodes, seconds_per_iteration=seconds,
+        backtrack_length=backtrack_length, weight=weight, takeover=takeover))
     if expert not in ("scripted", "keyboard"):
         raise CrowdpilotError(f"--expert {expert!r}: 'scripted' or 'keyboard'")
     if expert == "keyboard" and ray:
@@ -478,7 +534,7 @@ def dagger(
         person = KeyboardExpert(KeyboardConfig(max_steer_deg=world.car.max_steer_deg,
                                                max_speed_mps=world.car.max_speed_mps, fps=1.0 / world.car.dt_s))
     try:
-        stats = run_dagger(store, init, out, cfg, world, backend=_backend(workers, ray), expert=person,
+        stats = run_dagger(store, init, out, cfg, world, exp.augment, backend=_backend(workers, ray), expert=person,
                            expert_name=expert if person else "",
                            log=lambda line: err.print(line, markup=False, highlight=False))
     except ExpertStopped as exc:
@@ -496,15 +552,16 @@ def dagger(
     console.print(f"checkpoints and iterations.json in {out}/")
 
 
-@app.command("eval")
-def evaluate_cmd(
+@app.command("drive")
+def drive_cmd(
     checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
     episodes: int = typer.Option(5, help="episodes per scenario and split"),
     scenarios: str = typer.Option("path_following,confronting,pedestrian_following,crossing,mixed"),
     splits: str = typer.Option("train,test", help="region splits (or region names) to drive in"),
-    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
+    pedestrians: Pedestrians = None,
 ) -> None:
-    """The policy drives alone in the simulator; success per scenario on training and test regions."""
+    """A quick check of a checkpoint: the policy drives alone (nobody takes over) in training and test
+    regions; success per scenario. A run's evaluation protocol is `crowdpilot evaluate RUN`."""
     from crowdpilot.evaluation.closed_loop import evaluate
     from crowdpilot.policy.checkpoint import load_checkpoint
     from crowdpilot.sim.env import resolve_regions
@@ -519,8 +576,7 @@ def evaluate_cmd(
     table = Table("split", "scenario", "success", "outcomes", "meta agreement")
     for split in split_names:
         regions = resolve_regions(split)
-        with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=err,
-                      transient=True) as progress:
+        with _progress(None) as progress:
             task = progress.add_task(f"driving in {split}", total=episodes * len(chosen))
             results = evaluate(model, chosen, regions, episodes, world=world,
                                on_episode=lambda *_, task=task: progress.advance(task))
@@ -528,6 +584,19 @@ def evaluate_cmd(
             table.add_row(split, name, f"{r['success']}/{r['episodes']}",
                           ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items())), f"{r['meta_agreement']:.2f}")
     console.print(table)
+
+
+@app.command("eval", hidden=True)
+def eval_cmd(
+    checkpoint: Path = typer.Argument(..., help="policy checkpoint"),
+    episodes: int = typer.Option(5, help="episodes per scenario and split"),
+    scenarios: str = typer.Option("path_following,confronting,pedestrian_following,crossing,mixed"),
+    splits: str = typer.Option("train,test", help="region splits (or region names) to drive in"),
+    pedestrians: Pedestrians = None,
+) -> None:
+    """Deprecated name of `crowdpilot drive`."""
+    print("note: `crowdpilot eval` is now `crowdpilot drive` (the old name goes in a later release)", file=sys.stderr)
+    drive_cmd(checkpoint, episodes, scenarios, splits, pedestrians)
 
 
 @app.command()
@@ -548,8 +617,7 @@ def confusion(
     torch.set_num_threads(max(threads, 1))
     model, _ = load_checkpoint(checkpoint)
     episodes = EpisodeStore.open(store)
-    with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=err,
-                  transient=True) as progress:
+    with _progress(None) as progress:
         task = progress.add_task(f"{checkpoint.name} on {store}", total=len(episodes.episode_ids()))
         rows = confusion_rows(meta_confusion(model, episodes, on_episode=lambda: progress.advance(task)))
     table = Table("source", "iteration", "driver", "frames", *(g.slug for g in SubTask),
@@ -563,42 +631,51 @@ def confusion(
 @app.command()
 def pretrain(
     out: Path = typer.Argument(..., help="weights file to write (.pth; its record goes to OUT.pth.json)"),
-    episodes: int = typer.Option(80, help="expert episodes in the training regions"),
-    every: int = typer.Option(3, help="keep every n-th frame of an episode (its three cameras)"),
-    steps: int = typer.Option(3000, help="optimiser steps of batch 64"),
-    width: int = typer.Option(64, help="camera image width, pixels"),
-    height: int = typer.Option(48, help="camera image height, pixels"),
-    crop_top: int = typer.Option(8, help="rows cropped off the top, as the policy does"),
-    backbone: str = typer.Option("resnet18", help="any torchvision classification model by name"),
-    freeze_until: str = typer.Option("layer2", help="the last stage to pretrain (the policy's frozen stem)"),
-    pedestrians: int = typer.Option(12, help="background pedestrians, 0..20"),
-    seed: int = typer.Option(70000, help="seed of the first episode; episode k uses seed + k"),
-    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
-    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    episodes: int = typer.Option(None, help="expert episodes in the training regions (default: PretrainConfig's)"),
+    every: int = typer.Option(None, help="keep every n-th frame of an episode, its three cameras (default: "
+                              "PretrainConfig's)"),
+    steps: int = typer.Option(None, help="optimiser steps (default: PretrainConfig's)"),
+    width: Width = None,
+    height: Height = None,
+    crop_top: int = typer.Option(None, help="rows cropped off the top, as the policy does (default: the "
+                                 "experiment's)"),
+    backbone: str = typer.Option(None, help="any torchvision classification model by name (default: the "
+                                 "experiment's)"),
+    freeze_until: str = typer.Option(None, help="the last stage to pretrain, the policy's frozen stem (default: "
+                                     "the experiment's)"),
+    pedestrians: Pedestrians = None,
+    seed: int = typer.Option(seeds.PRETRAIN, help="seed of the first episode; episode k uses seed + k"),
+    workers: Workers = 0,
+    ray: Ray = None,
 ) -> None:
     """Pretrain the policy's frozen stem on the campus's part segmentation (the stand-in for
     ImageNet weights); use the file as [policy] weights."""
+    import dataclasses
+
     from crowdpilot.learning.pretrain import PretrainConfig, check_pretrainable, collect_parts, pretrain_stem
     from crowdpilot.policy.model import PolicyConfig
     from crowdpilot.sim.scene import CameraRig
 
     _check_seed(seed)
-    cfg = PretrainConfig(episodes=episodes, every=every, steps=steps, seed=seed, held_out=min(4, episodes // 10))
-    policy = PolicyConfig(backbone=backbone, freeze_until=freeze_until, image_height=height, image_width=width,
-                          crop_top=crop_top)
+    cfg = dataclasses.replace(PretrainConfig(), seed=seed, **_given(episodes=episodes, every=every, steps=steps))
+    cfg = dataclasses.replace(cfg, held_out=min(cfg.held_out, cfg.episodes // 10))
+    # the stem of the experiment's policy by default: its network, stages, image size and crop
+    policy = PolicyConfig(backbone=_or_default(backbone, lambda d: d.policy.backbone),
+                          freeze_until=_or_default(freeze_until, lambda d: d.policy.freeze_until),
+                          image_height=_or_default(height, lambda d: d.policy.image_height),
+                          image_width=_or_default(width, lambda d: d.policy.image_width),
+                          crop_top=_or_default(crop_top, lambda d: d.policy.crop_top))
     check_pretrainable(policy)  # before minutes of driving
     world = _world(pedestrians)
-    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
-               TimeElapsedColumn())
-    with Progress(*columns, console=err, transient=True) as progress:
-        task = progress.add_task("expert episodes with part labels", total=episodes)
-        data = collect_parts(cfg, CameraRig(width=width, height=height), world, _backend(workers, ray),
-                             on_episode=lambda: progress.advance(task))
-        task = progress.add_task("pretraining the stem", total=steps)
+    with _progress("{task.completed:.0f}/{task.total:.0f}") as progress:
+        task = progress.add_task("expert episodes with part labels", total=cfg.episodes)
+        data = collect_parts(cfg, CameraRig(width=policy.image_width, height=policy.image_height), world,
+                             _backend(workers, ray), on_episode=lambda: progress.advance(task))
+        task = progress.add_task("pretraining the stem", total=cfg.steps)
         record = pretrain_stem(policy, data, cfg, out, on_step=lambda k, loss: progress.update(task, completed=k + 1),
                                world=world)
     iou = ", ".join(f"{k} {v:.2f}" for k, v in record["held_out_iou"].items() if v is not None) or "none held out"
-    console.print(f"{record['train_frames']} frames, {steps} steps in {record['seconds']:.0f} s; loss "
+    console.print(f"{record['train_frames']} frames, {cfg.steps} steps in {record['seconds']:.0f} s; loss "
                   f"{record['loss_first']:.3f} -> {record['loss_last']:.3f}; held-out IoU: {iou}")
     console.print(f"weights written to {out} (record in {out}.json); use them as \\[policy] weights = \"{out}\"")
 
@@ -646,23 +723,28 @@ class _StageProgress:
         self.progress.update(self.tasks[what], completed=done, total=total or None)
 
 
+@contextmanager
+def _stage_output(workers: int, ray: str | None) -> Iterator[tuple[Callable[[str], None], _StageProgress, Any]]:
+    """What the experiment's stages report to and run on: a log and progress bars on stderr, and the backend asked."""
+    with _progress(transient=False) as progress:
+        log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
+        yield log, _StageProgress(progress), _backend(workers, ray)
+
+
 def _experiment(run_dir: Path, config, stages, workers: int, ray: str | None):
     from crowdpilot.experiment import check_before_run, run_experiment
 
     check_before_run(run_dir, config, stages)  # a mistake is one line, before any progress is drawn
-    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
-               TimeElapsedColumn())
-    with Progress(*columns, console=err) as progress:
-        log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
-        return run_experiment(run_dir, config, _backend(workers, ray), log, _StageProgress(progress), stages)
+    with _stage_output(workers, ray) as (log, progress, backend):
+        return run_experiment(run_dir, config, backend, log, progress, stages)
 
 
 @app.command()
 def demo(
     run_dir: Path = typer.Argument(Path("crowdpilot-run"), help="run folder (created, or resumed)"),
     config: str = typer.Option(None, help="a TOML file of overrides, or 'full' for the paper's size"),
-    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
-    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    workers: Workers = 0,
+    ray: Ray = None,
 ) -> None:
     """The paper's experiment: demonstrations, behaviour cloning, learn-from-intervention DAgger,
     evaluation on the test roads, and the report."""
@@ -681,8 +763,8 @@ def evaluate_run(
     run_dir: Path = typer.Argument(..., help="a run folder made by `crowdpilot demo`"),
     roads: str = typer.Option("test", help="'test' (the protocol and the report) or 'validation' (the "
                               "training regions at a held-out layout, where settings are chosen)"),
-    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
-    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    workers: Workers = 0,
+    ray: Ray = None,
     oracle_subtask: bool = typer.Option(False, help="with --roads validation: a diagnostic where the head of "
                                         "mu* acts at every step, the sub-task policies alone (validation-oracle/)"),
     recorded_crowd: str = typer.Option(None, help="the test roads again with real people replayed beside the ORCA "
@@ -701,11 +783,8 @@ def evaluate_run(
         raise CrowdpilotError("--recorded-crowd: the test roads only (without --roads validation or --oracle-subtask)")
     run = open_run(run_dir)
     if recorded_crowd is not None:
-        columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
-                   TimeElapsedColumn())
-        with Progress(*columns, console=err) as progress:
-            log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
-            evaluate_crowd(Context(run, log, _StageProgress(progress), _backend(workers, ray)), recorded_crowd)
+        with _stage_output(workers, ray) as output:
+            evaluate_crowd(Context(run, *output), recorded_crowd)
         from crowdpilot.evaluation.report import build_report
 
         build_report(run_dir)
@@ -714,11 +793,8 @@ def evaluate_run(
     if roads == "validation":
         if not run.done("dagger"):
             raise CrowdpilotError(f"{run_dir}: stage 'dagger' not finished; run `crowdpilot demo {run_dir}` first")
-        columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total}"),
-                   TimeElapsedColumn())
-        with Progress(*columns, console=err) as progress:
-            log = lambda line: progress.console.print(line, markup=False, highlight=False)  # noqa: E731
-            validate(Context(run, log, _StageProgress(progress), _backend(workers, ray)), oracle_subtask)
+        with _stage_output(workers, ray) as output:
+            validate(Context(run, *output), oracle_subtask)
         console.print(f"{'validation-oracle' if oracle_subtask else 'validation'}/evaluation.json in {run_dir}/")
         return
     run.reopen("evaluate")
@@ -730,8 +806,8 @@ def evaluate_run(
 def baselines(
     run_dir: Path = typer.Argument(..., help="a finished run folder made by `crowdpilot demo`"),
     methods: str = typer.Option("bc,dagger,hg_dagger,sirius", help="comma-separated methods to compare with LfI"),
-    workers: int = typer.Option(0, help="rollout processes (0: one per core)"),
-    ray: str = typer.Option(None, help="run rollouts on this Ray cluster (address, 'auto' or 'local')"),
+    workers: Workers = 0,
+    ray: Ray = None,
 ) -> None:
     """Run the baselines from the run's warm start at the same budget, evaluate them, rebuild the report."""
     from crowdpilot.experiment import open_run

@@ -78,7 +78,7 @@ class ExperimentConfig:
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     # steering impulses while the expert demonstrates (expert.noise; the labels stay the expert's)
     demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
-    pedestrians: int = 12  # background walkers per episode, 0..20
+    pedestrians: int = ScenarioConfig().n_background  # background walkers per episode, 0..20
     seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
     # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
     # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained.

@@ -13,7 +13,7 @@ if TYPE_CHECKING:
 
 # first seeds of the streams that drive episodes (episode k adds k)
 DEMONSTRATIONS = 0  # the expert's demonstrations (ExperimentConfig.seed, `crowdpilot collect --seed`)
-CLOSED_LOOP = 10_000  # `crowdpilot eval`'s quick closed-loop check
+CLOSED_LOOP = 10_000  # `crowdpilot drive`'s quick closed-loop check
 EVALUATION = 50_000  # the paper's protocol on the test roads (ProtocolConfig.seed)
 VALIDATION = 60_000  # the protocol on the validation roads
 PRETRAIN = 70_000  # the stem pretraining's recorded episodes (PretrainConfig.seed)

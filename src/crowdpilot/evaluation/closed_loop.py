@@ -1,7 +1,7 @@
 """Closed-loop evaluation of a policy alone in the simulator: it drives from the centre camera,
 nobody takes over, and each episode ends in its outcome.
 
-This is the quick check after behaviour cloning (``crowdpilot eval``): success per scenario on
+This is the quick check after behaviour cloning (``crowdpilot drive``): success per scenario on
 training and on test regions, through the one drive loop with the gate off. The paper's full
 protocol (successful attempts per road, time without intervention) runs the same loop with the
 expert's gate.
