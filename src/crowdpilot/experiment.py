@@ -398,6 +398,7 @@ def stage_bc(ctx: Context) -> None:
 
 
 def _dagger_growth(store, stats: list[dict]) -> dict:
+    from crowdpilot.evaluation.records import GrowthIteration
     from crowdpilot.labels import SubTask
     from crowdpilot.learning.aggregate import demonstration_stats
 
@@ -406,10 +407,10 @@ def _dagger_growth(store, stats: list[dict]) -> dict:
         d_h += s["added_d_h"]
         for g, n in s["added_d_g"].items():
             d_g[g] += n
-        rows.append({"iteration": s["iteration"], "d_h": d_h, "d_g": dict(d_g), "added_d_h": s["added_d_h"],
-                     "added_d_g": s["added_d_g"], "interventions": s["interventions"],
-                     "expert_labelled_frames": s["expert_labelled_frames"],
-                     **{k: s[k] for k in ("learner_frames", "meta_agreed") if k in s}})
+        rows.append(GrowthIteration(
+            iteration=s["iteration"], d_h=d_h, d_g=dict(d_g), added_d_h=s["added_d_h"], added_d_g=s["added_d_g"],
+            interventions=s["interventions"], expert_labelled_frames=s["expert_labelled_frames"],
+            learner_frames=s.get("learner_frames"), meta_agreed=s.get("meta_agreed")).to_json())
     return {"iterations": rows}
 
 
@@ -548,26 +549,27 @@ def validate(ctx: Context, oracle_subtask: bool = False) -> dict:
 
 def stage_baselines(ctx: Context) -> None:
     """Every named method from the same warm start; the LfI row is the main run's."""
+    from crowdpilot.evaluation.records import BaselineIteration
+
     run, log, progress, backend = ctx.run, ctx.log, ctx.progress, ctx.backend
     cfg = run.cfg
     main = json.loads((run.root / "dagger" / "iterations.json").read_text())["iterations"]
     evaluation = json.loads((run.root / "evaluation.json").read_text())
     demo_labels = _dagger_growth(_store(run), [])["iterations"][0]["expert_labelled_frames"]
 
+    def success(ev: dict, policy: str) -> dict[str, tuple[int, int]]:
+        return {s: (c["successes"], c["attempts"]) for s, c in _method_success(ev, policy).items()}
+
     def rows(stats: list[dict], ev: dict) -> list[dict]:
         # iteration 0, the shared warm start, anchors every method's curve
-        start = {"iteration": 0, "expert_labelled_frames": demo_labels,
-                 "cumulative_expert_labelled_frames": demo_labels, "interventions": 0,
-                 "collect_s": 0.0, "train_s": 0.0, "wall_s": 0.0,
-                 "success": _method_success(evaluation, "policy-000")}
-        out, total = [start], demo_labels
+        start = BaselineIteration(0, success(evaluation, "policy-000"), demo_labels, demo_labels, 0, 0.0, 0.0, 0.0)
+        out, total = [start.to_json()], demo_labels
         for s in stats:
             total += s["expert_labelled_frames"]
             collect_s, train_s = s.get("collect_s", 0.0), s.get("train_s", 0.0)
-            out.append({"iteration": s["iteration"], "expert_labelled_frames": s["expert_labelled_frames"],
-                        "cumulative_expert_labelled_frames": total, "interventions": s["interventions"],
-                        "collect_s": collect_s, "train_s": train_s, "wall_s": round(collect_s + train_s, 2),
-                        "success": _method_success(ev, f"policy-{s['iteration']:03d}")})
+            out.append(BaselineIteration(s["iteration"], success(ev, f"policy-{s['iteration']:03d}"),
+                                         s["expert_labelled_frames"], total, s["interventions"], collect_s, train_s,
+                                         round(collect_s + train_s, 2)).to_json())
         return out
 
     methods = {"lfi": {"label": METHODS["lfi"].label, "iterations": rows(main, evaluation)}}
@@ -636,6 +638,7 @@ def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = B
 def growth_summary(run: Run) -> list[str]:
     """One line per DAgger iteration (for the CLI's last lines): frames added, and D_h held to the
     situations (the driving policy's mistakes on its frames against the warm start's there)."""
+    from crowdpilot.evaluation.records import MetaMistakes
     from crowdpilot.evaluation.report import against_warm_start
 
     path = run.root / "growth.json"
@@ -643,15 +646,15 @@ def growth_summary(run: Run) -> list[str]:
         return []
     growth = json.loads(path.read_text())
     meta = growth.get("meta_mistakes")
-    held = {r["iteration"]: r for r in against_warm_start(meta)} if meta else {}
+    held = {r["iteration"]: r for r in against_warm_start(MetaMistakes.from_json(meta, path))} if meta else {}
     share = f" (one in {meta['every']})" if meta and meta["every"] > 1 else ""
     lines = []
     for it in growth["iterations"][1:]:
         line = (f"iteration {it['iteration']}: added D_h {it['added_d_h']}, D_g {sum(it['added_d_g'].values())} "
                 f"({it['interventions']} takeovers)")
         if (r := held.get(it["iteration"])) is not None:
-            line += (f"; on its frames{share} the policy that drove erred on {r['driving']}, the warm start on "
-                     f"{r['warm_start']}")
+            line += (f"; on its frames{share} the policy that drove erred on {r['driving']:.0f}, the warm start on "
+                     f"{r['warm_start']:.0f}")  # counts of frames, read as numbers
             if r["ratio"] is not None:
                 line += f" (ratio {r['ratio']:.2f})"
         lines.append(line)

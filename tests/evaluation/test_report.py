@@ -9,6 +9,7 @@ import pytest
 from crowdpilot.data.video import Mp4Writer
 from crowdpilot.errors import RunError
 from crowdpilot.evaluation import figures
+from crowdpilot.evaluation.records import GrowthIteration, MetaMistakes, load_baselines, load_clips, load_growth
 from crowdpilot.evaluation.report import ReportPaths, against_warm_start, build_report
 
 # module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
@@ -105,17 +106,16 @@ def test_d_h_held_to_the_situations_compares_the_driving_policy_with_the_warm_st
     meta = {"every": 2, "frames": {"3": 90, "1": 100, "2": 120},
             "mistakes": {"policy-000": {"1": 20, "2": 40, "3": 30}, "policy-001": {"1": 15, "2": 30, "3": 20},
                          "policy-002": {"1": 9, "2": 11, "3": 12}, "policy-003": {"1": 5, "2": 6, "3": 7}}}
-    rows = against_warm_start(meta)
+    rows = against_warm_start(MetaMistakes(**meta))
     assert [(r["iteration"], r["frames"], r["driving_policy"], r["driving"], r["warm_start"]) for r in rows] == [
         (1, 100, "policy-000", 20, 20), (2, 120, "policy-001", 30, 40), (3, 90, "policy-002", 12, 30)]
     assert [r["ratio"] for r in rows] == [1.0, 0.75, 0.4]
     meta["mistakes"]["policy-000"]["2"] = 0  # no warm-start mistake there: no ratio
-    assert against_warm_start(meta)[1]["ratio"] is None
+    assert against_warm_start(MetaMistakes(**meta))[1]["ratio"] is None
     # the dataset figure gets a third panel for them: 15 inches wide at 100 dpi instead of 11
-    growth = [{"iteration": i, "d_h": 100 + i, "d_g": {"crossing": 10 + i}, "added_d_h": 5,
-               "added_d_g": {"crossing": 1}} for i in range(4)]
+    growth = [GrowthIteration(i, 100 + i, {"crossing": 10 + i}, 5, {"crossing": 1}, None, None) for i in range(4)]
     widths = [int.from_bytes(figures.dataset_png(growth, ["crossing"], held)[16:20], "big")
-              for held in ((), against_warm_start(meta))]
+              for held in ((), against_warm_start(MetaMistakes(**meta)))]
     assert widths == [1100, 1500]
 
 
@@ -280,3 +280,44 @@ def test_recorded_crowds_are_set_beside_the_orca_walkers_on_the_same_attempts(tm
     assert cells[2].startswith("4/4") and cells[3].startswith("0/4")  # confronting kept, crossing lost
     assert cells[4] == "4/16 (2)" and cells[-1] == "+0 / -4 (p = 0.12)"
     assert ceiling.startswith("| ORCA walkers and zara01 replayed | expert") and ceiling.rstrip().endswith("|  |")
+
+
+@pytest.mark.parametrize("file, damage, words", [
+    ("growth.json", lambda d: d["iterations"][1].update(d_h="many"),
+     r"growth\.json: iterations\[1\]\.d_h is 'many', expected int or float$"),
+    ("growth.json", lambda d: d["iterations"][0].update(d_g=None),
+     r"growth\.json: iterations\[0\]\.d_g is None, expected dict$"),
+    ("growth.json", lambda d: d["meta_mistakes"]["mistakes"].update({"policy-001": {"1": True}}),
+     r"growth\.json: meta_mistakes\.mistakes\.policy-001\.1 is True, expected int or float$"),
+    ("baselines.json", lambda d: d["methods"]["lfi"]["iterations"][0]["success"]["crossing"].pop("attempts"),
+     r"baselines\.json: methods\.lfi\.iterations\[0\]\.success\.crossing\.attempts is missing$"),
+    ("baselines.json", lambda d: d["methods"].update(hg_dagger=[]),
+     r"baselines\.json: methods\.hg_dagger is \[\], expected an object$"),
+    ("clips.json", lambda d: d["clips"].append("clips/x.mp4"),
+     r"clips\.json: clips\[2\] is 'clips/x\.mp4', expected an object$"),
+], ids=["a count not a number", "no dict", "a bool as a count", "a missing cell", "not an object", "a bare name"])
+def test_a_damaged_record_is_one_line_naming_the_file_and_field(tmp_path, file, damage, words):
+    run = make_run(tmp_path)
+    data = json.loads((run / file).read_text())
+    damage(data)
+    write_json(run / file, data)
+    load = {"growth.json": load_growth, "baselines.json": load_baselines, "clips.json": load_clips}[file]
+    with pytest.raises(RunError, match=words) as info:
+        if file == "growth.json":
+            from crowdpilot.evaluation.records import load_meta_mistakes
+
+            load(run), load_meta_mistakes(run)
+        else:
+            load(run)
+    assert str(info.value).startswith(str(run / file)) and "\n" not in str(info.value)
+
+
+def test_records_give_back_what_their_files_hold(tmp_path):
+    run = make_run(tmp_path)
+    growth = json.loads((run / "growth.json").read_text())
+    assert [it.to_json() for it in load_growth(run)] == growth["iterations"]
+    assert MetaMistakes.from_json(growth["meta_mistakes"], run / "growth.json").to_json() == growth["meta_mistakes"]
+    methods = json.loads((run / "baselines.json").read_text())["methods"]
+    loaded = load_baselines(run)
+    assert [m.key for m in loaded] == list(methods)
+    assert [[it.to_json() for it in m.iterations] for m in loaded] == [m["iterations"] for m in methods.values()]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from matplotlib import colormaps
@@ -16,6 +17,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
+
+if TYPE_CHECKING:
+    from crowdpilot.evaluation.records import GrowthIteration
 
 DPI = 100
 
@@ -163,14 +167,14 @@ def twi_png(samples: Mapping[tuple[str, str, str], Sequence[tuple[float, bool]]]
     return _png(fig)
 
 
-def dataset_png(iterations: Sequence[Mapping] | None, subtasks: Sequence[str],
+def dataset_png(iterations: Sequence[GrowthIteration] | None, subtasks: Sequence[str],
                 held: Sequence[Mapping] = ()) -> bytes:
     """Dataset size in frames per DAgger iteration: cumulative D_h and D_g per sub-task (left), frames added
     (middle), and with ``held`` D_h held to the situations (right).
 
-    Each of ``iterations`` has ``iteration``, ``d_h``, ``d_g`` (per sub-task), ``added_d_h``, ``added_d_g``;
-    None draws a "no DAgger run" notice. Each of ``held`` has ``iteration``, ``driving`` and ``warm_start``
-    (meta-controller mistakes on that iteration's frames) and ``ratio`` (or None).
+    ``iterations``: growth.json's, cumulative and added frames per dataset; None draws a "no DAgger run"
+    notice. Each of ``held`` has ``iteration``, ``driving`` and ``warm_start`` (meta-controller mistakes
+    on that iteration's frames) and ``ratio`` (or None).
     """
     if iterations is None:
         fig = Figure(figsize=(8.0, 2.0), layout="constrained")
@@ -181,15 +185,15 @@ def dataset_png(iterations: Sequence[Mapping] | None, subtasks: Sequence[str],
     fig = Figure(figsize=(15.0 if held else 11.0, 4.2), layout="constrained")
     axes = fig.subplots(1, 3 if held else 2)
     left, right = axes[0], axes[1]
-    its = [it["iteration"] for it in iterations]
+    its = [it.iteration for it in iterations]
     colors = [colormaps["tab10"](k) for k in range(len(subtasks))]
-    left.plot(its, [it["d_h"] for it in iterations], "-o", color="black", linewidth=2, label="D_h (meta-controller)")
+    left.plot(its, [it.d_h for it in iterations], "-o", color="black", linewidth=2, label="D_h (meta-controller)")
     for sub, c in zip(subtasks, colors, strict=True):
-        left.plot(its, [it["d_g"].get(sub, 0) for it in iterations], "-o", color=c, label=f"D_g {_nice(sub)}")
+        left.plot(its, [it.d_g.get(sub, 0) for it in iterations], "-o", color=c, label=f"D_g {_nice(sub)}")
     left.set_title("cumulative frames")
     left.set_ylim(bottom=0)
-    series = [("D_h", "black", [it["added_d_h"] for it in iterations])]
-    series += [(f"D_g {_nice(s)}", c, [it["added_d_g"].get(s, 0) for it in iterations])
+    series = [("D_h", "black", [it.added_d_h for it in iterations])]
+    series += [(f"D_g {_nice(s)}", c, [it.added_d_g.get(s, 0) for it in iterations])
                for s, c in zip(subtasks, colors, strict=True)]
     width = 0.8 / len(series)
     x = np.arange(len(its))

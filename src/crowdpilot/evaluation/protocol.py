@@ -47,6 +47,7 @@ from crowdpilot.data.files import finite_or_null, standard_json
 from crowdpilot.drive.loop import DriveConfig, Query, Tick, answer_steps, drive_side_by_side, drive_steps
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
+from crowdpilot.evaluation.records import AttemptRecord
 from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS, Driver, SubTask
 from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.runtime import INFERENCE, load_driver
@@ -225,16 +226,15 @@ def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None,
     outcome = "intervention" if final["ended_by_takeover"] else final["outcome"]
     metrics["collision"] = outcome == "collision"
     length = float(world.route.length_m)
-    record = {"policy": job.policy, "iteration": job.iteration, "road": job.road, "scenario": job.scenario,
-              "attempt": job.attempt, "seed": job.seed, "outcome": outcome, "success": outcome == "success",
-              "interventions": int(final["interventions"]),
-              "takeover_reason": final["takeover_reasons"][0] if final.get("takeover_reasons") else None,
-              "twi_s": float(metrics["time_s"]) if takeover_s is None else float(takeover_s),
-              "censored": takeover_s is None, "duration_s": float(metrics["time_s"]), "route_length_m": length,
-              "walk_time_s": length / job.walking_speed_mps, "metrics": metrics}
-    if job.oracle_subtask:  # marked, so it is never reused as (or mixed with) a protocol attempt
-        record["oracle_subtask"] = True
-    return record
+    return AttemptRecord(
+        policy=job.policy, iteration=job.iteration, road=job.road, scenario=job.scenario, attempt=job.attempt,
+        seed=job.seed, outcome=outcome, success=outcome == "success", interventions=int(final["interventions"]),
+        takeover_reason=final["takeover_reasons"][0] if final.get("takeover_reasons") else None,
+        twi_s=float(metrics["time_s"]) if takeover_s is None else float(takeover_s), censored=takeover_s is None,
+        duration_s=float(metrics["time_s"]), route_length_m=length, walk_time_s=length / job.walking_speed_mps,
+        metrics=metrics,
+        oracle_subtask=job.oracle_subtask,  # marked, so it is never reused as (or mixed with) a protocol attempt
+    ).to_json()
 
 
 def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: ProtocolConfig,
