@@ -657,8 +657,9 @@ def pretrain(
     from crowdpilot.sim.scene import CameraRig
 
     _check_seed(seed)
-    cfg = dataclasses.replace(PretrainConfig(), seed=seed, **_given(episodes=episodes, every=every, steps=steps))
-    cfg = dataclasses.replace(cfg, held_out=min(cfg.held_out, cfg.episodes // 10))
+    base, given = PretrainConfig(), _given(episodes=episodes, every=every, steps=steps)
+    held_out = min(base.held_out, given.get("episodes", base.episodes) // 10)  # a tenth at most held out
+    cfg = dataclasses.replace(base, seed=seed, held_out=held_out, **given)
     # the stem of the experiment's policy by default: its network, stages, image size and crop
     policy = PolicyConfig(backbone=_or_default(backbone, lambda d: d.policy.backbone),
                           freeze_until=_or_default(freeze_until, lambda d: d.policy.freeze_until),
