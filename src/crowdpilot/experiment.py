@@ -40,7 +40,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from crowdpilot import library_versions
+from crowdpilot import library_versions, seeds
 from crowdpilot.config import first_difference, from_mapping, require
 from crowdpilot.data.files import standard_json
 from crowdpilot.drive.parallel import Backend
@@ -49,7 +49,7 @@ from crowdpilot.evaluation.protocol import EXPERT, SUCCESS_SCENARIOS, ProtocolCo
 from crowdpilot.expert.noise import SteeringNoise
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.bc import TrainConfig
-from crowdpilot.learning.dagger import DaggerConfig
+from crowdpilot.learning.dagger_config import DaggerConfig
 from crowdpilot.learning.methods import METHODS
 from crowdpilot.policy.model import PolicyConfig
 from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
@@ -59,7 +59,7 @@ FORMAT_VERSION = 1
 STAGES = ("collect", "bc", "dagger", "evaluate", "baselines", "report")
 # the layout of the validation roads (the training regions held out): no demonstration or DAgger
 # episode draws it (check_validation_roads), and it is not the test roads' either
-VALIDATION_LAYOUT_SEED = 424_242
+VALIDATION_LAYOUT_SEED = seeds.VALIDATION_LAYOUT
 # every policy's meta-controller runs on every second learner frame of the run (growth.json's
 # meta_mistakes): all of them took 80 s at the demo's size (4 policies, 9,000 frames), half 40
 META_EVERY = 2
@@ -78,8 +78,8 @@ class ExperimentConfig:
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     # steering impulses while the expert demonstrates (expert.noise; the labels stay the expert's)
     demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
-    pedestrians: int = 12  # background walkers per episode, 0..20
-    seed: int = 0
+    pedestrians: int = ScenarioConfig().n_background  # background walkers per episode, 0..20
+    seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
     # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
     # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained.
     # 64x48 images (128x96 in --config full): on a 2-core CPU without bfloat16 units the 128x96 demo
@@ -142,7 +142,7 @@ class ExperimentConfig:
     # :func:`check_validation_roads`); settings are chosen on them, never on the test roads
     # (`crowdpilot evaluate RUN --roads validation`, benchmarks/ablation.py)
     validation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(
-        roads=("train",), attempts=6, scenarios=("confronting", "crossing"), seed=60_000,
+        roads=("train",), attempts=6, scenarios=("confronting", "crossing"), seed=seeds.VALIDATION,
         layout_seed=VALIDATION_LAYOUT_SEED, clips_per_policy=0))
     baselines: tuple[str, ...] = ()  # methods to compare with LfI: bc, dagger, hg_dagger, sirius
 
@@ -374,7 +374,7 @@ def stage_collect(ctx: Context) -> None:
 
 def stage_bc(ctx: Context) -> None:
     from crowdpilot.learning.bc import epoch_batches, new_policy, train_bc
-    from crowdpilot.learning.dagger import cache_episodes
+    from crowdpilot.learning.dataset import cache_episodes
 
     run, log, progress = ctx.run, ctx.log, ctx.progress
     cfg = run.cfg
@@ -387,6 +387,7 @@ def stage_bc(ctx: Context) -> None:
         done[0] += 1
         progress("caching demonstrations", done[0], len(demos))
 
+    # the samples' seed is DAgger's: its iterations reuse this cache, and an episode has one set of samples
     samples = cache_episodes(store, demos, model, cfg.augment, cfg.dagger.seed, ctx.cache, on_episode=episode)
     steps = epoch_batches(cfg.bc, len(samples))
     rows = train_bc(model, samples, run.root / "bc.pt", cfg.bc, store.fingerprint(demos),
@@ -397,18 +398,19 @@ def stage_bc(ctx: Context) -> None:
 
 
 def _dagger_growth(store, stats: list[dict]) -> dict:
+    from crowdpilot.evaluation.records import GrowthIteration
     from crowdpilot.labels import SubTask
-    from crowdpilot.learning.dagger import demonstration_stats
+    from crowdpilot.learning.aggregate import demonstration_stats
 
     rows, d_h, d_g = [], 0, {g.slug: 0 for g in SubTask}
     for s in [demonstration_stats(store), *stats]:
         d_h += s["added_d_h"]
         for g, n in s["added_d_g"].items():
             d_g[g] += n
-        rows.append({"iteration": s["iteration"], "d_h": d_h, "d_g": dict(d_g), "added_d_h": s["added_d_h"],
-                     "added_d_g": s["added_d_g"], "interventions": s["interventions"],
-                     "expert_labelled_frames": s["expert_labelled_frames"],
-                     **{k: s[k] for k in ("learner_frames", "meta_agreed") if k in s}})
+        rows.append(GrowthIteration(
+            iteration=s["iteration"], d_h=d_h, d_g=dict(d_g), added_d_h=s["added_d_h"], added_d_g=s["added_d_g"],
+            interventions=s["interventions"], expert_labelled_frames=s["expert_labelled_frames"],
+            learner_frames=s.get("learner_frames"), meta_agreed=s.get("meta_agreed")).to_json())
     return {"iterations": rows}
 
 
@@ -425,7 +427,7 @@ def _meta_mistakes(ctx: Context, folder: Path, source: str) -> dict:
     """Every policy of ``folder`` over the same frames: all of ``source``'s learner frames (see
     :func:`~crowdpilot.evaluation.offline.meta_mistakes`)."""
     from crowdpilot.evaluation.offline import meta_mistakes
-    from crowdpilot.learning.dagger import method_episodes
+    from crowdpilot.learning.aggregate import method_episodes
     from crowdpilot.policy.checkpoint import load_checkpoint
 
     store = _store(ctx.run)
@@ -547,26 +549,27 @@ def validate(ctx: Context, oracle_subtask: bool = False) -> dict:
 
 def stage_baselines(ctx: Context) -> None:
     """Every named method from the same warm start; the LfI row is the main run's."""
+    from crowdpilot.evaluation.records import BaselineIteration
+
     run, log, progress, backend = ctx.run, ctx.log, ctx.progress, ctx.backend
     cfg = run.cfg
     main = json.loads((run.root / "dagger" / "iterations.json").read_text())["iterations"]
     evaluation = json.loads((run.root / "evaluation.json").read_text())
     demo_labels = _dagger_growth(_store(run), [])["iterations"][0]["expert_labelled_frames"]
 
+    def success(ev: dict, policy: str) -> dict[str, tuple[int, int]]:
+        return {s: (c["successes"], c["attempts"]) for s, c in _method_success(ev, policy).items()}
+
     def rows(stats: list[dict], ev: dict) -> list[dict]:
         # iteration 0, the shared warm start, anchors every method's curve
-        start = {"iteration": 0, "expert_labelled_frames": demo_labels,
-                 "cumulative_expert_labelled_frames": demo_labels, "interventions": 0,
-                 "collect_s": 0.0, "train_s": 0.0, "wall_s": 0.0,
-                 "success": _method_success(evaluation, "policy-000")}
-        out, total = [start], demo_labels
+        start = BaselineIteration(0, success(evaluation, "policy-000"), demo_labels, demo_labels, 0, 0.0, 0.0, 0.0)
+        out, total = [start.to_json()], demo_labels
         for s in stats:
             total += s["expert_labelled_frames"]
             collect_s, train_s = s.get("collect_s", 0.0), s.get("train_s", 0.0)
-            out.append({"iteration": s["iteration"], "expert_labelled_frames": s["expert_labelled_frames"],
-                        "cumulative_expert_labelled_frames": total, "interventions": s["interventions"],
-                        "collect_s": collect_s, "train_s": train_s, "wall_s": round(collect_s + train_s, 2),
-                        "success": _method_success(ev, f"policy-{s['iteration']:03d}")})
+            out.append(BaselineIteration(s["iteration"], success(ev, f"policy-{s['iteration']:03d}"),
+                                         s["expert_labelled_frames"], total, s["interventions"], collect_s, train_s,
+                                         round(collect_s + train_s, 2)).to_json())
         return out
 
     methods = {"lfi": {"label": METHODS["lfi"].label, "iterations": rows(main, evaluation)}}
@@ -635,6 +638,7 @@ def run_experiment(root: str | Path, cfg: ExperimentConfig, backend: Backend = B
 def growth_summary(run: Run) -> list[str]:
     """One line per DAgger iteration (for the CLI's last lines): frames added, and D_h held to the
     situations (the driving policy's mistakes on its frames against the warm start's there)."""
+    from crowdpilot.evaluation.records import MetaMistakes
     from crowdpilot.evaluation.report import against_warm_start
 
     path = run.root / "growth.json"
@@ -642,15 +646,15 @@ def growth_summary(run: Run) -> list[str]:
         return []
     growth = json.loads(path.read_text())
     meta = growth.get("meta_mistakes")
-    held = {r["iteration"]: r for r in against_warm_start(meta)} if meta else {}
+    held = {r["iteration"]: r for r in against_warm_start(MetaMistakes.from_json(meta, path))} if meta else {}
     share = f" (one in {meta['every']})" if meta and meta["every"] > 1 else ""
     lines = []
     for it in growth["iterations"][1:]:
         line = (f"iteration {it['iteration']}: added D_h {it['added_d_h']}, D_g {sum(it['added_d_g'].values())} "
                 f"({it['interventions']} takeovers)")
         if (r := held.get(it["iteration"])) is not None:
-            line += (f"; on its frames{share} the policy that drove erred on {r['driving']}, the warm start on "
-                     f"{r['warm_start']}")
+            line += (f"; on its frames{share} the policy that drove erred on {r['driving']:.0f}, the warm start on "
+                     f"{r['warm_start']:.0f}")  # counts of frames, read as numbers
             if r["ratio"] is not None:
                 line += f" (ratio {r['ratio']:.2f})"
         lines.append(line)

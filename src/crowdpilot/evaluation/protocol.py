@@ -41,11 +41,13 @@ from collections.abc import Callable, Generator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from crowdpilot import seeds
 from crowdpilot.config import require
 from crowdpilot.data.files import finite_or_null, standard_json
 from crowdpilot.drive.loop import DriveConfig, Query, Tick, answer_steps, drive_side_by_side, drive_steps
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import RunError
+from crowdpilot.evaluation.records import AttemptRecord
 from crowdpilot.labels import SUCCESS_TASKS, TWI_TASKS, Driver, SubTask
 from crowdpilot.policy.export import onnx_for
 from crowdpilot.policy.runtime import INFERENCE, load_driver
@@ -65,7 +67,7 @@ class ProtocolConfig:
     roads: tuple[str, ...] = ("test",)  # region names or the split "test"
     attempts: int = 20
     scenarios: tuple[str, ...] = SUCCESS_SCENARIOS + TWI_SCENARIOS
-    seed: int = 50_000
+    seed: int = seeds.EVALUATION
     layout_seed: int = 7
     walking_speed_mps: float = 1.3
     clips_per_policy: int = 1  # the first attempt of the first success scenario on the first road
@@ -224,16 +226,15 @@ def attempt_record(job: Attempt, final: dict, world, takeover_s: float | None,
     outcome = "intervention" if final["ended_by_takeover"] else final["outcome"]
     metrics["collision"] = outcome == "collision"
     length = float(world.route.length_m)
-    record = {"policy": job.policy, "iteration": job.iteration, "road": job.road, "scenario": job.scenario,
-              "attempt": job.attempt, "seed": job.seed, "outcome": outcome, "success": outcome == "success",
-              "interventions": int(final["interventions"]),
-              "takeover_reason": final["takeover_reasons"][0] if final.get("takeover_reasons") else None,
-              "twi_s": float(metrics["time_s"]) if takeover_s is None else float(takeover_s),
-              "censored": takeover_s is None, "duration_s": float(metrics["time_s"]), "route_length_m": length,
-              "walk_time_s": length / job.walking_speed_mps, "metrics": metrics}
-    if job.oracle_subtask:  # marked, so it is never reused as (or mixed with) a protocol attempt
-        record["oracle_subtask"] = True
-    return record
+    return AttemptRecord(
+        policy=job.policy, iteration=job.iteration, road=job.road, scenario=job.scenario, attempt=job.attempt,
+        seed=job.seed, outcome=outcome, success=outcome == "success", interventions=int(final["interventions"]),
+        takeover_reason=final["takeover_reasons"][0] if final.get("takeover_reasons") else None,
+        twi_s=float(metrics["time_s"]) if takeover_s is None else float(takeover_s), censored=takeover_s is None,
+        duration_s=float(metrics["time_s"]), route_length_m=length, walk_time_s=length / job.walking_speed_mps,
+        metrics=metrics,
+        oracle_subtask=job.oracle_subtask,  # marked, so it is never reused as (or mixed with) a protocol attempt
+    ).to_json()
 
 
 def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: ProtocolConfig,
@@ -250,7 +251,7 @@ def plan_attempts(policies: Sequence[tuple[str, int | None, str]], cfg: Protocol
                     clip = None
                     if clips_dir is not None and r == 0 and scenario == cfg.scenarios[0] and k < cfg.clips_per_policy:
                         clip = str(clips_dir / f"{name}-{road}-{scenario}-{k}.mp4")
-                    jobs.append(Attempt(str(ckpt), name, iteration, road, scenario, k, cfg.seed + 1000 * r + k,
+                    jobs.append(Attempt(str(ckpt), name, iteration, road, scenario, k, seeds.attempt(cfg.seed, r, k),
                                         cfg.layout_seed, cfg.walking_speed_mps, world, clip, cfg.inference,
                                         oracle_subtask))
     return jobs

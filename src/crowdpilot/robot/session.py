@@ -32,12 +32,11 @@ from typing import Any
 
 import numpy as np
 
+from crowdpilot import seeds
 from crowdpilot.errors import CheckpointError, CrowdpilotError
 from crowdpilot.labels import SubTask
 from crowdpilot.robot.config import RobotConfig
 from crowdpilot.robot.watchdog import Cause, Watchdog
-
-KEY_STRIDE = 1_000_000  # dagger's episode key: seed + 1_000_000 * iteration + k
 
 
 @dataclass(frozen=True)
@@ -239,7 +238,7 @@ def drive(robot: RobotConfig, policy_path: str | Path, store_path: str | Path | 
             current.watchdog = dog
             world = CarWorld(source, dog, max_steps=max_steps, bridge=bridge)
             rec = EpisodeRecorder(method.labeller(settings))
-            key = opts.seed + KEY_STRIDE * opts.iteration + done_before + k
+            key = seeds.iteration_episode(opts.seed, opts.iteration, done_before + k)  # dagger's episode key
             interrupted = False
             final: dict[str, Any] = {}
             try:
