@@ -23,6 +23,9 @@ class SubTask(enum.IntEnum):
 
 
 # the paper's two measures (section V): successful attempts for these sub-tasks...
+# the car's cameras, as the store, the simulator and the car name them
+CAMERAS = ("left", "center", "right")
+
 SUCCESS_TASKS = (SubTask.CONFRONTING.slug, SubTask.CROSSING.slug)
 # ...and time without intervention for these
 TWI_TASKS = (SubTask.PATH_FOLLOWING.slug, SubTask.PEDESTRIAN_FOLLOWING.slug)

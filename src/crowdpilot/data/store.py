@@ -71,9 +71,8 @@ import pyarrow.parquet as pq
 from crowdpilot.data.files import finite_or_null, fsync_path, standard_json, write_atomically
 from crowdpilot.data.video import Mp4Writer, read_mp4
 from crowdpilot.errors import StoreError
-from crowdpilot.labels import Driver
+from crowdpilot.labels import CAMERAS, Driver
 from crowdpilot.sim.privileged import TARGET_FIELDS, SceneTargets
-from crowdpilot.sim.scene import CAMERAS
 
 FORMAT_VERSION = 1
 NAN = float("nan")

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from crowdpilot.config import require
+from crowdpilot.labels import CAMERAS  # noqa: F401 (re-exported)
 from crowdpilot.sim.campus import Campus
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.crowd import PedestrianSpec
 from crowdpilot.sim.textures import region_textures
 
-CAMERAS = ("left", "center", "right")
 # what a pixel shows, as :meth:`~crowdpilot.sim.render.CameraRenderer.render_parts` labels it: index 0
 # is the sky (no geometry); a person's parts are told apart, so a face shows a walker's front and
 # hair and a backpack its back. Every geom of the scene is named ``<part>`` or ``<body>:<part>``.
