@@ -9,8 +9,10 @@ under 30 ms, jitter p99 under 5 ms, with the default policy on 2 cores.
 
     python benchmarks/robot_latency.py [--policy P.onnx] [--seconds 20] [--threads 1] [--stall-s 0.15]
 
-Without ``--policy`` a policy of the default configuration (ResNet-18, 128x96; untrained weights
-time the same as trained ones) is exported to ONNX first (needs PyTorch; the drive itself does not).
+Without ``--policy`` the policy the project trains and ships is exported to ONNX first, through
+the project's own export path (``crowdpilot.policy.export.export_onnx``): the experiment's
+configuration (``ExperimentConfig().policy``: ResNet-18, 64x48 frames, 8 rows cropped, the campus
+stem; its untrained heads time the same as trained ones). Exporting needs PyTorch; the drive does not.
 """
 
 from __future__ import annotations
@@ -44,11 +46,23 @@ class Camera:
 
 
 def default_policy(folder: Path) -> Path:
+    """The experiment's policy (what ``crowdpilot demo`` trains and ``crowdpilot export`` ships) as ONNX."""
+    from crowdpilot.experiment import ExperimentConfig
     from crowdpilot.policy.export import export_onnx
-    from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+    from crowdpilot.policy.model import HierarchicalPolicy
 
-    print("exporting a policy of the default configuration to ONNX (PyTorch's exporter: a minute or two)")
-    return export_onnx(HierarchicalPolicy(PolicyConfig()).eval(), folder / "default.onnx")
+    print("exporting the experiment's policy to ONNX (PyTorch's exporter: a minute or two)")
+    return export_onnx(HierarchicalPolicy(ExperimentConfig().policy).eval(), folder / "experiment.onnx")
+
+
+def describe(info) -> str:
+    """What the policy is, from its ONNX metadata: backbone, input size, crop, stem."""
+    cfg = info.config or {}
+    what = [f"{info.image_width}x{info.image_height}"]
+    for key, say in (("backbone", "{}"), ("crop_top", "crop_top {}"), ("weights", "stem {}")):
+        if cfg.get(key) is not None:
+            what.append(say.format(cfg[key]))
+    return ", ".join(what)
 
 
 def percentiles(values_ms: list[float]) -> str:
@@ -58,8 +72,8 @@ def percentiles(values_ms: list[float]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", type=Path, help="an ONNX export (default: the default configuration's)")
-    parser.add_argument("--keep", type=Path, help="save the default configuration's export here, for --policy")
+    parser.add_argument("--policy", type=Path, help="an ONNX export (default: the experiment's policy, exported)")
+    parser.add_argument("--keep", type=Path, help="save the experiment policy's export here, for --policy")
     parser.add_argument("--seconds", type=float, default=20.0, help="how long to drive (s)")
     parser.add_argument("--threads", type=int, default=1, help="ONNX Runtime's intra-op threads")
     parser.add_argument("--stall-s", type=float, default=0.15, help="the watchdog's stall timeout (s, at most 0.19)")
@@ -116,12 +130,17 @@ def main() -> None:
         store = EpisodeStore.open(Path(tmp) / "store")
         rows = store.table(summary["episode"], "robot").to_pydict()
     latency = [x * 1000 for x in rows["latency_s"]]
+    frame_age = [(x - c) * 1000 for x, c in zip(rows["latency_s"], rows["compute_s"], strict=True)]
+    compute = [x * 1000 for x in rows["compute_s"]]
     jitter = [abs(x) * 1000 for x in rows["jitter_s"][1:]]
     skew = [x * 1000 for x in rows["skew_s"]]
-    print(f"policy {policy.name} ({info.image_width}x{info.image_height}), {len(latency)} steps at 10 Hz, "
-          f"{args.threads} ONNX Runtime thread(s), {os.cpu_count()} cores; ended by {summary['ended_by']}")
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"policy {policy.name} ({describe(info)}), {len(latency)} steps at 10 Hz, {args.threads} ONNX Runtime "
+          f"thread(s), {os.cpu_count()} cores, load average {load}; ended by {summary['ended_by']}")
     print(f"capture -> command  {percentiles(latency)}   (goal: p99 < 30 ms)")
     print(f"tick jitter         {percentiles(jitter)}   (goal: p99 < 5 ms)")
+    print(f"  capture -> tick   {percentiles(frame_age)}   (the frame's age when the tick has it)")
+    print(f"  tick -> command   {percentiles(compute)}   (policy, expert, recorder, the write)")
     print(f"policy inference    {percentiles(inference[1:])}")
     print(f"camera skew         {percentiles(skew)}")
     print(f"bytes on the Maestro's line: {len(received)} ({len(received) // 8} commands)")

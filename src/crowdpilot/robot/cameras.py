@@ -40,6 +40,11 @@ class CameraError(CrowdpilotError):
     """A camera cannot be opened, its library is missing, or it stopped giving frames (named)."""
 
 
+def no_fresh_frame(name: str, wait_s: float) -> str:
+    """The reason a tick's wait for a camera's fresh frame failed (the loop's and the watchdog's)."""
+    return f"camera {name}: no fresh frame within {1000 * wait_s:.0f} ms of the tick"
+
+
 class Capture(Protocol):
     """The small interface a camera backend meets: ``read()`` blocks for the next frame and returns
     (RGB uint8 image (H, W, 3), capture time on ``time.monotonic``), or raises CameraError."""
@@ -234,6 +239,14 @@ class GrabbedCamera:
                               or self.failure is not None, timeout_s)
             return self._newest
 
+    def wait_fresh(self, after_s: float, deadline_s: float) -> CameraFrame | None:
+        """The newest frame once one was captured at or after ``after_s`` (time.monotonic), or the
+        newest there is at ``deadline_s`` (the caller checks its time)."""
+        with self._cv:
+            self._cv.wait_for(lambda: (self._newest is not None and self._newest.t_s >= after_s)
+                              or self.failure is not None, max(0.0, deadline_s - time.monotonic()))
+            return self._newest
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
@@ -250,21 +263,33 @@ class CarCameras:
         self.cameras = dict(cameras)
         self._last: dict[str, int] = {c: -1 for c in self.cameras}
 
-    def read(self, timeout_s: float = 0.15) -> RigFrames:
+    def read(self, timeout_s: float = 0.15, fresh_after_s: float | None = None,
+             deadline_s: float | None = None) -> RigFrames:
         """The newest frame of each camera, each newer than at the previous read where one comes
         within ``timeout_s`` (the loop's 10 Hz gives a 30 fps camera three); CameraError naming the
-        camera if one has failed or has given no frame at all by then."""
-        end = time.monotonic() + timeout_s
+        camera if one has failed or has given no frame at all by then.
+
+        With ``fresh_after_s`` the centre camera's frame is its first captured at or after then
+        (the drive loop's tick locked to it, so the frame is not up to a frame interval old), waited
+        for until ``deadline_s``, past which it is a CameraError; the side cameras' newest follow."""
+        end = time.monotonic() + timeout_s if deadline_s is None else deadline_s
         out = {}
-        for name, cam in self.cameras.items():
-            frame = cam.wait_newer(self._last[name], max(0.0, end - time.monotonic()))
+        order = sorted(self.cameras, key=lambda n: n != "center") if fresh_after_s is not None else self.cameras
+        for name in order:
+            cam = self.cameras[name]
+            if name == "center" and fresh_after_s is not None:
+                frame = cam.wait_fresh(fresh_after_s, end)
+                if cam.failure is None and (frame is None or frame.t_s < fresh_after_s):
+                    raise CameraError(no_fresh_frame(name, end - fresh_after_s))
+            else:
+                frame = cam.wait_newer(self._last[name], max(0.0, end - time.monotonic()))
             if cam.failure is not None:
                 raise CameraError(cam.failure)
             if frame is None:
                 raise CameraError(cam.failure or f"camera {name}: no frame within {timeout_s:g} s of asking")
             out[name] = frame
             self._last[name] = frame.index
-        return RigFrames(out)
+        return RigFrames({name: out[name] for name in self.cameras})
 
     def watch(self, watchdog, timeout_s: float = 0.15) -> None:
         """The watchdog trips when a camera fails or gives no fresh frame for ``timeout_s``."""

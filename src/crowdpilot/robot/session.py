@@ -217,7 +217,7 @@ def drive(robot: RobotConfig, policy_path: str | Path, store_path: str | Path | 
 
             c = robot.cameras
             cameras = stack.enter_context(open_cameras(c.sources, (c.capture_width, c.capture_height), c.fps, size))
-            source = CameraSource(cameras, c.timeout_s)
+            source = CameraSource(cameras, c.timeout_s, c.fps)
         naming = expert.name if isinstance(expert, TransmitterExpert) else (lambda g: None)
         terminal = TerminalControls(stdin if stdin is not None else sys.stdin, naming, current.stop)
         stack.callback(terminal.close)

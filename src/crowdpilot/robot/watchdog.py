@@ -9,6 +9,9 @@ checks every ``poll_s`` (5 ms) that
 - every serial link it watches is up: no read or write error, and the board's reports keep coming
   (``link``; :meth:`watch_link`; a command whose write fails trips it at once);
 
+- a deadline the loop announced (:meth:`expect`: the tick waiting for the centre camera's next
+  frame) has not passed unmet (``camera``);
+
 and the loop trips it itself for a policy output that is no finite number (``policy``) or an
 e-stop input (``e-stop``; :class:`StdinEStop`: Enter in the terminal). A trip commands neutral on
 every actuator at once, from whichever thread found it, keeps every later command neutral (the
@@ -95,6 +98,7 @@ class Watchdog:
         self._trip: Trip | None = None
         self._last_command_s: float | None = None
         self._armed_s = clock()
+        self._expected: tuple[float, Cause, str] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -145,6 +149,22 @@ class Watchdog:
     def tripped(self) -> Trip | None:
         return self._trip
 
+    def stall_deadline(self) -> float:
+        """When the stall check will trip if no command comes (the clock's seconds)."""
+        last = self._last_command_s if self._last_command_s is not None else self._armed_s
+        return last + self.stall_s
+
+    def expect(self, deadline_s: float, cause: Cause, reason: str) -> float:
+        """The loop waits for something until ``deadline_s``, clamped to the stall deadline (returned):
+        unmet (:meth:`met` not called) by then, the watchdog trips with ``cause`` and ``reason``, not as a stall."""
+        deadline_s = min(deadline_s, self.stall_deadline())
+        self._expected = (deadline_s, Cause(cause), reason)
+        return deadline_s
+
+    def met(self) -> None:
+        """What :meth:`expect` announced came."""
+        self._expected = None
+
     def command(self, steer_deg: float, speed_mps: float) -> bool:
         """Send an action to every actuator and count it as the loop's sign of life; False (and
         neutral) once tripped. A non-finite action trips it (``policy``); a failed write, ``link``."""
@@ -186,6 +206,7 @@ class Watchdog:
     def start(self) -> Watchdog:
         self._armed_s = self.clock()
         self._last_command_s = None
+        self._expected = None
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="crowdpilot-watchdog", daemon=True)
         self._thread.start()
@@ -193,7 +214,9 @@ class Watchdog:
 
     def _run(self) -> None:
         while not self._stop.wait(self.poll_s) and self._trip is None:
-            now = self.clock()
+            now = self._expected_check(self.clock())
+            if now is None:
+                return
             last = self._last_command_s if self._last_command_s is not None else self._armed_s
             if now - last > self.stall_s:
                 what = "no command since the start" if self._last_command_s is None else "no command"
@@ -207,6 +230,13 @@ class Watchdog:
                 if problem is not None:
                     self.trip(*problem)
                     return
+
+    def _expected_check(self, now: float) -> float | None:
+        expected = self._expected
+        if expected is not None and now > expected[0]:
+            self.trip(expected[1], expected[2])
+            return None
+        return now
 
     def stop(self) -> None:
         self._stop.set()

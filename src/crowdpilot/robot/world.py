@@ -6,8 +6,13 @@ drives, so the simulator and the car share the loop, the experts and the recorde
 1. the action goes to the actuators through the watchdog (:class:`crowdpilot.robot.watchdog.Watchdog`;
    a non-finite action or a failed write stops the car there);
 2. the world is handed it (:meth:`FrameSource.apply`; the real world moves by itself);
-3. it waits for the next tick of the 10 Hz schedule and reads the newest frames (the simulator
-   steps then, and renders).
+3. it waits for the next tick of the 10 Hz schedule and reads the frames (the simulator steps
+   then, and renders). On the car the tick is locked to the centre camera: it takes the centre's
+   first frame captured from half a frame interval before the scheduled tick on, waiting for it
+   until a deadline the watchdog is told (:meth:`Watchdog.expect`: the camera's timeout, at most
+   the stall timeout; missed, it is a ``camera`` trip), and the next tick is that frame's capture
+   plus the period. So the policy never sees a frame up to a frame interval (33 ms at 30 fps) old,
+   and the schedule follows the camera's own clock (jitter: the tick against it).
 
 The observation is the simulator's: ``left``, ``center``, ``right`` (RGB uint8 at the policy's size)
 and ``speed`` (the car has no speedometer: the speed last commanded). ``info`` has ``t_s`` (the
@@ -33,7 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from crowdpilot.robot.cameras import CAMERAS, CameraError
+from crowdpilot.robot.cameras import CAMERAS, CameraError, no_fresh_frame
 from crowdpilot.robot.watchdog import Cause, Watchdog
 
 PERIOD_S = 0.1  # the paper's 10 Hz
@@ -41,30 +46,37 @@ PERIOD_S = 0.1  # the paper's 10 Hz
 
 class FrameSource(Protocol):
     """Where a car's frames come from. ``reset``/``read`` return (images by camera, capture times on
-    ``time.monotonic``, speed m/s or None when unknown); ``apply`` hands it the executed action;
-    ``ended`` names why its episode ended (the simulator's outcome), or is None."""
+    ``time.monotonic``, speed m/s or None when unknown); ``read(fresh_after_s, deadline_s)`` gives a
+    centre frame captured at or after ``fresh_after_s`` by ``deadline_s`` where ``lead_s`` is not
+    None (a camera the tick locks to, ``lead_s`` before it), and ignores them otherwise; ``apply``
+    hands it the executed action; ``ended`` names why its episode ended (the simulator's outcome)."""
 
     ended: str | None
+    lead_s: float | None
+    timeout_s: float
 
     def reset(self, seed: int | None, options: dict | None) -> tuple[dict[str, np.ndarray], dict[str, float],
                                                                       float | None]: ...
-    def read(self) -> tuple[dict[str, np.ndarray], dict[str, float], float | None]: ...
+    def read(self, fresh_after_s: float | None = None,
+             deadline_s: float | None = None) -> tuple[dict[str, np.ndarray], dict[str, float], float | None]: ...
     def apply(self, action: tuple[float, float]) -> None: ...
 
 
 class CameraSource:
-    """The car's cameras (:class:`crowdpilot.robot.cameras.CarCameras`)."""
+    """The car's cameras (:class:`crowdpilot.robot.cameras.CarCameras`), the tick locked to the
+    centre one at ``fps`` (None: not locked, the newest frames at each tick)."""
 
     ended = None
 
-    def __init__(self, cameras, timeout_s: float = 0.15):
+    def __init__(self, cameras, timeout_s: float = 0.15, fps: float | None = 30.0):
         self.cameras, self.timeout_s = cameras, timeout_s
+        self.lead_s = None if fps is None else 0.5 / fps  # the centre frame nearest the scheduled tick
 
     def reset(self, seed, options):
         return self.read()
 
-    def read(self):
-        frames = self.cameras.read(self.timeout_s)
+    def read(self, fresh_after_s: float | None = None, deadline_s: float | None = None):
+        frames = self.cameras.read(self.timeout_s, fresh_after_s, deadline_s)
         return frames.images, frames.stamps, None
 
     def apply(self, action) -> None:
@@ -75,6 +87,9 @@ class SimSource:
     """The simulator (a :class:`crowdpilot.sim.env.CampusEnv` rendering its cameras) as the car's
     world: the executed action is held until the next tick's read, which steps the simulator and
     renders, so a frame is stamped when it is seen, as a camera's is; its episode's end passed on."""
+
+    lead_s = None  # rendered when read: always fresh
+    timeout_s = 0.0
 
     def __init__(self, env):
         self.env = env
@@ -93,7 +108,7 @@ class SimSource:
     def apply(self, action) -> None:
         self._pending = action
 
-    def read(self):
+    def read(self, fresh_after_s: float | None = None, deadline_s: float | None = None):
         if self._pending is not None:
             self._obs, _, terminated, truncated, self.info = self.env.step(self._pending)
             self._t, self._pending = time.monotonic(), None
@@ -122,7 +137,8 @@ class CarWorld:
         images, stamps, speed = self.source.reset(seed, options)
         self._t0 = self.clock()
         self._tick_s = self._t0
-        self._next_tick = self._t0 + self.period_s
+        self._lead = getattr(self.source, "lead_s", None)
+        self._next_tick = (self._t0 if self._lead is None else stamps["center"]) + self.period_s
         self._speed = 0.0
         self._jitter = 0.0
         self.watchdog.start()  # armed once the first frames are in: the stall and camera timers count from here
@@ -140,25 +156,27 @@ class CarWorld:
         if self.watchdog.tripped is None and all(map(math.isfinite, (steer, speed))):
             self.source.apply((steer, speed))
             self._speed = speed
-        wait = self._next_tick - self.clock()
+        lead = self._lead or 0.0
+        wait = self._next_tick - lead - self.clock()
         if wait > 0:
             self.sleep(wait)
         elif wait < -self.period_s:  # more than a step late: keep the rate from here, not a burst
             self._next_tick = self.clock()
-        self._tick_s = self.clock()
-        self._jitter = self._tick_s - self._next_tick
-        self._next_tick += self.period_s
         trip = self.watchdog.tripped
         if trip is not None:  # no more frames read: the episode ends on the step it stopped
             self.ended_by = trip.line
             obs, info = self._last
             return obs, 0.0, True, False, info
         try:
-            images, stamps, speed_read = self.source.read()
+            images, stamps, speed_read = self._read()
         except CameraError as exc:  # a camera that failed between the watchdog's polls: the same stop
             self.ended_by = self.watchdog.trip(Cause.CAMERA, str(exc)).line
             obs, info = self._last
             return obs, 0.0, True, False, info
+        self._tick_s = self.clock()
+        self._jitter = self._tick_s - self._next_tick
+        # locked: the schedule follows the camera's capture times, so it never drifts off its frames
+        self._next_tick = (self._next_tick if self._lead is None else stamps["center"]) + self.period_s
         obs, info = self._observe(images, stamps, speed_read)
         if self.source.ended:
             self.ended_by = self.source.ended
@@ -170,6 +188,18 @@ class CarWorld:
         self.watchdog.stop()
 
     # -- helpers ------------------------------------------------------------------------------------
+    def _read(self):
+        """This tick's frames: the newest, or (locked) the centre's first from ``lead`` before the tick."""
+        if self._lead is None:
+            return self.source.read()
+        after = self._next_tick - self._lead
+        deadline = min(self._next_tick + self.source.timeout_s, self.watchdog.stall_deadline())
+        self.watchdog.expect(deadline, Cause.CAMERA, no_fresh_frame("center", deadline - after))
+        try:
+            return self.source.read(after, deadline)
+        finally:
+            self.watchdog.met()
+
     def _observe(self, images: dict[str, np.ndarray], stamps: dict[str, float], speed: float | None):
         self._stamps = stamps
         self._skew = max(stamps.values()) - min(stamps.values())
