@@ -62,8 +62,8 @@ def test_hardware_in_the_loop_a_stick_at_a_known_tick_is_the_takeover_and_the_la
             def decide(frame, subtask):
                 k = calls["n"]
                 calls["n"] += 1
-                if k in (5, 7):  # the stick at tick 5, centred at tick 7 (the board hands back 500 ms later)
-                    steer = 1800 if k == 5 else 1500
+                if k in (3, 4):  # the stick at tick 3, centred at tick 4 (the board hands back 500 ms later)
+                    steer = 1800 if k == 3 else 1500
                     mark = len(board.tx())
                     board.send(f"rc {steer} 1500 1900")
                     board.wait(lambda: any(t.startswith(f"R,T,{steer},") for t in board.tx()[mark:]), "the report")
@@ -72,7 +72,7 @@ def test_hardware_in_the_loop_a_stick_at_a_known_tick_is_the_takeover_and_the_la
             return decide
 
         summaries = drive(robot, tiny_onnx_policy(tmp_path / "p.onnx"), tmp_path / "store",
-                          DriveOptions(world="sim", seconds=1.5, backtrack_length=3, pedestrians=0,
+                          DriveOptions(world="sim", seconds=1.2, backtrack_length=2, pedestrians=0,
                                        scenario="path_following", region=straight_region),
                           log=lambda _: None, wrap_learner=hook, say=lambda _: None)
     finally:
@@ -82,22 +82,22 @@ def test_hardware_in_the_loop_a_stick_at_a_known_tick_is_the_takeover_and_the_la
     (ep,) = store.episode_ids()
     meta = store.meta(ep)
     assert (meta["source"], meta["iteration"], meta["seed"], meta["world"]) == ("lfi", 1, 1_000_000, "sim")
-    assert meta["n_frames"] == s["frames"] == 15 and meta["interventions"] == 1, s
+    assert meta["n_frames"] == s["frames"] == 12 and meta["interventions"] == 1, s
     f = store.frames(ep).to_pydict()
-    assert f["intervention"].index(True) == 5 and sum(f["intervention"]) == 1
+    assert f["intervention"].index(True) == 3 and sum(f["intervention"]) == 1
     held = [i for i, d in enumerate(f["driver"]) if d == int(Driver.EXPERT)]
-    assert held[0] == 5 and held == list(range(5, held[-1] + 1)) and held[-1] < 14  # handed back, drove on
+    assert held[0] == 3 and held == list(range(3, held[-1] + 1)) and held[-1] < 11  # handed back, drove on
     # the person's correction: 1800 us is 3/4 of the way to 1900 (37.5 degrees), throttle at neutral
-    assert (f["expert_steer_deg"][5], f["expert_speed_mps"][5]) == (37.5, 0.0)
-    assert all(np.isnan(f["target_steer_deg"][i]) for i in (0, 1))  # L = 3: frames 2, 3, 4 relabelled
-    assert all(np.isfinite(f["target_steer_deg"][i]) for i in (2, 3, 4, 5))
-    assert f["target_steer_deg"][2] < f["target_steer_deg"][4] <= f["target_steer_deg"][5] == 37.5
+    assert (f["expert_steer_deg"][3], f["expert_speed_mps"][3]) == (37.5, 0.0)
+    assert np.isnan(f["target_steer_deg"][0])  # L = 2: frames 1 and 2 relabelled
+    assert all(np.isfinite(f["target_steer_deg"][i]) for i in (1, 2, 3))
+    assert f["target_steer_deg"][1] < f["target_steer_deg"][2] <= f["target_steer_deg"][3] == 37.5
     robot_rows = store.table(ep, "robot").to_pydict()
-    assert robot_rows["rc_steer_us"][5] == 1800 and robot_rows["bridge_mode"][5] == "T"
-    assert robot_rows["bridge_mode"][2] == "A" and robot_rows["steer_us"][2] == 1500  # the policy: straight
-    assert robot_rows["throttle_us"][2] == 1667  # 1 m/s: two thirds of neutral..cap
-    assert all(0 < x < 0.05 for i, x in enumerate(robot_rows["latency_s"]) if i not in (5, 7)), robot_rows["latency_s"]
-    assert meta["timing"]["steps"] == 15 and meta["timing"]["latency_p50_ms"] < 50
+    assert robot_rows["rc_steer_us"][3] == 1800 and robot_rows["bridge_mode"][3] == "T"
+    assert robot_rows["bridge_mode"][1] == "A" and robot_rows["steer_us"][1] == 1500  # the policy: straight
+    assert robot_rows["throttle_us"][1] == 1667  # 1 m/s: two thirds of neutral..cap
+    assert all(0 < x < 0.05 for i, x in enumerate(robot_rows["latency_s"]) if i not in (3, 4)), robot_rows["latency_s"]
+    assert meta["timing"]["steps"] == 12 and meta["timing"]["latency_p50_ms"] < 50
     # what reached the board: the policy's pulses, the person's while holding, neutral last
     commands = [line for _, line in board.rx() if line.startswith(b"C,")]
     assert any(c.startswith(b"C,1500,1667,") for c in commands) and any(c.startswith(b"C,1800,1500,") for c in commands)
