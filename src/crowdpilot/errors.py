@@ -53,3 +53,7 @@ class DeviceError(CrowdpilotError, RuntimeError):
 
 class ExpertStopped(CrowdpilotError):
     """The person at an intervening expert's device stopped the session (closed its window, pressed Escape)."""
+
+
+class TrainingError(CrowdpilotError, ValueError):
+    """Nothing to train on: no labelled sample in the episodes given (the store or output named)."""

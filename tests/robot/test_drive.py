@@ -168,3 +168,89 @@ def test_a_camera_unplugged_mid_episode_stops_the_car_and_keeps_the_episode(tmp_
     assert store.meta(s["episode"])["n_frames"] == s["frames"]
     targets = line.maestro_targets()
     assert [q for _, _, q in targets[-2:]] == [NEUTRAL_Q, NEUTRAL_Q] and any(q == 6667 for _, _, q in targets)
+
+
+class Terminal:
+    """A stdin the test types into: ``type(line)`` hands the line to the reader and returns once the
+    reader has dealt with it (it asks for the next line)."""
+
+    def __init__(self):
+        import queue
+        import threading
+
+        self._lines, self._asked = queue.Queue(), threading.Semaphore(0)
+
+    def readline(self) -> str:
+        self._asked.release()
+        return self._lines.get()
+
+    def type(self, line: str) -> None:
+        assert self._asked.acquire(timeout=2.0), "the terminal is not read"
+        self._lines.put(line)
+        assert self._asked.acquire(timeout=2.0), "the line was not taken"
+        self._asked.release()  # the reader is waiting again
+
+
+def drive_named(tmp_path, monkeypatch, store, named_at: int | None, seconds: float = 0.6):
+    """Drive the Maestro on a pty from synthetic cameras; at tick ``named_at`` the person types 3 and
+    Enter (pedestrian following: the tiny policy's meta-controller names path following)."""
+    line = PtyLine()
+    terminal, calls = Terminal(), {"n": 0}
+
+    def hook(learner):
+        def decide(frame, subtask):
+            if calls["n"] == named_at:
+                terminal.type("3\n")
+            calls["n"] += 1
+            return learner(frame, subtask)
+        return decide
+
+    try:
+        robot = car_file(tmp_path, "maestro", line.port)
+        synthetic_cameras(monkeypatch)
+        (s,) = drive(robot, tiny_onnx_policy(tmp_path / "p.onnx"), store, DriveOptions(seconds=seconds),
+                     log=lambda _: None, stdin=terminal, wrap_learner=hook, say=lambda _: None)
+    finally:
+        line.close()
+    return s
+
+
+def test_a_sub_task_named_in_the_terminal_lands_in_D_h_and_dagger_retrains_on_the_episode_unchanged(
+        tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from crowdpilot.cli import app
+    from crowdpilot.labels import SubTask
+    from crowdpilot.learning.dagger import episode_counts
+    from crowdpilot.policy.checkpoint import read_checkpoint, save_checkpoint
+    from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
+
+    s = drive_named(tmp_path, monkeypatch, tmp_path / "store", named_at=2, seconds=0.4)
+    store = EpisodeStore.open(tmp_path / "store")
+    f = store.frames(s["episode"]).to_pydict()
+    assert s["frames"] == 4 and f["subtask_learner"] == [int(SubTask.PATH_FOLLOWING)] * 4
+    # the person's naming is frame 2's mu* and nothing else's; the meta-controller disagreed there: D_h
+    assert f["subtask_expert"] == [-1, -1, int(SubTask.PEDESTRIAN_FOLLOWING), -1]
+    counts = episode_counts(store, s["episode"])
+    assert counts["d_h"] == 1 and counts["interventions"] == 0 and sum(counts["d_g"].values()) == 0
+
+    # crowdpilot dagger finds iteration 1's episode 0 stored (its key) and fine-tunes on it, driving none
+    init = save_checkpoint(tmp_path / "bc.pt", HierarchicalPolicy(PolicyConfig(image_height=24, image_width=32,
+                                                                               crop_top=4, hidden=16)))
+    runner = CliRunner()
+    res = runner.invoke(app, ["dagger", str(tmp_path / "store"), "--init", str(init), "--out", str(tmp_path / "run"),
+                              "--iterations", "1", "--episodes", "1", "--epochs", "1", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    assert store.episode_ids() == [s["episode"]]  # nothing driven in the simulator
+    assert read_checkpoint(tmp_path / "run" / "policy-001.pt")["training"]["complete"]
+    rows = (tmp_path / "run" / "policy-001.pt.csv").read_text().splitlines()
+    assert len(rows) == 2 and "meta_ce" in rows[0]  # one epoch, on the one D_h sample
+
+    # an episode with nothing labelled (no takeover, nothing named): one line, no traceback
+    s2 = drive_named(tmp_path, monkeypatch, tmp_path / "unlabelled", named_at=None, seconds=0.3)
+    res = runner.invoke(app, ["dagger", str(tmp_path / "unlabelled"), "--init", str(init), "--out",
+                              str(tmp_path / "run2"), "--iterations", "1", "--episodes", "1", "--workers", "1"])
+    assert res.exit_code != 0 and isinstance(res.exception, CrowdpilotError), res.output
+    assert str(res.exception) == (f"lfi iteration 1: no labelled frame to train on in the 1 episodes of "
+                                  f"{tmp_path / 'unlabelled'} (no demonstrations, and no takeover or named "
+                                  "sub-task in the iterations' episodes)"), s2

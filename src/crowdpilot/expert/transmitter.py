@@ -71,12 +71,24 @@ class TransmitterExpert:
 
 class SilentExpert:
     """An intervening expert that never takes over (a car without the bridge: nobody's transmitter
-    is read); the watchdog and the e-stop still stop the car."""
+    is read) but names sub-tasks from the terminal (:meth:`name`, said at the next poll); the
+    watchdog and the e-stop still stop the car."""
 
     correction_ticks = 1
 
+    def __init__(self):
+        self._named: SubTask | None = None
+        self._lock = threading.Lock()
+
     def reset(self) -> None:
-        pass
+        with self._lock:
+            self._named = None
+
+    def name(self, subtask: SubTask) -> None:
+        with self._lock:
+            self._named = SubTask(subtask)
 
     def poll(self, view: ExpertView) -> ExpertInput:
-        return ExpertInput()
+        with self._lock:
+            named, self._named = self._named, None
+        return ExpertInput(subtask=named)

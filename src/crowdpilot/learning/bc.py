@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from crowdpilot.config import require, require_positive
-from crowdpilot.errors import CheckpointError
+from crowdpilot.errors import CheckpointError, TrainingError
 from crowdpilot.labels import SubTask
 from crowdpilot.learning.conv_grad import matmul_weight_grads
 from crowdpilot.learning.dataset import CachedSamples
@@ -295,6 +295,8 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
     without bfloat16 units trains in float32 (the checkpoint's training config says which ran).
     """
     out = Path(out)
+    if len(samples) == 0:
+        raise TrainingError(f"{out}: no labelled samples to train on")
     if cfg.bf16 and not cpu_has_bf16():
         cfg = dataclasses.replace(cfg, bf16=False)
     params = [p for p in model.parameters() if p.requires_grad]

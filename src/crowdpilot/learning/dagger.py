@@ -48,7 +48,7 @@ from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.loop import drive_episode
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.drive.recorder import EpisodeRecorder
-from crowdpilot.errors import CheckpointError, ConfigError
+from crowdpilot.errors import CheckpointError, ConfigError, TrainingError
 from crowdpilot.expert.contract import InterveningExpert
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
@@ -239,15 +239,14 @@ def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: i
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
     budget = frame_budget(cfg, iteration, world)
-    if method.learner_drives and cfg.inference == "onnx":
-        onnx_for(checkpoint)  # once here, not in every worker
+    export = method.learner_drives and cfg.inference == "onnx"  # once, before the first job, not in every worker
     new_ids: list[str] = []
     labelled = 0
     jobs: list[CollectJob] = []  # drawn so far, by run_jobs index
 
     def episodes():
         """This iteration's episodes not yet stored, in seed order (as many as the budget takes)."""
-        nonlocal labelled
+        nonlocal labelled, export
         k = 0
         while budget is not None or k < cfg.episodes_per_iteration:
             seed = cfg.seed + 1_000_000 * (1 if cfg.same_situations else iteration) + k
@@ -258,6 +257,9 @@ def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: i
                 continue
             if budget is not None and labelled >= budget:
                 return
+            if export:  # only when an episode is driven: the car's stored episodes need no export
+                onnx_for(checkpoint)
+                export = False
             jobs.append(CollectJob(str(checkpoint), cfg, iteration, seed, scenario, world, store.info["width"],
                                    store.info["height"]))
             yield jobs[-1]
@@ -553,6 +555,10 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         if by_weight:
             samples = _balanced(samples, own_samples, cfg.interactive_share)
         samples = _action_weighted(samples, own_samples, cfg.action_share)
+        if len(samples) == 0:
+            raise TrainingError(f"{cfg.method} iteration {i}: no labelled frame to train on in the {len(episodes)} "
+                           f"episodes of {store.root} (no demonstrations, and no takeover or named sub-task in "
+                           "the iterations' episodes)")
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes), draw=draw)
         t2 = time.perf_counter()
         last = rows[-1]

@@ -218,14 +218,14 @@ def drive(robot: RobotConfig, policy_path: str | Path, store_path: str | Path | 
             c = robot.cameras
             cameras = stack.enter_context(open_cameras(c.sources, (c.capture_width, c.capture_height), c.fps, size))
             source = CameraSource(cameras, c.timeout_s, c.fps)
-        naming = expert.name if isinstance(expert, TransmitterExpert) else (lambda g: None)
-        terminal = TerminalControls(stdin if stdin is not None else sys.stdin, naming, current.stop)
+        terminal = TerminalControls(stdin if stdin is not None else sys.stdin, expert.name, current.stop)
         stack.callback(terminal.close)
         method = get_method("lfi")
         settings = MethodSettings(backtrack_length=opts.backtrack_length, weight=WEIGHTS["linear"],
                                   takeover=opts.takeover, correction_ticks=expert.correction_ticks)
         max_steps = round(opts.seconds / 0.1) or None
         done_before = 0
+        terminated: SystemExit | None = None
         if store is not None:
             done_before = sum(1 for e in store.episode_ids() if store.meta(e).get("source") == method.source.value
                               and store.meta(e).get("iteration") == opts.iteration)
@@ -240,13 +240,15 @@ def drive(robot: RobotConfig, policy_path: str | Path, store_path: str | Path | 
             world = CarWorld(source, dog, max_steps=max_steps, bridge=bridge)
             rec = EpisodeRecorder(method.labeller(settings))
             key = opts.seed + KEY_STRIDE * opts.iteration + done_before + k
-            interrupted = False
+            interrupted = ""
             final: dict[str, Any] = {}
             try:
                 final = drive_episode(world, key, expert, learner, method.arbiter(settings, opts.iteration), rec,
                                       options={"scenario": opts.scenario} if opts.world == "sim" else None)
             except KeyboardInterrupt:
-                interrupted = True  # neutral went out from the signal handler; the episode so far is kept
+                interrupted = "interrupted (Ctrl-C)"  # neutral went out from the signal handler
+            except SystemExit as exc:  # SIGTERM (neutral_on_exit): the episode so far is kept, then the exit
+                interrupted, terminated = "terminated (SIGTERM)", exc
             finally:
                 world.close()
             actuator.neutral()  # between episodes, and after the last
@@ -255,15 +257,18 @@ def drive(robot: RobotConfig, policy_path: str | Path, store_path: str | Path | 
                 summary["episode"] = _write(store, rec, world, summary, method.source.value, opts, robot)
             summaries.append(summary)
             log(_line(summary))
+            if terminated is not None:
+                log(f"{summary.get('episode', 'no episode')} kept; exiting on SIGTERM")
+                raise terminated
             if interrupted or dog.tripped is not None:
                 break
     return summaries
 
 
-def _summary(k: int, key: int, rec, world, final: dict, interrupted: bool) -> dict:
+def _summary(k: int, key: int, rec, world, final: dict, interrupted: str) -> dict:
     from crowdpilot.robot.world import timing_summary
 
-    ended = ("interrupted (Ctrl-C)" if interrupted else world.ended_by
+    ended = (interrupted or world.ended_by
              or ("the person handed back" if final.get("ended_by_takeover") else "time limit"))
     return {"index": k, "seed": key, "frames": len(rec.frames),
             "interventions": sum(f.intervention for f in rec.frames), "ended_by": ended,
