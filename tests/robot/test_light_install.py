@@ -6,6 +6,7 @@ is kept, and nothing heavy was ever imported."""
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -107,3 +108,40 @@ def test_drive_runs_without_torch_or_mujoco_and_the_e_stop_brings_neutral(tmp_pa
             frames_apart = (stamp - left - offset) * 30
             assert abs(frames_apart - round(frames_apart)) < 1e-6, (stamp, left, offset)
     assert store.meta(ep)["ended_by"] == "neutral: e-stop: e-stop from the terminal"
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_sigterm_and_ctrl_c_leave_neutral_last_on_the_line_and_keep_the_episode(tmp_path, how):
+    line = PtyLine()
+    car = tmp_path / "car.toml"
+    car.write_text(f'[actuator]\ndriver = "maestro"\nport = "{line.port}"\n[watchdog]\nstall_s = 0.19\n')
+    script = PROGRAM.format(heavy=HEAVY, fakes=str(Path(__file__).parent), car=str(car),
+                            onnx=str(tiny_onnx_policy(tmp_path / "p.onnx")), store=str(tmp_path / "store"))
+    proc = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    try:
+        line.wait(lambda: proc.poll() is not None
+                  or sum(1 for _, ch, q in line.maestro_targets() if ch == 1 and q == 6667) >= 3,
+                  "three commands", timeout_s=20)
+        assert proc.poll() is None, proc.communicate()[1]
+        sent = time.monotonic()
+        proc.send_signal(how)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        line.close()
+    # SIGTERM ends with 128 + 15 once the episode is written; Ctrl-C is the way to end --seconds 0
+    assert proc.returncode == (143 if how == signal.SIGTERM else 0), err
+    targets = line.maestro_targets()
+    after = [q for t, _, q in targets if t > sent]
+    assert after and all(q == NEUTRAL_Q for q in after), after  # nothing but neutral once signalled
+    assert [(ch, q) for _, ch, q in targets[-2:]] == [(1, NEUTRAL_Q), (0, NEUTRAL_Q)]  # throttle, then steering
+    assert line.data()[-8:] == bytes((0x84, 1, 0x70, 0x2E, 0x84, 0, 0x70, 0x2E))  # the last bytes on the wire
+    store = EpisodeStore.open(tmp_path / "store")
+    (ep,) = store.episode_ids()
+    ended = "terminated (SIGTERM)" if how == signal.SIGTERM else "interrupted (Ctrl-C)"
+    assert store.meta(ep)["ended_by"] == ended and store.meta(ep)["n_frames"] >= 3
+    assert len(store.frames(ep)) == store.meta(ep)["n_frames"] == len(store.table(ep, "robot"))
+    assert "heavy modules loaded: []" in err
