@@ -95,9 +95,12 @@ def main() -> None:
         master, slave = os.openpty()
         tty.setraw(slave)
         received = bytearray()
-        def read() -> None:
+        def read() -> None:  # the Maestro's side: each Get Errors (0xA1) answered with no errors
             while True:
-                received.extend(os.read(master, 4096))
+                data = os.read(master, 4096)
+                received.extend(data)
+                for _ in range(data.count(0xA1)):
+                    os.write(master, b"\x00\x00")
 
         threading.Thread(target=read, daemon=True).start()
         offsets = {"left": 0.0, "center": 0.004, "right": 0.011}
@@ -143,7 +146,8 @@ def main() -> None:
     print(f"  tick -> command   {percentiles(compute)}   (policy, expert, recorder, the write)")
     print(f"policy inference    {percentiles(inference[1:])}")
     print(f"camera skew         {percentiles(skew)}")
-    print(f"bytes on the Maestro's line: {len(received)} ({len(received) // 8} commands)")
+    print(f"bytes on the Maestro's line: {len(received)} ({received.count(0x84) // 2} commands, "
+          f"{received.count(0xA1)} Get Errors)")
 
 
 if __name__ == "__main__":

@@ -17,9 +17,11 @@ NEUTRAL_Q = 6000  # 1500 us in quarter-microseconds
 
 class PtyLine:
     """A pseudo-terminal: a driver opens ``port``; every chunk of bytes it writes is kept with the
-    time (time.monotonic) it arrived at the far end (``chunks``)."""
+    time (time.monotonic) it arrived at the far end (``chunks``). As a Maestro would, it answers each
+    Get Errors (0xA1) with no errors, until ``silent`` is set (a Maestro that stopped answering)."""
 
     def __init__(self):
+        self.silent = threading.Event()
         self.master, slave = os.openpty()
         tty.setraw(slave)
         self.port = os.ttyname(slave)
@@ -42,7 +44,11 @@ class PtyLine:
             self.received(data)
 
     def received(self, data: bytes) -> None:
-        """A subclass's hook: what to do with the bytes (a fake device answers)."""
+        """What to do with the bytes: a Maestro's answers (a subclass's own device overrides it).
+        A byte of 0x80 and above is a command's first (the data bytes are 7-bit)."""
+        if not self.silent.is_set():
+            for _ in range(data.count(0xA1)):
+                os.write(self.master, b"\x00\x00")
 
     def data(self) -> bytes:
         with self._lock:
@@ -57,7 +63,10 @@ class PtyLine:
             buf += c
             t_of += [t] * len(c)
         i = 0
-        while i + 4 <= len(buf):
+        while i + 4 <= len(buf) or (i < len(buf) and buf[i] == 0xA1):
+            if buf[i] == 0xA1:  # Get Errors: the link's health, no target
+                i += 1
+                continue
             assert buf[i] == 0x84, f"byte {i}: {buf[i]:#x} is no Set Target"
             out.append((t_of[i + 3], buf[i + 1], buf[i + 2] | buf[i + 3] << 7))
             i += 4

@@ -82,7 +82,7 @@ def test_hardware_in_the_loop_a_stick_at_a_known_tick_is_the_takeover_and_the_la
     (ep,) = store.episode_ids()
     meta = store.meta(ep)
     assert (meta["source"], meta["iteration"], meta["seed"], meta["world"]) == ("lfi", 1, 1_000_000, "sim")
-    assert meta["n_frames"] == s["frames"] == 12 and meta["interventions"] == 1, s
+    assert meta["n_frames"] == s["frames"] == 12 and meta["interventions"] == 1, s["ended_by"]
     f = store.frames(ep).to_pydict()
     assert f["intervention"].index(True) == 3 and sum(f["intervention"]) == 1
     held = [i for i, d in enumerate(f["driver"]) if d == int(Driver.EXPERT)]

@@ -179,3 +179,37 @@ def test_the_car_config_is_validated_on_load(tmp_path):
     with pytest.raises(ConfigError, match="no such car config"):
         load_car_config(tmp_path / "none.toml")
     assert home_parameter(0) == 30 and home_parameter(1) == 39
+
+
+def test_a_maestro_that_stops_answering_trips_the_watchdog_and_gets_neutral():
+    from robot_fakes import NEUTRAL_Q, PtyLine
+
+    from crowdpilot.robot.watchdog import Cause, Watchdog
+
+    line = PtyLine()
+    maestro = Maestro.open(line.port, CAL, poll_every=1)  # as crowdpilot drive opens it
+    said: list[str] = []
+    try:
+        with Watchdog([maestro], say=said.append) as dog:
+            dog.watch_actuator_links()
+            for _ in range(3):  # answered: each command's Get Errors within the reply timeout
+                assert dog.command(20.0, 1.0)
+                time.sleep(0.05)
+            assert dog.tripped is None and maestro.replies >= 2
+            line.silent.set()  # the Maestro is gone, its port still takes bytes
+            lost = time.monotonic()
+            for _ in range(4):
+                dog.command(20.0, 1.0)
+                time.sleep(0.05)
+    finally:
+        maestro.link.close()
+        line.close()
+    trip = dog.tripped
+    assert trip is not None and trip.cause is Cause.LINK, trip
+    assert trip.reason.startswith(f"the Maestro on {line.port}: no answer to Get Errors for 0.0"), trip.reason
+    assert said == [trip.line]
+    assert trip.neutral_s - lost <= 0.05 + 0.05 + 0.01  # a command's poll goes out within 50 ms; 50 ms to answer
+    targets = line.maestro_targets()
+    assert [(ch, q) for _, ch, q in targets[-2:]] == [(1, NEUTRAL_Q), (0, NEUTRAL_Q)]
+    assert all(q == NEUTRAL_Q for t, _, q in targets if t > trip.neutral_s)
+    assert line.data().count(0xA1) >= 4  # one Get Errors a command while one is not outstanding

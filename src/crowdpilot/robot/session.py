@@ -150,7 +150,7 @@ def _open_actuator(robot: RobotConfig):
         return Bridge.open(part.port, cal)
     from crowdpilot.robot.maestro import Maestro
 
-    return Maestro.open(part.port, cal)
+    return Maestro.open(part.port, cal, poll_every=1)  # its link checked by a Get Errors with every command
 
 
 def _sim_env(opts: DriveOptions, size: tuple[int, int]):

@@ -135,8 +135,14 @@ class Watchdog:
 
     def watch_actuator_links(self, timeout_s: float = LINK_TIMEOUT_S) -> None:
         """:meth:`watch_link` on every actuator that reports its link (the bridge: its ``failure``
-        and its newest report); a Maestro answers only when asked, so its writes are its check."""
+        and its newest report); a Maestro answers only when asked: its answers to the Get Errors its
+        commands send (``link_problem``)."""
         for actuator in self.actuators:
+            if hasattr(actuator, "link_problem"):
+                name = f"the Maestro on {getattr(actuator, 'port', '?')}"
+                self.add_check(lambda now, a=actuator, name=name: (
+                    None if (why := a.link_problem(now)) is None else (Cause.LINK, f"{name}: {why}")))
+                continue
             if hasattr(actuator, "failure") and hasattr(actuator, "latest"):
                 def newest(a=actuator) -> float | None:
                     report = a.latest
