@@ -45,7 +45,7 @@ from pathlib import Path
 from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.drive.parallel import Backend
-from crowdpilot.errors import CheckpointError
+from crowdpilot.errors import CheckpointError, TrainingError
 from crowdpilot.expert.contract import InterveningExpert
 from crowdpilot.learning.aggregate import iteration_stats, training_episodes
 from crowdpilot.learning.augment import AugmentConfig
@@ -123,6 +123,10 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         if by_weight:
             samples = balanced(samples, own_samples, cfg.interactive_share)
         samples = action_weighted(samples, own_samples, cfg.action_share)
+        if len(samples) == 0:
+            raise TrainingError(f"{cfg.method} iteration {i}: no labelled frame to train on in the {len(episodes)} "
+                                f"episodes of {store.root} (no demonstrations, and no takeover or named sub-task in "
+                                "the iterations' episodes)")
         rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes), draw=draw)
         t2 = time.perf_counter()
         last = rows[-1]

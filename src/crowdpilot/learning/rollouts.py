@@ -122,14 +122,17 @@ def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: i
     budget = FrameBudget.of(frame_budget(cfg, iteration, world), sum(
         m["n_frames"] for (src, it, seed), m in stored.items()
         if (src, it) == (source, iteration) and seed >= first_seed))
-    if method.learner_drives and cfg.inference == "onnx":
-        onnx_for(checkpoint)  # once here, not in every worker
+    export = method.learner_drives and cfg.inference == "onnx"  # once, not in every worker
 
     def episodes():
         """This iteration's episodes not yet stored, in seed order (endless with a budget: drawn until it is met)."""
+        nonlocal export
         count = itertools.count() if budget.left is not None else range(cfg.episodes_per_iteration)
         for k in count:
             if (source, iteration, first_seed + k) not in stored:
+                if export:  # only when an episode is driven: a store of the car's episodes needs none
+                    onnx_for(checkpoint)
+                    export = False
                 yield CollectJob(str(checkpoint), cfg, iteration, first_seed + k, scenarios[k % len(scenarios)].value,
                                  world, store.info["width"], store.info["height"])
 
