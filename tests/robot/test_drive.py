@@ -221,7 +221,7 @@ def test_a_sub_task_named_in_the_terminal_lands_in_D_h_and_dagger_retrains_on_th
 
     from crowdpilot.cli import app
     from crowdpilot.labels import SubTask
-    from crowdpilot.learning.dagger import episode_counts
+    from crowdpilot.learning.aggregate import episode_counts
     from crowdpilot.policy.checkpoint import read_checkpoint, save_checkpoint
     from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 
