@@ -151,8 +151,8 @@ def test_collect_and_train_default_to_the_experiments_settings(tmp_path, monkeyp
     assert train == exp.bc and seen["augment"] == exp.augment  # lighting augmentation on
 
 
-def test_the_old_name_of_drive_still_works_and_says_so(monkeypatch, capsys):
+def test_the_old_name_of_rollout_still_works_and_says_so(monkeypatch, capsys):
     code, stderr = _main(monkeypatch, capsys, "eval", "missing.pt", "--episodes", "0")
     assert code == 2
-    assert stderr.splitlines() == ["note: `crowdpilot eval` is now `crowdpilot drive` (the old name goes in a later "
+    assert stderr.splitlines() == ["note: `crowdpilot eval` is now `crowdpilot rollout` (the old name goes in a later "
                                    "release)", "error: --episodes 0: must be at least 1"]

@@ -44,8 +44,9 @@ def maestro(line):
 def neutral_at(line: PtyLine, after_s: float) -> float:
     """When the neutral pair (throttle first, then steering) arrived after ``after_s``; everything
     after it is neutral too."""
-    def found() -> bool:
-        return any(t > after_s and q == NEUTRAL_Q for t, ch, q in line.maestro_targets() if ch == 1)
+    def found() -> bool:  # the throttle's neutral and a command after it (the steering's) have arrived
+        later = [(ch, q) for t, ch, q in line.maestro_targets() if t > after_s]
+        return any(x == (1, NEUTRAL_Q) for x in later[:-1])
     line.wait(found, "the neutral command")
     targets = [x for x in line.maestro_targets() if x[0] > after_s]
     first = next(i for i, (_, ch, q) in enumerate(targets) if ch == 1 and q == NEUTRAL_Q)
