@@ -69,10 +69,7 @@ META_EVERY = 2
 class ExperimentConfig:
     """Everything a run depends on; saved in ``run.json`` and checked when a run is resumed."""
 
-    # 48, not 20: with 20 the meta-controller memorised the episodes (on new expert-driven episodes
-    # in the training regions it named confronting on 1% of its frames, pedestrian following on 8%);
-    # with 60, 50% and 88%, and closed-loop successes on the training roads 9 -> 17 of 32 (48: the
-    # most that kept the demo within 20 minutes on an AMX machine)
+    # 48 demonstrations: with 20 the meta-controller memorised them; 48 keeps the demo within 20 minutes
     demo_episodes: int = 48
     demo_regions: tuple[str, ...] = ("train",)
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
@@ -80,58 +77,19 @@ class ExperimentConfig:
     demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
     pedestrians: int = ScenarioConfig().n_background  # background walkers per episode, 0..20
     seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
-    # layer3 trains too: without ImageNet weights the frozen stages are random, and with layer3
-    # frozen the meta-controller agreed with mu* on 55% of the learner's frames, 69% with it trained.
-    # 64x48 images (128x96 in --config full): on a 2-core CPU without bfloat16 units the 128x96 demo
-    # took 1 h 43 min; at 64x48 and the same sizes 37 min (successes 40, 38, 38, 35 of 80 against 38,
-    # 36, 31, 36 at 128x96), training 165 samples/s against 60, ONNX inference 9 ms a frame
-    # The frozen stem is the one pretrained on the campus's part segmentation that ships with
-    # crowdpilot (learning.pretrain; the simulator's stand-in for the paper's ImageNet weights): with
-    # a random one the warm start named confronting and crossing on 0 of 761 and 0 of 726 of its own
-    # demonstration frames, with it on 541 and 182, and on 173 and 16 of 401 and 407 frames of new
-    # expert episodes on the test roads (0 and 0 before)
+    # 64x48 images (128x96 in --config full) on the shipped campus stem (the simulator's stand-in for
+    # ImageNet weights), layer3 onwards trained: why each, in docs/experiments.md ("Why the defaults")
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(
         weights="campus", freeze_until="layer2", image_height=48, image_width=64, crop_top=8))
-    # per-sample lighting (off in the library): the warm start trained without it named pedestrian
-    # following or crossing on the unseen roads' empty starts and crept; see docs/experiments.md for both runs
+    # per-sample lighting (off in the library): without it the warm start crept on unseen roads' empty starts
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
-    # the sizes below fit the demo in 20 minutes on that CPU (9 min 45 s on a quick hour of
-    # 2026-12-18, with the stem run only for the samples drawn and the attempts side by side; about
-    # twice that on the machine's slowest hours): behaviour cloning draws 2 x 12,288 of the ~99,000
-    # samples, each iteration drives 5 minutes and fine-tunes on 10,240 samples, 3 attempts per road
-    # and sub-task (48 per policy); on an AMX machine (bfloat16)
-    # the 128x96 demo of 2 x 28,672, 7 minutes, 24,576 and 5 attempts took 17.5 min (docs/experiments.md)
-    # the meta-controller's logits corrected by its training prior (tau 1: on the validation roads
-    # behaviour cloning's confronting and crossing 8 and 9 of 24 -> 10 and 13; docs/experiments.md)
+    # sized for the demo's 20 minutes on 2 cores: 2 x 12,288 of the ~99,000 samples drawn; the
+    # meta-controller's logits corrected by its training prior (tau 1)
     bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288,
                                                                 meta_prior_correction=1.0))
-    # each iteration the learner drives 5 minutes (episodes end at a takeover: with a number of
-    # episodes instead, a better policy drove more frames and D_h grew with it). Then the last policy
-    # is fine-tuned on everything so far (Algorithm 2's pi_i from pi_{i-1}). Taught D_h alone that
-    # swung its meta-controller from one kind of mistake to the other (crossing recalled on 4, 19, 5,
-    # 31, 4% of the next frames over five iterations; successes 32, 26, 37, 29, 37, 25 of 80), so
-    # the warm start was fine-tuned instead; with the agreements taught and the encounters driven
-    # (below) the warm start's fine-tunings gave 7, 10, 8, 12 of 24 on confronting and crossing
-    # (27, 35, 28, 39 of 80 with 10 attempts a road), the last policy's 7, 10, 11, 13 (27, 35, 35,
-    # 40 of 80) and D_h 776, 693, 578 (docs/experiments.md, 2026-12-18). A fresh optimiser each iteration, the
-    # rate rising over the first tenth of the steps to 3e-4 (at 1e-3 D_h added went 1,007, 1,189,
-    # 965), then falling to 0 (cosine), so no policy is one draw of constant-rate noise.
-    # The iterations' samples carry half the loss (Intervention Weighted Regression's balance): merged
-    # plainly, an iteration's ~1,100 frames beside 16,624 demonstrations barely moved the policy
-    # (successes 32, 26, 37, 33 of 80; with half the loss 32, 43, 37, 34), and a fine-tuning of
-    # 24,576 samples, a fifth of the aggregate, gave 32, 39, 44, 33 (these at 128x96, on AMX).
-    # The meta-controller is taught the frames where it named mu* too (meta_agreements = 1; the heads
-    # keep half their action loss on D_g, action_share = 0.5): taught D_h alone at half the loss its
-    # mistakes on the same learner frames swung (643, 714, 835, 568 of 4,511) and success on
-    # confronting and crossing went 7, 13, 9, 8 of 24; with the agreements they fall 873, 686, 578,
-    # 514, the driving policy's D_h against the warm start's on the same frames 1.00, 0.82, 0.66, and
-    # success 7, 8, 9, 12 of 24 (another draw, all seeds 1: 5, 9, 10, 9; ratios 1.00, 0.65, 0.98;
-    # docs/experiments.md, 2026-12-17). Their samples cost ~10 s of caching a fine-tuning.
-    # The learner drives the encounters (confronting, following, crossing and mixed routes; path
-    # following is the stretches between): over all five, a fifth of the episodes met nobody and an
-    # iteration had 2-9 takeovers; on the encounters 8-16, falling in both draws (12, 9, 9 and 16,
-    # 13, 8), and success on confronting and crossing 7, 10, 8, 12 and 5, 12, 11, 14 of 24 (policy 3
-    # against behaviour cloning +7 / -2 and +9 / -0, McNemar p = 0.18 and 0.004; docs/experiments.md, 2026-12-17)
+    # each iteration the learner drives 5 minutes of the encounters, then the last policy is
+    # fine-tuned on everything so far (Algorithm 2's pi_i from pi_{i-1}) with its own samples at half
+    # the loss, the meta-controller taught its agreements too; warm-up then cosine from 3e-4
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="previous",
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
