@@ -110,7 +110,7 @@ def test_training_verifies_the_store_and_refuses_a_corrupt_episode(tmp_path):
 
     store = small_store(tmp_path / "s")
     ckpt = tmp_path / "p.pt"
-    res = _cli("train", str(store.root), "--out", str(ckpt), "--epochs", "1")
+    res = _cli("train", str(store.root), "--out", str(ckpt), "--epochs", "1", "--samples-per-epoch", "0")
     assert res.returncode == 0, res.stderr
     # the checkpoint names the data it was trained on, which was verified
     assert load_checkpoint(ckpt)[1]["dataset_fingerprint"] == EpisodeStore.open(store.root).fingerprint()
