@@ -31,7 +31,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from crowdpilot.errors import CrowdpilotError
-from crowdpilot.labels import CAMERAS  # noqa: F401 (re-exported)
+from crowdpilot.labels import CAMERAS
 
 PLAUSIBLE_S = 0.5  # a driver's timestamp further than this from now is on another clock
 

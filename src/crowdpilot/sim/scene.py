@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crowdpilot.config import require
-from crowdpilot.labels import CAMERAS  # noqa: F401 (re-exported)
+from crowdpilot.labels import CAMERAS
 from crowdpilot.sim.campus import Campus
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.crowd import PedestrianSpec
