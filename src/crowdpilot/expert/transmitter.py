@@ -23,15 +23,12 @@ from crowdpilot.expert.contract import ExpertInput, ExpertView
 from crowdpilot.labels import SubTask
 
 
-class TransmitterExpert:
-    """The intervening expert of a person at the transmitter (see the module docstring)."""
+class _TerminalNaming:
+    """A sub-task named from the terminal's thread (:meth:`name`), said at the next poll only."""
 
     correction_ticks = 1
 
-    def __init__(self, bridge, stick_us: float = 150.0):
-        self.bridge = bridge
-        self.cal = bridge.cal
-        self.stick_us = stick_us
+    def __init__(self):
         self._named: SubTask | None = None
         self._lock = threading.Lock()
 
@@ -48,6 +45,16 @@ class TransmitterExpert:
         with self._lock:
             named, self._named = self._named, None
             return named
+
+
+class TransmitterExpert(_TerminalNaming):
+    """The intervening expert of a person at the transmitter (see the module docstring)."""
+
+    def __init__(self, bridge, stick_us: float = 150.0):
+        super().__init__()
+        self.bridge = bridge
+        self.cal = bridge.cal
+        self.stick_us = stick_us
 
     def poll(self, view: ExpertView) -> ExpertInput:
         named = self._take_named()
@@ -69,26 +76,10 @@ class TransmitterExpert:
         return ExpertInput(True, (report.human_steer_deg, report.human_speed_mps), named, reason)
 
 
-class SilentExpert:
+class SilentExpert(_TerminalNaming):
     """An intervening expert that never takes over (a car without the bridge: nobody's transmitter
     is read) but names sub-tasks from the terminal (:meth:`name`, said at the next poll); the
     watchdog and the e-stop still stop the car."""
 
-    correction_ticks = 1
-
-    def __init__(self):
-        self._named: SubTask | None = None
-        self._lock = threading.Lock()
-
-    def reset(self) -> None:
-        with self._lock:
-            self._named = None
-
-    def name(self, subtask: SubTask) -> None:
-        with self._lock:
-            self._named = SubTask(subtask)
-
     def poll(self, view: ExpertView) -> ExpertInput:
-        with self._lock:
-            named, self._named = self._named, None
-        return ExpertInput(subtask=named)
+        return ExpertInput(subtask=self._take_named())
