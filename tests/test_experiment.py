@@ -228,19 +228,35 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     _one_line_error(resume(same), "run.json", "world.regions.test-2.randomize.colour: 0.0 there, 0.1 now")
     assert json.loads((same / "run.json").read_text())["world"] == world  # nothing was rewritten
     monkeypatch.delenv("CROWDPILOT_REGIONS")
-    # a run made before two config fields existed opens with them at their defaults (what it did)
+    # a run made before some config fields existed opens with them at their defaults (what it did)
     from crowdpilot.experiment import open_run
 
     older = copy_with("older", lambda info: (info["config"]["policy"].pop("motion_gap"),
-                                             info["config"]["dagger"].pop("share_by"),
+                                             info["config"]["dagger"].pop("teach_meta"),
                                              info["config"].pop("demo_noise"),
                                              info["config"]["evaluation"].pop("side_by_side")))
     run = open_run(older)
-    assert run.cfg.policy.motion_gap == 0 and run.cfg.dagger.share_by == "weight" and run.done("evaluate")
+    assert run.cfg.policy.motion_gap == 0 and run.cfg.dagger.teach_meta and run.done("evaluate")
     assert not run.cfg.demo_noise.active
     # but a recorded value other than the default still differs
-    changed = copy_with("changed", lambda info: info["config"]["dagger"].update(share_by="draw"))
-    _one_line_error(resume(changed), "run.json", "another configuration", "config.dagger.share_by: 'draw' there")
+    changed = copy_with("changed", lambda info: info["config"]["dagger"].update(teach_meta=False))
+    _one_line_error(resume(changed), "run.json", "another configuration", "config.dagger.teach_meta: False there")
+
+    # a run made before toggles were retired, recorded at the values that always run now, opens and
+    # resumes as one made now (its checkpoints' training configs too)
+    def with_retired(info):
+        info["config"]["dagger"].update(same_situations=False, fine_tune_from="previous", share_by="weight")
+        for train in (info["config"]["bc"], info["config"]["dagger"]["train"]):
+            train.update(meta_classes="none", schedule="cosine")
+
+    from crowdpilot.experiment import Run, load_config
+
+    retired = copy_with("retired", with_retired)
+    assert open_run(retired).cfg == run.cfg
+    assert Run(retired, load_config(root / "tiny.toml")).done("evaluate")  # what a resume checks first
+    # but one recorded at the value retired is refused, naming it
+    drawn = copy_with("drawn", lambda info: info["config"]["dagger"].update(share_by="draw"))
+    _one_line_error(resume(drawn), "run.json", "another configuration", "config.dagger.share_by: 'draw' there")
 
 
 @pytest.mark.parametrize("toml, fragments", [
@@ -250,6 +266,9 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     ("[evaluation]\nroads = [\"train-1\"]\n", ("evaluation.roads='train-1'", "never used for data")),
     ("baselines = [\"gail\"]\n", ("baselines='gail'",)),
     ("[demo_noise]\nrate_per_s = -1\n", ("noise.rate_per_s=-1.0", "must not be negative")),
+    # toggles retired from the configuration are unknown fields, whatever the value
+    ("[dagger]\nshare_by = \"weight\"\n", ("x.toml", "dagger", "unknown field 'share_by'")),
+    ("[dagger.train]\nschedule = \"constant\"\n", ("x.toml", "dagger.train", "unknown field 'schedule'")),
     ("[evaluation]\nside_by_side = 0\n", ("evaluation.side_by_side=0", "at least 1")),
     ("demo_episodes = [\n", ("x.toml", "not valid TOML")),
 ])

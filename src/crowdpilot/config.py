@@ -5,7 +5,9 @@ fails with a :class:`~crowdpilot.errors.ConfigError` naming the source, the dott
 Two checks hold for every config: a float is finite (TOML writes ``inf`` and ``nan``; no field
 means them, and ``inf`` passes range checks such as ``>= 0``), and a field named ``seed`` or
 ``*_seed`` is not negative (NumPy and Gymnasium refuse negative seeds).
-Range checks live in each dataclass's ``__post_init__`` and call :func:`require`.
+Range checks live in each dataclass's ``__post_init__`` and call :func:`require`. A field retired
+from a config is unknown to it (a file naming it is refused); records made before it was retired
+are read through :func:`without_retired`.
 """
 
 from __future__ import annotations
@@ -124,6 +126,24 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], source: str = "") -> T:
         return _build(cls, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
+
+
+def without_retired(cls: Any, data: Any) -> Any:
+    """``data``, a recorded mapping of dataclass ``cls`` (a run's ``run.json`` config, a checkpoint's
+    training config), less the fields that ``cls`` or a dataclass nested in it has retired, where a
+    field holds the value that always runs now (``cls.RETIRED``: name -> that value): a record made
+    before a toggle was retired, at the setting kept, reads as one made now. A retired field at
+    another value stays, so loading names it (an unknown field) and a comparison shows it."""
+    if not isinstance(data, Mapping) or not dataclasses.is_dataclass(cls):
+        return data
+    retired = getattr(cls, "RETIRED", {})
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for key, value in data.items():
+        if key in retired and type(value) is type(retired[key]) and value == retired[key]:
+            continue
+        out[key] = without_retired(hints[key], value) if key in hints else value
+    return out
 
 
 def first_difference(have: Any, want: Any, where: str = "config") -> str:

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdpilot import library_versions, seeds
-from crowdpilot.config import first_difference, from_mapping, require
+from crowdpilot.config import first_difference, from_mapping, require, without_retired
 from crowdpilot.data.files import standard_json
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
@@ -91,7 +91,7 @@ class ExperimentConfig:
     # fine-tuned on everything so far (Algorithm 2's pi_i from pi_{i-1}) with its own samples at half
     # the loss, the meta-controller taught its agreements too; warm-up then cosine from 3e-4
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
-        iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0, fine_tune_from="previous",
+        iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0,
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
         scenarios=("confronting", "pedestrian_following", "crossing", "mixed"),
         train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1, meta_prior_correction=1.0)))
@@ -254,12 +254,15 @@ class Run:
 
 def _with_defaults(recorded: Any, path: Path) -> Any:
     """A run's recorded config with the fields added to crowdpilot since at their defaults (a field
-    is added with the default that does what runs made before it did), so an upgrade alone does
-    not refuse a run; as recorded when it does not load (a field since removed: named as a difference)."""
+    is added with the default that does what runs made before it did) and the fields retired since
+    dropped where they held the value that now always runs (:func:`~crowdpilot.config.without_retired`),
+    so an upgrade alone does not refuse a run; as recorded when it does not load (a field since
+    removed, or retired at another value: named as a difference)."""
     if not isinstance(recorded, dict):
         return recorded
     try:
-        return _jsonable(asdict(from_mapping(ExperimentConfig, recorded, source=str(path))))
+        return _jsonable(asdict(from_mapping(ExperimentConfig, without_retired(ExperimentConfig, recorded),
+                                             source=str(path))))
     except ConfigError:
         return recorded
 
@@ -285,7 +288,7 @@ def open_run(root: str | Path) -> Run:
         config = json.loads(path.read_text())["config"]
     except (json.JSONDecodeError, KeyError) as exc:
         raise RunError(f"{path}: damaged ({exc})") from None
-    return Run(root, from_mapping(ExperimentConfig, config, source=str(path)))
+    return Run(root, from_mapping(ExperimentConfig, without_retired(ExperimentConfig, config), source=str(path)))
 
 
 Log = Callable[[str], None]

@@ -127,6 +127,22 @@ def test_interrupted_training_resumes_to_the_same_weights(store, tmp_path):
         train_bc(new_policy(CFG, seed=1), samples, tmp_path / "part.pt", TrainConfig(epochs=4, seed=1), "data-v1")
 
 
+def test_a_checkpoint_recorded_with_retired_toggles_at_the_values_kept_is_no_other_config(store, tmp_path):
+    from crowdpilot.policy.checkpoint import read_checkpoint
+
+    model = new_policy(CFG, seed=1)
+    samples = _samples(store, model)
+    rows = train_bc(model, samples, tmp_path / "now.pt", TrainConfig(epochs=1, seed=1), "data-v1")
+    for name, retired in (("kept", {"meta_classes": "none", "schedule": "cosine"}),
+                          ("other", {"schedule": "constant"})):
+        payload = read_checkpoint(tmp_path / "now.pt")
+        payload["training"]["config"] |= retired  # as a checkpoint written before they were retired records it
+        torch.save(payload, tmp_path / f"{name}.pt")
+    assert train_bc(new_policy(CFG), samples, tmp_path / "kept.pt", TrainConfig(epochs=1, seed=1), "data-v1") == rows
+    with pytest.raises(CheckpointError, match=r"train.schedule: 'constant' there, None now"):
+        train_bc(new_policy(CFG), samples, tmp_path / "other.pt", TrainConfig(epochs=1, seed=1), "data-v1")
+
+
 def test_epoch_order_balances_subtasks_when_asked():
     from crowdpilot.errors import ConfigError
     from crowdpilot.learning.bc import epoch_order
@@ -156,7 +172,7 @@ def test_photometric_augmentation_reaches_the_cached_features_and_keeps_the_labe
     assert float(change.min()) > 0  # every sample's image was relit
 
 
-def test_cosine_schedule_warms_up_decays_to_zero_and_constant_stays_flat():
+def test_the_learning_rate_warms_up_then_decays_to_zero_along_a_cosine():
     from crowdpilot.errors import ConfigError
     from crowdpilot.learning.bc import learning_rate
 
@@ -167,46 +183,9 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_constant_stays_flat():
     assert lrs[55] == pytest.approx(0.5e-3)  # half way through the decay: half the rate
     assert all(a > b for a, b in zip(lrs[10:-1], lrs[11:], strict=True))  # falls on every step after the warmup
     assert 0 < lrs[-1] < 1e-6
-    assert TrainConfig().schedule == "cosine" and learning_rate(TrainConfig(), 0, 10) == pytest.approx(1e-3)
-    flat = TrainConfig(lr=2e-3, schedule="constant")
-    assert {learning_rate(flat, s, 50) for s in range(50)} == {2e-3}
-    with pytest.raises(ConfigError, match="train.schedule"):
-        TrainConfig(schedule="step")
+    assert learning_rate(TrainConfig(), 0, 10) == pytest.approx(1e-3)  # no warmup by default
     with pytest.raises(ConfigError, match="train.warmup_frac"):
         TrainConfig(warmup_frac=1.0)
-
-
-def test_balanced_meta_classes_make_every_sub_task_teach_equally(store):
-    from crowdpilot.errors import ConfigError
-    from crowdpilot.learning.bc import batch_loss, meta_class_weights
-
-    subtask = torch.tensor([0] * 60 + [1] * 5 + [2] * 15 + [3] * 20)
-    meta_weight = torch.ones(100)
-    meta_weight[70:80] = 0  # ten frames that do not teach mu (learn-from-intervention's agreed ones)
-    weight = torch.ones(100)
-    assert torch.equal(meta_class_weights(subtask, meta_weight, weight, "none"), torch.ones(100))
-    w = meta_class_weights(subtask, meta_weight, weight, "balanced")
-    taught = meta_weight * w
-    per_class = [float(taught[subtask == c].sum()) for c in range(4)]
-    assert per_class == pytest.approx([90 / 4] * 4)  # the 90 teaching frames' weight, a quarter per class
-    assert float(w[60]) / float(w[0]) == pytest.approx(60 / 5)  # a frame of the rarest class counts 12 times
-    s = meta_class_weights(subtask, meta_weight, weight, "sqrt")
-    assert float(s[60]) / float(s[0]) == pytest.approx((60 / 5) ** 0.5)
-    assert float((meta_weight * s).sum()) == pytest.approx(90)  # the total is kept
-    # in the loss: with every sample teaching, the meta-controller's loss is the mean of the classes' means
-    model = new_policy(CFG, seed=0)
-    feats = _samples(store, model).features[:100].float()
-    ones = torch.ones(100)
-    nan = torch.zeros(100, model.cfg.bins.n_steer), torch.zeros(100, model.cfg.bins.n_speed)
-    no_action = torch.zeros(100, dtype=torch.bool)
-    with torch.no_grad():
-        loss, _ = batch_loss(model, feats, subtask, *nan, no_action, ones,
-                             meta_class_weights(subtask, ones, ones, "balanced"))
-        ce = torch.nn.functional.cross_entropy(model.heads(feats)[0], subtask, reduction="none")
-    assert float(loss) == pytest.approx(float(torch.stack([ce[subtask == c].mean() for c in range(4)]).mean()),
-                                        rel=1e-5)
-    with pytest.raises(ConfigError, match="train.meta_classes"):
-        TrainConfig(meta_classes="inverse")
 
 
 def _rare_confronting(full, kept: int = 8):
@@ -217,24 +196,6 @@ def _rare_confronting(full, kept: int = 8):
     samples = type(full)(*(getattr(full, f)[keep] for f in
                            ("features", "subtask", "steer_deg", "speed_mps", "weight", "meta_weight")))
     return samples, rare
-
-
-def test_balanced_meta_classes_raise_a_rare_sub_tasks_recall(store, tmp_path):
-    model = new_policy(CFG, seed=3)
-    full = _samples(store, model)
-    samples, rare = _rare_confronting(full)
-    recall = {}
-    for mode in ("none", "balanced"):
-        m = new_policy(CFG, seed=3)
-        train_bc(m, samples, tmp_path / f"{mode}.pt", TrainConfig(epochs=5, lr=3e-3, bf16=False, meta_classes=mode))
-        m.eval()
-        with torch.no_grad():
-            named = m.heads(full.features[rare].float())[0].argmax(-1)
-        recall[mode] = float((named == int(SubTask.CONFRONTING)).float().mean())
-    # 0.0 and 0.49 (at 64x48 and 10 epochs: 0.0 and 0.38 when written, 0.0 and 0.27 since the trunk's
-    # convolutions train as matmuls, the same training up to rounding: on 8 rare samples the recall is
-    # that sensitive)
-    assert recall["none"] < 0.1 and recall["balanced"] > recall["none"] + 0.2, recall
 
 
 def test_bf16_runs_only_where_the_cpu_has_bfloat16_units(store, tmp_path):
@@ -411,13 +372,11 @@ def test_an_epoch_trains_on_as_many_batches_as_it_draws():
     from crowdpilot.learning.bc import epoch_batches, epoch_order
 
     subtask = np.array([0] * 90 + [1] * 10)
-    for cfg, weighted in ((TrainConfig(batch_size=16), False),
-                          (TrainConfig(batch_size=16, samples_per_epoch=40), False),
-                          (TrainConfig(batch_size=16, samples_per_epoch=400), False),
-                          (TrainConfig(batch_size=16, samples_per_epoch=400, balance="subtask"), False),
-                          (TrainConfig(batch_size=16, samples_per_epoch=400), True)):
-        order = epoch_order(subtask, cfg, 0, np.ones(100) if weighted else None)
-        assert epoch_batches(cfg, 100, weighted) == -(-len(order) // 16)
+    for cfg in (TrainConfig(batch_size=16), TrainConfig(batch_size=16, samples_per_epoch=40),
+                TrainConfig(batch_size=16, samples_per_epoch=400),
+                TrainConfig(batch_size=16, samples_per_epoch=400, balance="subtask")):
+        order = epoch_order(subtask, cfg, 0)
+        assert epoch_batches(cfg, 100) == -(-len(order) // 16)
     assert epoch_batches(TrainConfig(batch_size=16, samples_per_epoch=400), 100) == 7  # cut to the 100 there are
 
 
@@ -434,10 +393,9 @@ def test_the_meta_prior_offset_is_minus_tau_log_each_sub_tasks_share_of_the_meta
     assert float(off[2] - off[0]) == pytest.approx(np.log(60 / 30), rel=1e-5)
     half = meta_prior_offset(subtask, meta_w, TrainConfig(meta_prior_correction=0.5))
     assert float(half[1] - half[0]) == pytest.approx(0.5 * np.log(60 / 5), rel=1e-5)
-    # drawn with weights (DAgger's), the share is the drawn one: confronting drawn 12 times as often
-    draw = np.where(subtask.numpy() == 1, 12.0, 1.0)
-    drawn = meta_prior_offset(subtask, meta_w, TrainConfig(meta_prior_correction=1.0), draw)
-    assert float(drawn[1] - drawn[0]) == pytest.approx(np.log(60 / 60), abs=1e-5)
+    # drawn balanced over the sub-tasks, the share is the drawn one: every sub-task drawn equally often
+    drawn = meta_prior_offset(subtask, meta_w, TrainConfig(meta_prior_correction=1.0, balance="subtask"))
+    assert float(drawn[2] - drawn[0]) == pytest.approx(0.0, abs=1e-5)
     assert torch.equal(meta_prior_offset(subtask, meta_w, TrainConfig()), torch.zeros(4))
     with pytest.raises(ConfigError, match="train.meta_prior_correction"):
         TrainConfig(meta_prior_correction=-1.0)

@@ -210,25 +210,6 @@ def test_own_samples_are_raised_to_their_share_and_never_lowered():
     assert (balanced(samples, own, 0.0).weight == 1).all()
 
 
-def test_own_samples_drawn_at_their_share_keep_their_weights():
-    import torch
-
-    from crowdpilot.learning.bc import TrainConfig, epoch_order
-    from crowdpilot.learning.weighting import draws
-
-    n = 1000
-    own = [False] * 980 + [True] * 20
-    rate = draws(own, 0.5)
-    assert rate[980:].sum() == pytest.approx(0.5) and rate[:980].sum() == pytest.approx(0.5)
-    assert torch.all(rate[980:] == rate[980]) and torch.all(rate[:980] == rate[0])  # even within each part
-    order = epoch_order(np.zeros(n, np.int64), TrainConfig(samples_per_epoch=4000), 0, rate.numpy()).numpy()
-    drawn_own = int((order >= 980).sum())
-    assert len(order) == 4000 and abs(drawn_own - 2000) < 120  # half the draws, where a permutation gives 2%
-    assert len(set(order[order >= 980])) == 20  # every own sample seen, ~100 times each
-    assert draws(own, 0.01) is None  # 2% is above 1% already: drawn as they come
-    assert draws(own, 0.0) is None and draws([True] * n, 0.5) is None
-
-
 def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_workers(warm_start, tmp_path):
     from crowdpilot.learning.rollouts import collect_iteration, frame_budget
 
@@ -253,31 +234,6 @@ def test_a_driving_time_budget_keeps_the_same_frames_whatever_the_workers(warm_s
         assert collect_iteration(store, root / "bc.pt", 1, cfg, world, Backend(kind=kind, workers=2)) == []
         assert [store.meta(e) for e in store.episode_ids()][-len(new):] == metas
     assert runs["serial"] == runs["local"] and len(runs["serial"]) >= 2
-
-
-def test_same_situations_drive_iteration_ones_episodes_in_every_iteration(warm_start, tmp_path):
-    from crowdpilot.learning.rollouts import collect_iteration
-
-    root, world, _ = warm_start
-    seeds, frames = {}, {}
-    for same, iterations in ((True, (1, 2)), (False, (2,))):
-        cfg = DaggerConfig(iterations=2, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
-                           same_situations=same)
-        shutil.copytree(root / "s", tmp_path / str(same))
-        store = EpisodeStore.open(tmp_path / str(same))
-        for it in iterations:
-            (new,) = collect_iteration(store, root / "bc.pt", it, cfg, world, Backend(kind="serial"))
-            seeds[same, it] = store.meta(new)["seed"]
-            table = store.frames(new)
-            frames[same, it] = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
-
-    def same_frames(a, b):
-        return a.keys() == b.keys() and all(len(a[c]) == len(b[c]) and np.array_equal(
-            a[c], b[c], equal_nan=a[c].dtype.kind == "f") for c in a)
-
-    assert seeds == {(True, 1): 1_000_000, (True, 2): 1_000_000, (False, 2): 2_000_000}
-    assert same_frames(frames[True, 1], frames[True, 2])  # the same policy on the same situation: the same frames
-    assert not same_frames(frames[False, 2], frames[True, 2])
 
 
 def test_agreements_teach_the_meta_controller_at_their_weight_beside_the_disagreements(tmp_path):
@@ -307,8 +263,7 @@ def test_agreements_teach_the_meta_controller_at_their_weight_beside_the_disagre
         DaggerConfig(meta_agreements=2.0)
 
 
-@pytest.mark.parametrize("start", ["previous", "warm_start", "scratch"])
-def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, tmp_path, monkeypatch):
+def test_each_iteration_fine_tunes_the_last_policy(warm_start, tmp_path, monkeypatch):
     import torch
 
     from crowdpilot.learning import dagger
@@ -326,7 +281,7 @@ def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, t
 
     monkeypatch.setattr(dagger, "train_bc", recording)
     cfg = DaggerConfig(iterations=2, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
-                       fine_tune_from=start, train=TrainConfig(epochs=1))
+                       train=TrainConfig(epochs=1))
     dagger.run_dagger(EpisodeStore.open(tmp_path / "s"), root / "bc.pt", tmp_path / "run", cfg, world, augment,
                       log=lambda _: None, backend=Backend(kind="serial"))
     policies = [load_checkpoint(tmp_path / "run" / f"policy-00{i}.pt")[0].state_dict() for i in range(2)]
@@ -335,24 +290,16 @@ def test_each_iteration_fine_tunes_the_policy_it_is_told_to(start, warm_start, t
         return all(torch.equal(a[k], b[k]) for k in a)
 
     assert len(starts) == 2 and not same(policies[0], policies[1])
-    if start == "scratch":  # the same fresh layers both times, on the warm start's frozen stem
-        stem = [k for k in policies[0] if k.startswith("stem.")]
-        assert stem and all(torch.equal(starts[i][k], policies[0][k]) for k in stem for i in (0, 1))
-        assert same(starts[0], starts[1]) and not same(starts[0], policies[0])
-        return
     assert same(starts[0], policies[0])  # iteration 1 starts from the warm start
-    assert same(starts[1], policies[0 if start == "warm_start" else 1])
-    from crowdpilot.errors import ConfigError
+    assert same(starts[1], policies[1])  # iteration 2 from policy 1 (Algorithm 2's pi_i from pi_{i-1})
+    store = EpisodeStore.open(tmp_path / "s")
+    metas = [store.meta(e) for e in store.episode_ids() if store.meta(e).get("iteration", 0) >= 1]
+    assert [(m["iteration"], m["seed"]) for m in metas] == [(1, 1_000_000), (2, 2_000_000)]  # fresh situations
 
-    with pytest.raises(ConfigError, match="dagger.fine_tune_from"):
-        DaggerConfig(fine_tune_from="cold")
 
-
-@pytest.mark.parametrize("share_by", ["weight", "draw"])
-def test_the_iterations_share_is_given_by_weight_or_by_draws(share_by, warm_start, tmp_path, monkeypatch):
+def test_the_iterations_share_is_given_by_their_loss_weight(warm_start, tmp_path, monkeypatch):
     import torch
 
-    from crowdpilot.errors import ConfigError
     from crowdpilot.learning import dagger
     from crowdpilot.learning.aggregate import training_episodes
     from crowdpilot.learning.bc import TrainConfig
@@ -362,26 +309,21 @@ def test_the_iterations_share_is_given_by_weight_or_by_draws(share_by, warm_star
     seen = []
     real = dagger.train_bc
 
-    def recording(model, samples, out, *args, draw=None, **kwargs):
-        seen.append((samples.weight.clone(), draw))
-        return real(model, samples, out, *args, draw=draw, **kwargs)
+    def recording(model, samples, out, *args, **kwargs):
+        seen.append(samples.weight.clone())
+        return real(model, samples, out, *args, **kwargs)
 
     monkeypatch.setattr(dagger, "train_bc", recording)
     cfg = DaggerConfig(iterations=1, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
-                       interactive_share=0.5, share_by=share_by, train=TrainConfig(epochs=1, samples_per_epoch=256))
+                       interactive_share=0.5, train=TrainConfig(epochs=1, samples_per_epoch=256))
     store, cache = EpisodeStore.open(tmp_path / "s"), {}
     dagger.run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
                       cache=cache, backend=Backend(kind="serial"))
-    (weight, draw), = seen
+    (weight,) = seen
     own = torch.tensor([store.meta(e)["iteration"] >= 1 for e in training_episodes(store, cfg.source, 1)
                         for _ in range(len(cache[e]))])
     assert 0 < int(own.sum()) < len(own) / 2  # the iteration's samples are the smaller part
-    if share_by == "weight":
-        assert draw is None and float(weight[own].sum()) == pytest.approx(float(weight[~own].sum()), rel=1e-4)
-    else:
-        assert (weight == 1).all() and float(draw[own].sum()) == pytest.approx(0.5)
-    with pytest.raises(ConfigError, match="dagger.share_by"):
-        DaggerConfig(share_by="vote")
+    assert float(weight[own].sum()) == pytest.approx(float(weight[~own].sum()), rel=1e-4)  # half the weight
 
 
 def test_own_action_targets_get_their_share_of_each_head_and_the_meta_term_is_unchanged():

@@ -23,13 +23,14 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from crowdpilot import seeds
-from crowdpilot.config import first_difference, require, require_positive
+from crowdpilot.config import first_difference, require, require_positive, without_retired
 from crowdpilot.data.files import standard_json
 from crowdpilot.errors import CheckpointError, TrainingError
 from crowdpilot.labels import SubTask
@@ -44,13 +45,15 @@ log = logging.getLogger(__name__)
 _WARNED: set[str] = set()  # the notes given in this process (once each)
 BOARD_EVERY = 10  # batches between two TensorBoard points of the loss and the learning rate
 BALANCE = ("none", "subtask")
-META_CLASSES = {"none": 0.0, "sqrt": 0.5, "balanced": 1.0}  # exponent of 1 / (the class's share)
-SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings."""
+
+    # toggles tried and retired (docs/experiments.md, "Toggles retired from the configuration"), each
+    # with the value that always runs now: a checkpoint or run recorded with it at that value reads as made now
+    RETIRED: ClassVar[dict[str, Any]] = {"meta_classes": "none", "schedule": "cosine"}
 
     epochs: int = 8
     batch_size: int = 128
@@ -64,16 +67,12 @@ class TrainConfig:
     one_hot: bool = False  # plain one-hot action targets instead of the soft ones, for comparison
     samples_per_epoch: int = 0  # 0: every sample; else a fresh random subset of this many per epoch
     balance: str = "none"  # "subtask": every epoch draws the sub-tasks (mu*) equally often
-    # the meta-controller's loss weighted per class of mu*: "balanced" (1 / the class's share of
-    # the frames that teach it), "sqrt" (its square root) or "none"; the action heads unchanged
-    meta_classes: str = "none"
     # tau of the post-hoc logit adjustment (Menon et al. 2021): once trained, the meta-controller's
     # logits get -tau log(the share of each sub-task in its loss) in eval mode, so it names a rare
     # sub-task wherever the image favours it more than its share of the frames does; 0: off
     meta_prior_correction: float = 0.0
-    # "cosine": the learning rate falls from lr to 0 over the run (after warmup_frac of its steps
-    # rising linearly), so the weights kept are not one draw of constant-rate SGD noise
-    schedule: str = "cosine"
+    # the learning rate rises linearly over this share of the steps, then falls from lr to 0 (cosine,
+    # see learning_rate), so the weights kept are not one draw of constant-rate SGD noise
     warmup_frac: float = 0.0
     # weight of the privileged-target loss (a policy with state_head; samples without targets add
     # nothing): the trunk learns to encode where the path and the nearest person are and how the
@@ -85,9 +84,6 @@ class TrainConfig:
         require(self.weight_decay >= 0, "train.weight_decay", self.weight_decay, "must not be negative")
         require(self.samples_per_epoch >= 0, "train.samples_per_epoch", self.samples_per_epoch, "at least 0")
         require(self.balance in BALANCE, "train.balance", self.balance, f"one of {', '.join(BALANCE)}")
-        require(self.meta_classes in META_CLASSES, "train.meta_classes", self.meta_classes,
-                f"one of {', '.join(META_CLASSES)}")
-        require(self.schedule in SCHEDULES, "train.schedule", self.schedule, f"one of {', '.join(SCHEDULES)}")
         require(0.0 <= self.warmup_frac < 1.0, "train.warmup_frac", self.warmup_frac, "within 0..1 (1 excluded)")
         require(self.state_weight >= 0, "train.state_weight", self.state_weight, "must not be negative")
         require(0.0 <= self.meta_prior_correction <= 4.0, "train.meta_prior_correction", self.meta_prior_correction,
@@ -183,40 +179,37 @@ def soft_targets(samples: CachedSamples, bins: ActionBins, one_hot: bool = False
     return s, v, torch.from_numpy(has_action)
 
 
-def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int, draw: np.ndarray | None = None) -> torch.Tensor:
+def epoch_order(subtask: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.Tensor:
     """The sample indices of one epoch (``samples_per_epoch`` of them, or as many as there are samples).
 
-    ``balance="none"`` and no ``draw``: a permutation (cut to ``samples_per_epoch``). ``"subtask"``:
-    drawn with replacement so that every sub-task present is drawn equally often, as conditional
-    imitation learning balances its command branches (Codevilla et al. 2018): a walker is in view
-    for a few seconds of an episode, so unbalanced, path following outweighs confronting about ten
-    to one. ``draw`` (N,), non-negative: drawn with replacement in proportion to it (times the
-    sub-task balance, when asked).
+    ``balance="none"``: a permutation (cut to ``samples_per_epoch``). ``"subtask"``: drawn with
+    replacement so that every sub-task present is drawn equally often, as conditional imitation
+    learning balances its command branches (Codevilla et al. 2018): a walker is in view for a few
+    seconds of an episode, so unbalanced, path following outweighs confronting about ten to one.
     """
     n = len(subtask)
     rng = np.random.default_rng(seeds.epoch(cfg.seed, epoch))
-    if cfg.balance == "none" and draw is None:
+    if cfg.balance == "none":
         order = rng.permutation(n)
         return torch.from_numpy(order[:cfg.samples_per_epoch] if cfg.samples_per_epoch else order)
-    p = draw_probabilities(subtask, cfg, draw)
+    p = draw_probabilities(subtask, cfg)
     return torch.from_numpy(rng.choice(n, size=cfg.samples_per_epoch or n, replace=True, p=p))
 
 
-def draw_probabilities(subtask: np.ndarray, cfg: TrainConfig, draw: np.ndarray | None = None) -> np.ndarray:
+def draw_probabilities(subtask: np.ndarray, cfg: TrainConfig) -> np.ndarray:
     """The chance (N,) that :func:`epoch_order` draws each sample at one draw (uniform without a
-    ``draw`` or a sub-task balance)."""
-    p = np.ones(len(subtask)) if draw is None else np.asarray(draw, dtype=np.float64)
+    sub-task balance)."""
+    p = np.ones(len(subtask))
     if cfg.balance == "subtask":
         counts = np.bincount(subtask, minlength=int(subtask.max(initial=0)) + 1)
         p = p / counts[subtask]
     return p / p.sum()
 
 
-def meta_prior_offset(subtask: torch.Tensor, meta_w: torch.Tensor, cfg: TrainConfig,
-                      draw: np.ndarray | None = None) -> torch.Tensor:
+def meta_prior_offset(subtask: torch.Tensor, meta_w: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
     """-tau log(prior) (N_TASKS,): ``prior`` is each sub-task's share of the meta-controller's loss as
     training drew it (draw chance times the meta weight); a sub-task absent from it gets 0."""
-    p = draw_probabilities(subtask.numpy(), cfg, draw) * meta_w.double().numpy()
+    p = draw_probabilities(subtask.numpy(), cfg) * meta_w.double().numpy()
     prior = np.bincount(subtask.numpy(), weights=p, minlength=N_TASKS)[:N_TASKS]
     offset = np.zeros(N_TASKS)
     present = prior > 0
@@ -226,50 +219,22 @@ def meta_prior_offset(subtask: torch.Tensor, meta_w: torch.Tensor, cfg: TrainCon
     return torch.tensor(offset, dtype=torch.float32)
 
 
-def epoch_batches(cfg: TrainConfig, n: int, weighted: bool = False) -> int:
-    """The batches one epoch trains on, of ``n`` samples, as :func:`epoch_order` draws them
-    (``weighted``: with a ``draw`` weighting)."""
+def epoch_batches(cfg: TrainConfig, n: int) -> int:
+    """The batches one epoch trains on, of ``n`` samples, as :func:`epoch_order` draws them."""
     per_epoch = cfg.samples_per_epoch or n
-    if cfg.balance == "none" and not weighted:
+    if cfg.balance == "none":
         per_epoch = min(per_epoch, n)  # a permutation, cut
     return (per_epoch + cfg.batch_size - 1) // cfg.batch_size
-
-
-def meta_class_weights(subtask: torch.Tensor, meta_weight: torch.Tensor, weight: torch.Tensor,
-                       mode: str) -> torch.Tensor:
-    """Per-sample multipliers (N,) of the meta-controller's loss that weight each class of ``mu*``
-    by its share ``s_c`` of the teaching frames (counted with their weights) to the power
-    ``-META_CLASSES[mode]``, scaled so the teaching frames' total weight is unchanged.
-
-    With ``"balanced"`` every sub-task present teaches the meta-controller equally: a rare class
-    is not outvoted by the frequent ones. That matters under learn-from-intervention's rule, where
-    ``mu*`` teaches only the frames where ``mu`` disagreed: the frames wrongly named confronting,
-    labelled path following, outnumbered the confronting frames it missed four to one.
-    """
-    alpha = META_CLASSES[mode]
-    if alpha == 0.0:
-        return torch.ones(len(subtask))
-    teach = (meta_weight * weight).double()
-    counts = torch.zeros(int(subtask.max()) + 1 if len(subtask) else 1, dtype=torch.float64)
-    counts.index_add_(0, subtask, teach)
-    present = counts > 0
-    per_class = torch.zeros_like(counts)
-    per_class[present] = (counts[present] / counts.sum()) ** -alpha
-    out = per_class[subtask]
-    total = (teach * out).sum()
-    return (out * teach.sum() / total if total > 0 else torch.ones(len(subtask), dtype=torch.float64)).float()
 
 
 def learning_rate(cfg: TrainConfig, step: int, total_steps: int) -> float:
     """The learning rate of optimiser step ``step`` (0-based) of a run of ``total_steps``.
 
-    ``constant``: ``lr`` throughout. ``cosine``: a linear rise over the first ``warmup_frac`` of the
-    steps, then ``lr * (1 + cos(pi * p)) / 2`` with p the progress through the remaining steps, so
-    the last step is taken at a rate near 0 (Loshchilov and Hutter's SGDR without restarts). A
-    function of the step alone: a resumed run continues on the same curve.
+    A linear rise over the first ``warmup_frac`` of the steps, then ``lr * (1 + cos(pi * p)) / 2``
+    with p the progress through the remaining steps, so the last step is taken at a rate near 0
+    (Loshchilov and Hutter's SGDR without restarts). A function of the step alone: a resumed run
+    continues on the same curve.
     """
-    if cfg.schedule == "constant":
-        return cfg.lr
     warmup = int(cfg.warmup_frac * total_steps)
     if step < warmup:
         return cfg.lr * (step + 1) / (warmup + 1)
@@ -288,11 +253,8 @@ def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:
 
 def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path, cfg: TrainConfig = TrainConfig(),
              dataset_fingerprint: str | None = None,
-             on_batch: Callable[[int, int], None] | None = None, draw: torch.Tensor | None = None) -> list[dict]:
+             on_batch: Callable[[int, int], None] | None = None) -> list[dict]:
     """Train ``model`` on ``samples``; writes ``out`` (checkpoint) and ``out``.csv (per-epoch log).
-
-    ``draw`` (N,): each epoch draws its samples with replacement in proportion to it (see
-    :func:`epoch_order`); None: every sample equally, without replacement.
 
     Returns the per-epoch log rows (those of earlier, resumed epochs included). ``cfg.bf16`` on a CPU
     without bfloat16 units trains in float32 (the checkpoint's training config says which ran).
@@ -317,17 +279,18 @@ def train_bc(model: HierarchicalPolicy, samples: CachedSamples, out: str | Path,
         opt.load_state_dict(payload["optimizer"])
         start, rows = int(training.get("epoch", 0)), list(training.get("log", []))
     with matmul_weight_grads(model) if cfg.matmul_weight_grad else contextlib.nullcontext():
-        _train_epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch, draw)
+        _train_epochs(model, samples, out, cfg, dataset_fingerprint, opt, start, rows, on_batch)
     return rows
 
 
 def _check_training_config(out: Path, recorded: dict | None, cfg: TrainConfig) -> None:
     """CheckpointError if ``out`` was trained (or begun) with another training config than ``cfg``:
     a finished one would be returned unchanged, a begun one resumed under other settings. ``bf16``
-    is the machine's choice, not compared; checkpoints that recorded no config are not checked."""
+    is the machine's choice, not compared; checkpoints that recorded no config are not checked, and a
+    retired field recorded at the value that runs now is no difference (:func:`without_retired`)."""
     if recorded is None:
         return
-    have = {k: v for k, v in json.loads(standard_json(recorded)).items() if k != "bf16"}
+    have = {k: v for k, v in without_retired(TrainConfig, json.loads(standard_json(recorded))).items() if k != "bf16"}
     want = {k: v for k, v in json.loads(standard_json(asdict(cfg))).items() if k != "bf16"}
     if have != want:
         raise CheckpointError(f"{out}: trained with another training config ({first_difference(have, want, 'train')}); "
@@ -336,14 +299,11 @@ def _check_training_config(out: Path, recorded: dict | None, cfg: TrainConfig) -
 
 def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, cfg: TrainConfig,
                   dataset_fingerprint: str | None, opt: torch.optim.Optimizer, start: int, rows: list[dict],
-                  on_batch: Callable[[int, int], None] | None, draw: torch.Tensor | None = None) -> None:
+                  on_batch: Callable[[int, int], None] | None) -> None:
     n = len(samples)
     log_path = out.with_suffix(out.suffix + ".csv")
     steer_t, speed_t, has_action = soft_targets(samples, model.cfg.bins, cfg.one_hot)
-    meta_w = samples.meta_weight * meta_class_weights(samples.subtask, samples.meta_weight, samples.weight,
-                                                      cfg.meta_classes)
-    draw_np = None if draw is None else draw.numpy()
-    steps = epoch_batches(cfg, n, draw is not None)
+    steps = epoch_batches(cfg, n)
     rank, size = process_group()
     board = _board(out) if rank == 0 else None
     try:
@@ -354,7 +314,7 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
             step = torch.nn.parallel.DistributedDataParallel(step)
         for epoch in range(start, cfg.epochs):
             torch.manual_seed(seeds.epoch(cfg.seed, epoch))
-            order = epoch_order(samples.subtask.numpy(), cfg, epoch, draw_np)  # the same on every process
+            order = epoch_order(samples.subtask.numpy(), cfg, epoch)  # the same on every process
             model.train()
             totals: dict[str, float] = {}
             t0 = time.perf_counter()
@@ -370,8 +330,8 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
                 # gradients DistributedDataParallel averages): the step of one process on the whole batch
                 whole = float(samples.weight[batch].sum()) / size if size > 1 else None
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx],
-                                             speed_t[idx], has_action[idx], samples.weight[idx], meta_w[idx],
+                    loss, stats = batch_loss(model, feats, samples.subtask[idx], steer_t[idx], speed_t[idx],
+                                             has_action[idx], samples.weight[idx], samples.meta_weight[idx],
                                              samples.targets[idx], cfg.state_weight, step, whole)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -388,7 +348,7 @@ def _train_epochs(model: HierarchicalPolicy, samples: CachedSamples, out: Path, 
             rows.append(_epoch_row(epoch + 1, totals, time.perf_counter() - t0))
             complete = epoch + 1 == cfg.epochs
             if complete:
-                model.meta_offset.copy_(meta_prior_offset(samples.subtask, meta_w, cfg, draw_np))
+                model.meta_offset.copy_(meta_prior_offset(samples.subtask, samples.meta_weight, cfg))
             if rank != 0:
                 continue  # the first process writes the log and the checkpoint
             _write_log(log_path, rows)

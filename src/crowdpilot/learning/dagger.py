@@ -12,10 +12,9 @@ its method's source ("lfi" for Algorithm 2) and iteration i:
   joins D_g of the frames' sub-task (their ``target_*`` columns);
 - all other frames are kept in the store (who drove, what each side did) but teach nothing.
 
-Then the last policy (or, with ``fine_tune_from="warm_start"``, the behaviour-cloning one; with
-``"scratch"``, fresh trainable layers on the warm start's frozen stem) is trained on everything its
-method has gathered so far (the demonstrations and its own iterations) and written as
-``policy-00i.pt``; ``policy-000.pt`` is the behaviour-cloning start.
+Then the last policy is fine-tuned on everything its method has gathered so far (the
+demonstrations and its own iterations) and written as ``policy-00i.pt``; ``policy-000.pt`` is the
+behaviour-cloning start.
 An iteration drives ``episodes_per_iteration`` episodes, or ``seconds_per_iteration`` of
 driving. The baselines (:mod:`crowdpilot.learning.methods`) change only who drives and what is
 labelled; behaviour cloning adds demonstrations up to ``label_budget`` frames per iteration (cut at
@@ -24,8 +23,8 @@ by source, iteration and seed, checkpoints by name), so a killed run resumes whe
 without losing or duplicating data. ``iterations.json`` records, per iteration, what the paper's
 Fig. 8 shows (frames added to D_h and to each D_g, interventions, expert-labelled frames) and the
 wall time of collection and training. Training gives the method's own samples at least
-``interactive_share`` of the loss weight or of the draws (``share_by="draw"``), and its action
-targets at least ``action_share`` of each head's action loss (:mod:`crowdpilot.learning.weighting`).
+``interactive_share`` of the loss weight, and its action targets at least ``action_share`` of each
+head's action loss (:mod:`crowdpilot.learning.weighting`).
 
 The parts: the configuration (:mod:`~crowdpilot.learning.dagger_config`), an iteration's rollouts
 (:mod:`~crowdpilot.learning.rollouts`), the aggregate and its counts
@@ -49,23 +48,13 @@ from crowdpilot.errors import CheckpointError, TrainingError
 from crowdpilot.expert.contract import InterveningExpert
 from crowdpilot.learning.aggregate import iteration_stats, training_episodes
 from crowdpilot.learning.augment import AugmentConfig
-from crowdpilot.learning.bc import new_policy, train_bc
+from crowdpilot.learning.bc import train_bc
 from crowdpilot.learning.dagger_config import DaggerConfig
 from crowdpilot.learning.dataset import CachedSamples, cache_episodes
 from crowdpilot.learning.rollouts import collect_iteration
-from crowdpilot.learning.weighting import action_weighted, balanced, draws, without_meta
+from crowdpilot.learning.weighting import action_weighted, balanced, without_meta
 from crowdpilot.policy.checkpoint import copy_checkpoint, load_checkpoint, policy_config, read_checkpoint
-from crowdpilot.policy.model import HierarchicalPolicy
 from crowdpilot.sim.world import WorldConfig
-
-
-def fresh_layers(checkpoint: str | Path, seed: int) -> HierarchicalPolicy:
-    """The policy of ``checkpoint`` with everything above its frozen stem drawn afresh from ``seed``
-    (the stem kept, so the cached features still hold)."""
-    warm, _ = load_checkpoint(checkpoint)
-    fresh = new_policy(warm.cfg, seed)
-    fresh.stem.load_state_dict(warm.stem.state_dict())
-    return fresh
 
 
 def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path, cfg: DaggerConfig = DaggerConfig(),
@@ -109,25 +98,18 @@ def run_dagger(store: EpisodeStore, init_checkpoint: str | Path, out: str | Path
         t1 = time.perf_counter()
         log(f"{cfg.method} iteration {i}: {len(new)} new episodes ({t1 - t0:.0f} s)")
         episodes = training_episodes(store, cfg.source, i)
-        if cfg.fine_tune_from == "warm_start":
-            model, _ = load_checkpoint(first)
-        elif cfg.fine_tune_from == "scratch":
-            model = fresh_layers(first, cfg.train.seed)
         samples = cache_episodes(store, episodes, model, augment, cfg.seed, cache, agreements=cfg.meta_agreements)
         own = [store.meta(e).get("iteration", 0) >= 1 for e in episodes]  # demonstrations are iteration 0
         own_samples = [o for o, e in zip(own, episodes, strict=True) for _ in range(len(cache[e]))]
         if not cfg.teach_meta:
             samples = without_meta(samples, own_samples)
-        by_weight = cfg.share_by == "weight"
-        draw = None if by_weight else draws(own_samples, cfg.interactive_share)
-        if by_weight:
-            samples = balanced(samples, own_samples, cfg.interactive_share)
+        samples = balanced(samples, own_samples, cfg.interactive_share)
         samples = action_weighted(samples, own_samples, cfg.action_share)
         if len(samples) == 0:
             raise TrainingError(f"{cfg.method} iteration {i}: no labelled frame to train on in the {len(episodes)} "
                                 f"episodes of {store.root} (no demonstrations, and no takeover or named sub-task in "
                                 "the iterations' episodes)")
-        rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes), draw=draw)
+        rows = train_bc(model, samples, ckpt, cfg.train, store.fingerprint(episodes))
         t2 = time.perf_counter()
         last = rows[-1]
         log(f"{cfg.method} iteration {i}: trained on {len(samples)} samples ({t2 - t1:.0f} s): meta accuracy "

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 from crowdpilot.config import require
 from crowdpilot.learning.backtrack import WEIGHTS
@@ -14,13 +15,17 @@ from crowdpilot.policy.runtime import INFERENCE
 from crowdpilot.sim.car import CarConfig
 from crowdpilot.sim.scenarios import Scenario
 
-FINE_TUNE_FROM = ("previous", "warm_start", "scratch")
-SHARE_BY = ("weight", "draw")
-
 
 @dataclass(frozen=True)
 class DaggerConfig:
-    """Algorithm 2's parameters, the method run through them and the per-iteration budget."""
+    """Algorithm 2's parameters, the method run through them and the per-iteration budget. Each
+    iteration fine-tunes the last policy (Algorithm 2's pi_i from pi_{i-1}) on everything its method
+    has gathered, on fresh situations (iteration i's own seeds)."""
+
+    # toggles tried and retired (docs/experiments.md, "Toggles retired from the configuration"), each
+    # with the value that always runs now: a run recorded with it at that value reads as made now
+    RETIRED: ClassVar[dict[str, Any]] = {"same_situations": False, "fine_tune_from": "previous",
+                                         "share_by": "weight"}
 
     method: str = "lfi"
     iterations: int = 5
@@ -30,15 +35,6 @@ class DaggerConfig:
     # policy that drives longer before a takeover is not given more frames to make mistakes on;
     # episodes_per_iteration is then unused (episodes are drawn until the budget is met)
     seconds_per_iteration: float = 0.0
-    # every iteration drives iteration 1's episodes (seeds: the same roads, people and scenarios), as
-    # the robot re-drove its training roads; then data added per iteration compares policies on the
-    # same situations (with fresh seeds it mostly measured the situations drawn, see docs/experiments.md)
-    same_situations: bool = False
-    # what each iteration fine-tunes: "previous" (the last policy), "warm_start" (the behaviour-
-    # cloning policy, on everything gathered so far, as DAgger trains each policy on the aggregate)
-    # or "scratch" (the trainable layers drawn afresh from train.seed, the frozen stem kept: each
-    # policy trained the way behaviour cloning was, on the aggregate, when train is bc's)
-    fine_tune_from: str = "previous"
     backtrack_length: int = 10  # L, steps (1 s at 10 Hz)
     weight: str = "linear"
     takeover: str = "restart"
@@ -49,10 +45,9 @@ class DaggerConfig:
     sirius_weight: float = 0.2
     label_budget: tuple[int, ...] = ()  # bc: expert-labelled frames to add in iteration 1, 2, ...
     inference: str = "onnx"  # the learner's runtime while collecting (crowdpilot.policy.runtime)
-    interactive_share: float = 0.0  # least share of the training weight for the method's own data (0: plain merge)
-    # how the own data get that share: "weight" (their loss weights raised, every sample drawn
-    # equally) or "draw" (drawn that often, with replacement, their weights unchanged; see _draws)
-    share_by: str = "weight"
+    # least share of the training weight for the method's own data, their loss weights raised (every
+    # sample drawn equally); 0: plain merge
+    interactive_share: float = 0.0
     # weight with which the frames where the learner's meta-controller named mu* (the expert let it
     # drive on) teach it too, beside the disagreements (D_h); 0: D_h alone, Algorithm 2's rule. Taught
     # only its mistakes, at half the loss, the meta-controller got worse on the situations it was
@@ -76,15 +71,12 @@ class DaggerConfig:
                 "at least 1")
         require(self.seconds_per_iteration >= 0, "dagger.seconds_per_iteration", self.seconds_per_iteration,
                 "at least 0 (0: episodes_per_iteration episodes)")
-        require(self.fine_tune_from in FINE_TUNE_FROM, "dagger.fine_tune_from", self.fine_tune_from,
-                f"one of {', '.join(FINE_TUNE_FROM)}")
         require(self.backtrack_length >= 1, "dagger.backtrack_length", self.backtrack_length, "at least 1")
         require(len(self.scenarios) >= 1, "dagger.scenarios", self.scenarios, "name at least one scenario")
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
                 "within 0..1 (1 excluded)")
         require(0.0 <= self.meta_agreements <= 1.0, "dagger.meta_agreements", self.meta_agreements, "within 0..1")
-        require(self.share_by in SHARE_BY, "dagger.share_by", self.share_by, f"one of {', '.join(SHARE_BY)}")
         require(0.0 <= self.action_share < 1.0, "dagger.action_share", self.action_share, "within 0..1 (1 excluded)")
         require(self.inference in INFERENCE, "dagger.inference", self.inference, f"one of {', '.join(INFERENCE)}")
         require(self.sirius_steps >= 1, "dagger.sirius_steps", self.sirius_steps, "at least 1")

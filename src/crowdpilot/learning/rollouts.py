@@ -1,11 +1,10 @@
 """An iteration's rollouts: the learner drives, the expert watches (or a person intervenes), each
 episode recorded, labelled by its method and stored in seed order.
 
-Episode k of iteration i has seed ``cfg.seed + 1_000_000 * i + k`` (iteration 1's for every
-iteration with ``same_situations``) and scenario ``scenarios[k % n]``; episodes are keyed by
-(source, iteration, seed), so a resumed iteration drives only those it lacks. The episodes run as
-jobs on a :class:`~crowdpilot.drive.parallel.Backend` and are written in job order
-(``run_jobs``'s ordered mode), so the store is the same whichever backend drove them.
+Episode k of iteration i has seed ``cfg.seed + 1_000_000 * i + k`` and scenario ``scenarios[k % n]``;
+episodes are keyed by (source, iteration, seed), so a resumed iteration drives only those it lacks.
+The episodes run as jobs on a :class:`~crowdpilot.drive.parallel.Backend` and are written in job
+order (``run_jobs``'s ordered mode), so the store is the same whichever backend drove them.
 """
 
 from __future__ import annotations
@@ -95,8 +94,7 @@ def collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: in
     episode's meta.json) the episodes run here one after another, whatever ``backend`` says, and the
     scripted expert takes no part; a method that needs the expert's action on every step is refused.
 
-    Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` (iteration 1's for every iteration
-    with ``same_situations``) and scenario ``scenarios[k % n]``.
+    Episode k has seed ``cfg.seed + 1_000_000 * iteration + k`` and scenario ``scenarios[k % n]``.
     With a frame budget (bc's ``label_budget``, or ``seconds_per_iteration`` of driving) episodes are
     driven until those written in order meet the budget and the last is cut at it (the workers'
     episodes beyond it are stopped); which episodes and frames are kept depends on the seeds alone,
@@ -117,7 +115,7 @@ def _collect_iteration(store: EpisodeStore, checkpoint: str | Path, iteration: i
     source = method.source.value
     stored = {(m.get("source"), m.get("iteration"), m.get("seed")): m for m in map(store.meta, store.episode_ids())}
     scenarios = [Scenario.parse(s) for s in cfg.scenarios]
-    first_seed = seeds.iteration_episode(cfg.seed, 1 if cfg.same_situations else iteration, 0)
+    first_seed = seeds.iteration_episode(cfg.seed, iteration, 0)
     # a resumed iteration's stored episodes (a prefix in seed order: written in order) count first
     budget = FrameBudget.of(frame_budget(cfg, iteration, world), sum(
         m["n_frames"] for (src, it, seed), m in stored.items()

@@ -1,7 +1,7 @@
 """How much the method's own samples (its iterations' frames, beside the demonstrations) weigh in
-training: a least share of the loss weight (:func:`balanced`) or of the draws (:func:`draws`), a
-least share of each head's action loss (:func:`action_weighted`), or no meta-controller term
-(:func:`without_meta`, the D_h ablation). ``own`` is a per-sample mask in the samples' order."""
+training: a least share of the loss weight (:func:`balanced`), a least share of each head's action
+loss (:func:`action_weighted`), or no meta-controller term (:func:`without_meta`, the D_h ablation).
+``own`` is a per-sample mask in the samples' order."""
 
 from __future__ import annotations
 
@@ -34,25 +34,6 @@ def balanced(samples: CachedSamples, own: list[bool], share: float) -> CachedSam
     weight = samples.weight.clone()
     weight[mask] *= factor
     return dataclasses.replace(samples, weight=weight)
-
-
-def draws(own: list[bool], share: float) -> torch.Tensor | None:
-    """Per-sample draw rates (N,) that give the method's own samples at least ``share`` of an
-    epoch's draws (never fewer than their number would), or None when they already have it.
-
-    The same expected loss as :func:`balanced`'s, with far less variance at the demo's size: an
-    iteration's ~2,200 samples beside ~99,000 demonstration samples, raised to half the weight,
-    make each own sample weigh ~45 demonstration samples, and a fine-tuning of 10,240 draws sees
-    one in ten of them once; drawn at half the rate instead, each is seen about twice at its own
-    weight (the stratified sampling of Intervention Weighted Regression's balance).
-    """
-    mask = torch.tensor(own, dtype=torch.bool)
-    n_own = int(mask.sum())
-    if share <= 0 or n_own == 0 or n_own == len(own) or n_own / len(own) >= share:
-        return None
-    rate = torch.full((len(own),), (1 - share) / (len(own) - n_own), dtype=torch.float64)
-    rate[mask] = share / n_own
-    return rate
 
 
 def without_meta(samples: CachedSamples, own: list[bool]) -> CachedSamples:
