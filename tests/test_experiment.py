@@ -11,7 +11,7 @@ import pytest
 pytestmark = pytest.mark.xdist_group("test_experiment")
 
 TINY = """
-demo_episodes = 4
+demo_episodes = 2
 demo_scenarios = ["path_following", "crossing"]
 pedestrians = 2
 
@@ -27,6 +27,8 @@ flip = false
 
 [bc]
 epochs = 1
+samples_per_epoch = 128
+batch_size = 64
 
 [dagger]
 iterations = 2
@@ -36,6 +38,8 @@ scenarios = ["path_following", "crossing"]
 
 [dagger.train]
 epochs = 1
+samples_per_epoch = 128
+batch_size = 64
 
 [evaluation]
 attempts = 1
@@ -55,18 +59,21 @@ def _cli(*args):
 
 
 class _Result:
-    def __init__(self, returncode, stderr):
-        self.returncode, self.stderr = returncode, stderr
+    def __init__(self, returncode, stdout, stderr):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
 
 
 def _main(capsys, monkeypatch, *args):
-    """The CLI's ``main`` in this process (for quick failures), as a subprocess-like result."""
+    """The CLI's ``main`` in this process, as a subprocess-like result: for what a command prints and
+    writes (the demo itself, in ``tiny_run``, runs as ``python -m crowdpilot.cli``, its own process)."""
     from crowdpilot.cli import main
 
+    capsys.readouterr()  # only this command's output
     monkeypatch.setattr(sys, "argv", ["crowdpilot", *args])
     with pytest.raises(SystemExit) as exit_info:
         main()
-    return _Result(exit_info.value.code, capsys.readouterr().err)
+    out = capsys.readouterr()
+    return _Result(exit_info.value.code, out.out, out.err)
 
 
 def _one_line_error(res, *fragments):
@@ -160,21 +167,26 @@ def test_every_policy_meets_the_same_learner_frames_and_the_driving_policy_match
                 f"on {meta['mistakes']['policy-000'][i]}") in line, line
 
 
-def test_a_rerun_reuses_every_finished_stage(tiny_run):
+def test_a_rerun_reuses_every_finished_stage(tiny_run, capsys, monkeypatch):
     root, _ = tiny_run
     before = (root / "run" / "evaluation.json").read_text()
-    res = _cli("demo", str(root / "run"), "--config", str(root / "tiny.toml"))
+    res = _main(capsys, monkeypatch, "demo", str(root / "run"), "--config", str(root / "tiny.toml"))
     assert res.returncode == 0, res.stderr[-2000:]
     for stage in ("collect", "bc", "dagger", "evaluate"):
         assert f"{stage}: done before, reused" in res.stderr
     assert (root / "run" / "evaluation.json").read_text() == before
 
 
-def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, tmp_path):
+def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, tmp_path, capsys, monkeypatch):
+    from crowdpilot.learning.bc import new_policy
+    from crowdpilot.policy.checkpoint import save_checkpoint
+    from crowdpilot.policy.model import PolicyConfig
+
     root, _ = tiny_run
     other = tmp_path / "other.toml"
     other.write_text(TINY.replace("[bc]\nepochs = 1", "[bc]\nepochs = 2"))
-    _one_line_error(_cli("demo", str(root / "run"), "--config", str(other)), "run.json", "config.bc.epochs")
+    _one_line_error(_main(capsys, monkeypatch, "demo", str(root / "run"), "--config", str(other)), "run.json",
+                    "config.bc.epochs")
     # a copy of the run whose warm start is to be redone, with a checkpoint of another network in its place
     copy = tmp_path / "copy"
     shutil.copytree(root / "run", copy)
@@ -183,12 +195,9 @@ def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, 
         info["stages"].pop(stage)
     (copy / "run.json").write_text(json.dumps(info))
     shutil.copyfile(root / "run" / "bc.pt", copy / "keep.pt")
-    code = ("from crowdpilot.learning.bc import new_policy; from crowdpilot.policy.checkpoint import save_checkpoint;"
-            "from crowdpilot.policy.model import PolicyConfig;"
-            f"save_checkpoint({str(copy / 'bc.pt')!r}, new_policy(PolicyConfig(image_height=48, image_width=64, "
-            "crop_top=8, hidden=8)), None, training={'complete': False, 'epoch': 0})")
-    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
-    _one_line_error(_cli("demo", str(copy), "--config", str(root / "tiny.toml")), "bc.pt")
+    save_checkpoint(copy / "bc.pt", new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=8)),
+                    None, training={"complete": False, "epoch": 0})
+    _one_line_error(_main(capsys, monkeypatch, "demo", str(copy), "--config", str(root / "tiny.toml")), "bc.pt")
 
 
 def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp_path, capsys, monkeypatch):
@@ -314,7 +323,7 @@ def test_baselines_run_from_the_warm_start_and_join_the_report(tiny_run, tmp_pat
     _one_line_error(_cli("baselines", str(copy), "--methods", "gail"), "baselines='gail'")
 
 
-def test_validation_roads_are_held_out_layouts_of_the_training_regions(tiny_run, tmp_path):
+def test_validation_roads_are_held_out_layouts_of_the_training_regions(tiny_run, tmp_path, capsys, monkeypatch):
     """`crowdpilot evaluate RUN --roads validation` drives every policy and the expert there; a
     layout some recorded episode has is refused."""
     import dataclasses
@@ -334,7 +343,7 @@ def test_validation_roads_are_held_out_layouts_of_the_training_regions(tiny_run,
     check_validation_roads(store, run.cfg)
     copy = tmp_path / "run"
     shutil.copytree(root / "run", copy)
-    res = _cli("evaluate", str(copy), "--roads", "validation", "--workers", "1")
+    res = _main(capsys, monkeypatch, "evaluate", str(copy), "--roads", "validation", "--workers", "1")
     assert res.returncode == 0, res.stderr[-3000:]
     ev = json.loads((copy / "validation" / "evaluation.json").read_text())
     assert ev["roads"] == ["train-1"] and len(ev["attempts"]) == 3  # three policies, one attempt each
@@ -359,7 +368,7 @@ def test_the_test_roads_again_among_recorded_people(tiny_run, tmp_path, capsys, 
     assert not (copy / "crowds").exists()
     _one_line_error(_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--roads",
                           "validation"), "--recorded-crowd: the test roads only")
-    res = _cli("evaluate", str(copy), "--recorded-crowd", "zara01", "--workers", "1")
+    res = _main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--workers", "1")
     assert res.returncode == 0, res.stderr[-3000:]
     main = json.loads((copy / "evaluation.json").read_text())
     ev = json.loads((copy / "crowds" / "zara01" / "evaluation.json").read_text())
