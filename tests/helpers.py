@@ -79,3 +79,27 @@ def as_written_before_seals(root) -> None:
         if path.name == "meta.json":
             data["metrics"] = {"min_surface_distance_m": float("inf")}
         path.write_text(json.dumps(data, indent=1, sort_keys=True))
+
+
+class CliResult:
+    """What :func:`run_main` gives: a command's exit code and what it printed, as ``subprocess.run`` does."""
+
+    def __init__(self, returncode, stdout, stderr):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+def run_main(capsys, monkeypatch, *args) -> CliResult:
+    """``crowdpilot ARGS`` through the CLI's ``main`` in this process: the same code path as the
+    console script (its exit code and one-line errors) without a process's start-up (torch's import,
+    seconds). For what a command prints and writes; a test of the process itself (the entry point,
+    signals, the light install) starts one."""
+    import sys
+
+    from crowdpilot.cli import main
+
+    capsys.readouterr()  # only this command's output
+    monkeypatch.setattr(sys, "argv", ["crowdpilot", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    out = capsys.readouterr()
+    return CliResult(exit_info.value.code, out.out, out.err)

@@ -5,8 +5,9 @@ import subprocess
 import sys
 
 import numpy as np
-import torch
+from helpers import run_main
 
+from crowdpilot.data.store import EpisodeStore
 from crowdpilot.evaluation.closed_loop import evaluate
 from crowdpilot.policy.checkpoint import load_checkpoint
 from crowdpilot.policy.export import onnx_session
@@ -15,32 +16,39 @@ from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
 from crowdpilot.sim.world import WorldConfig
 
 
-def _cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "crowdpilot.cli", *args], capture_output=True, text=True, timeout=900,
-                          env=env)
-
-
 def _table_rows(stdout: str) -> list[tuple[str, ...]]:
     """The body rows of the table a command printed, cell by cell."""
     return [tuple(cell.strip() for cell in line.strip().strip("│").split("│"))
             for line in stdout.splitlines() if line.lstrip().startswith("│")]
 
 
-def test_behaviour_cloning_pipeline(tmp_path):
+def test_behaviour_cloning_pipeline(tmp_path, capsys, monkeypatch):
+    # the commands run in this process, one collection worker (the pools: tests/data/test_collect.py and
+    # tests/drive/test_parallel.py; the entry point as a process: tests/test_cli.py); torchrun below starts
+    # real processes
+    def cli(*args):
+        return run_main(capsys, monkeypatch, *args)
+
     store, ckpt, onnx = tmp_path / "demos", tmp_path / "bc.pt", tmp_path / "bc.onnx"
-    res = _cli("collect", "--out", str(store), "--episodes", "2", "--scenarios", "path_following,crossing",
-               "--width", "64", "--height", "48", "--pedestrians", "0")
+    res = cli("collect", "--out", str(store), "--episodes", "2", "--scenarios", "path_following,crossing",
+              "--width", "64", "--height", "48", "--pedestrians", "0", "--workers", "1")
     assert res.returncode == 0, res.stderr
-    res = _cli("train", str(store), "--out", str(ckpt), "--epochs", "1", "--weights", "none", "--freeze-until",
-               "layer3")
+    # an epoch of 256 samples (two batches) of the thousands cached: the command's whole path (verify,
+    # cache, train, write) at a fraction of the cost; nothing below depends on how well it drives
+    res = cli("train", str(store), "--out", str(ckpt), "--epochs", "1", "--samples-per-epoch", "256", "--weights",
+              "none", "--freeze-until", "layer3")
     assert res.returncode == 0, res.stderr
     assert "checkpoint written to" in res.stdout and "trains from scratch" in res.stderr
     model, payload = load_checkpoint(ckpt)
     assert (model.cfg.image_width, model.cfg.image_height, model.cfg.crop_top) == (64, 48, 8)  # a sixth cropped
     assert payload["training"]["complete"] and payload["dataset_fingerprint"]
-    # as many torch threads as this process has: the rounding, and so a 1-epoch policy's path, depends on it
-    threads = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
-    res = _cli("rollout", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1", env=threads)
+    # every frame's three cameras, each mirrored too, cached; an epoch drew 256 of them
+    demos = EpisodeStore.open(store)
+    frames = sum(demos.meta(e)["n_frames"] for e in demos.episode_ids())
+    assert payload["training"]["samples"] == 6 * frames and payload["training"]["config"]["samples_per_epoch"] == 256
+    assert f"{6 * frames} samples from 2 episodes" in res.stdout
+    # (in this process, so with as many torch threads as evaluate() below: a 1-epoch policy's path depends on them)
+    res = cli("rollout", str(ckpt), "--episodes", "1", "--scenarios", "crossing", "--splits", "test-1")
     assert res.returncode == 0, res.stderr
     # one row, for the one crossing episode in test-1, and it is what evaluate() gives for that episode
     [(split, scenario, success, outcomes, agreement)] = _table_rows(res.stdout)
@@ -50,7 +58,7 @@ def test_behaviour_cloning_pipeline(tmp_path):
     [expected] = evaluate(model, [Scenario.CROSSING], resolve_regions("test-1"), 1,
                           world=WorldConfig(scenario=ScenarioConfig(n_background=12))).values()
     assert expected["outcomes"] == {outcome: 1} and agreement == f"{expected['meta_agreement']:.2f}"
-    res = _cli("export", str(ckpt), "--out", str(onnx))
+    res = cli("export", str(ckpt), "--out", str(onnx))
     assert res.returncode == 0, res.stderr
     diff = float(res.stdout.split("largest difference from PyTorch")[1].split()[0])
     assert diff < 1e-4
@@ -62,7 +70,8 @@ def test_behaviour_cloning_pipeline(tmp_path):
     torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
     res = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29518", "-m", "crowdpilot.cli",
                           "train", str(store), "--out", str(motion), "--epochs", "1", "--weights", "none",
-                          "--freeze-until", "layer3", "--motion-gap", "2", "--no-side-cameras", "--no-flip"],
+                          "--samples-per-epoch", "128", "--freeze-until", "layer3", "--motion-gap", "2",
+                          "--no-side-cameras", "--no-flip"],
                          capture_output=True, text=True,
                          timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert res.returncode == 0, res.stderr[-3000:]
@@ -72,52 +81,54 @@ def test_behaviour_cloning_pipeline(tmp_path):
     # (a motion policy driven and exported: tests/policy/test_motion.py, without the CLI's start-ups)
 
 
-def test_training_refuses_an_empty_store_and_a_foreign_checkpoint(tmp_path):
-    from crowdpilot.data.store import EpisodeStore
-
+def test_training_refuses_an_empty_store_and_a_foreign_checkpoint(tmp_path, capsys, monkeypatch):
     EpisodeStore.create(tmp_path / "empty", 64, 48)
-    res = _cli("train", str(tmp_path / "empty"), "--out", str(tmp_path / "x.pt"))
+    res = run_main(capsys, monkeypatch, "train", str(tmp_path / "empty"), "--out", str(tmp_path / "x.pt"))
     assert res.returncode == 2 and "holds no episodes" in res.stderr
     (tmp_path / "junk.pt").write_bytes(b"junk")
-    res = _cli("rollout", str(tmp_path / "junk.pt"))
+    res = run_main(capsys, monkeypatch, "rollout", str(tmp_path / "junk.pt"))
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "not a crowdpilot checkpoint" in res.stderr
 
 
-def test_pretrain_writes_a_stem_that_train_loads(tmp_path):
+def test_pretrain_writes_a_stem_that_train_loads(tmp_path, capsys, monkeypatch):
     import json
 
+    def cli(*args):
+        return run_main(capsys, monkeypatch, *args)
+
     out = tmp_path / "stem.pth"
-    res = _cli("pretrain", str(out), "--episodes", "2", "--every", "40", "--steps", "3", "--width", "32",
+    res = cli("pretrain", str(out), "--episodes", "2", "--every", "40", "--steps", "3", "--width", "32",
                "--height", "24", "--crop-top", "4", "--freeze-until", "layer1", "--pedestrians", "2", "--workers", "1")
     assert res.returncode == 0, res.stderr
     assert f"weights written to {out}" in res.stdout and "none held out" in res.stdout
     record = json.loads((tmp_path / "stem.pth.json").read_text())
     assert record["stages"] == "layer1" and record["image"] == [24, 32] and record["config"]["steps"] == 3
-    res = _cli("pretrain", str(out), "--episodes", "0")
+    res = cli("pretrain", str(out), "--episodes", "0")
     assert res.returncode != 0 and "pretrain.episodes" in res.stderr and "Traceback" not in res.stderr
     for flag, value, culprit in (("--freeze-until", "none", "policy.freeze_until"),
                                  ("--freeze-until", "layer9", "policy.freeze_until='layer9'"),
                                  ("--backbone", "resnet9000", "policy.backbone='resnet9000'")):
-        res = _cli("pretrain", str(tmp_path / "bad.pth"), flag, value)
+        res = cli("pretrain", str(tmp_path / "bad.pth"), flag, value)
         assert res.returncode == 2 and culprit in res.stderr and "Traceback" not in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
 
 
-def test_training_verifies_the_store_and_refuses_a_corrupt_episode(tmp_path):
+def test_training_verifies_the_store_and_refuses_a_corrupt_episode(tmp_path, capsys, monkeypatch):
     from helpers import flip_byte, small_store
 
-    from crowdpilot.data.store import EpisodeStore
+    def cli(*args):
+        return run_main(capsys, monkeypatch, *args)
 
     store = small_store(tmp_path / "s")
     ckpt = tmp_path / "p.pt"
-    res = _cli("train", str(store.root), "--out", str(ckpt), "--epochs", "1", "--samples-per-epoch", "0")
+    res = cli("train", str(store.root), "--out", str(ckpt), "--epochs", "1", "--samples-per-epoch", "0")
     assert res.returncode == 0, res.stderr
     # the checkpoint names the data it was trained on, which was verified
     assert load_checkpoint(ckpt)[1]["dataset_fingerprint"] == EpisodeStore.open(store.root).fingerprint()
     for name in ("frames.parquet", "left.mp4"):  # a flipped byte in a table, then in a video
         damaged = small_store(tmp_path / name)
         flip_byte(damaged.episodes_dir / "ep-000001" / name)
-        res = _cli("train", str(damaged.root), "--out", str(tmp_path / f"{name}.pt"), "--epochs", "1")
+        res = cli("train", str(damaged.root), "--out", str(tmp_path / f"{name}.pt"), "--epochs", "1")
         assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
         line = res.stderr.strip().splitlines()[-1]
         assert line.startswith("error: ") and f"ep-000001/{name}: contents changed" in line

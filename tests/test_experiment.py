@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+from helpers import run_main
 
 # module-scoped fixtures: this module's tests share one worker (pyproject: --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("test_experiment")
@@ -58,24 +59,6 @@ def _cli(*args):
                           timeout=900)
 
 
-class _Result:
-    def __init__(self, returncode, stdout, stderr):
-        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
-
-
-def _main(capsys, monkeypatch, *args):
-    """The CLI's ``main`` in this process, as a subprocess-like result: for what a command prints and
-    writes (the demo itself, in ``tiny_run``, runs as ``python -m crowdpilot.cli``, its own process)."""
-    from crowdpilot.cli import main
-
-    capsys.readouterr()  # only this command's output
-    monkeypatch.setattr(sys, "argv", ["crowdpilot", *args])
-    with pytest.raises(SystemExit) as exit_info:
-        main()
-    out = capsys.readouterr()
-    return _Result(exit_info.value.code, out.out, out.err)
-
-
 def _one_line_error(res, *fragments):
     """Exit 2 and one error line (after whatever progress was logged), naming every fragment."""
     assert res.returncode == 2, res.stderr
@@ -89,7 +72,8 @@ def _one_line_error(res, *fragments):
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("demo")
     (root / "tiny.toml").write_text(TINY)
-    # one worker: the stages run in this process (the pools are tested on their own), a quarter less CPU
+    # the demo as the console script runs it, in its own process (the commands after it run in this one);
+    # one worker: the stages run in that process (the pools are tested on their own), a quarter less CPU
     res = _cli("demo", str(root / "run"), "--config", str(root / "tiny.toml"), "--workers", "1")
     assert res.returncode == 0, res.stderr[-3000:]
     return root, res
@@ -170,7 +154,7 @@ def test_every_policy_meets_the_same_learner_frames_and_the_driving_policy_match
 def test_a_rerun_reuses_every_finished_stage(tiny_run, capsys, monkeypatch):
     root, _ = tiny_run
     before = (root / "run" / "evaluation.json").read_text()
-    res = _main(capsys, monkeypatch, "demo", str(root / "run"), "--config", str(root / "tiny.toml"))
+    res = run_main(capsys, monkeypatch, "demo", str(root / "run"), "--config", str(root / "tiny.toml"))
     assert res.returncode == 0, res.stderr[-2000:]
     for stage in ("collect", "bc", "dagger", "evaluate"):
         assert f"{stage}: done before, reused" in res.stderr
@@ -185,7 +169,7 @@ def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, 
     root, _ = tiny_run
     other = tmp_path / "other.toml"
     other.write_text(TINY.replace("[bc]\nepochs = 1", "[bc]\nepochs = 2"))
-    _one_line_error(_main(capsys, monkeypatch, "demo", str(root / "run"), "--config", str(other)), "run.json",
+    _one_line_error(run_main(capsys, monkeypatch, "demo", str(root / "run"), "--config", str(other)), "run.json",
                     "config.bc.epochs")
     # a copy of the run whose warm start is to be redone, with a checkpoint of another network in its place
     copy = tmp_path / "copy"
@@ -197,7 +181,7 @@ def test_a_run_refuses_another_configuration_and_a_foreign_checkpoint(tiny_run, 
     shutil.copyfile(root / "run" / "bc.pt", copy / "keep.pt")
     save_checkpoint(copy / "bc.pt", new_policy(PolicyConfig(image_height=48, image_width=64, crop_top=8, hidden=8)),
                     None, training={"complete": False, "epoch": 0})
-    _one_line_error(_main(capsys, monkeypatch, "demo", str(copy), "--config", str(root / "tiny.toml")), "bc.pt")
+    _one_line_error(run_main(capsys, monkeypatch, "demo", str(copy), "--config", str(root / "tiny.toml")), "bc.pt")
 
 
 def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp_path, capsys, monkeypatch):
@@ -208,7 +192,7 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     assert world["regions"]["train-1"]["randomize"]["colour"] == 0.3 and world["regions"]["test-1"]["split"] == "test"
 
     def resume(run):
-        return _main(capsys, monkeypatch, "demo", str(run), "--config", str(root / "tiny.toml"))
+        return run_main(capsys, monkeypatch, "demo", str(run), "--config", str(root / "tiny.toml"))
 
     def copy_with(name, edit):
         copy = tmp_path / name
@@ -283,14 +267,14 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
 ])
 def test_a_bad_config_is_a_one_line_error_naming_it(tmp_path, capsys, monkeypatch, toml, fragments):
     (tmp_path / "x.toml").write_text(toml)
-    res = _main(capsys, monkeypatch, "demo", str(tmp_path / "run"), "--config", str(tmp_path / "x.toml"))
+    res = run_main(capsys, monkeypatch, "demo", str(tmp_path / "run"), "--config", str(tmp_path / "x.toml"))
     _one_line_error(res, *fragments)
     assert not (tmp_path / "run").exists()  # nothing was started
 
 
 def test_missing_or_damaged_run_directories_are_named(tmp_path, capsys, monkeypatch):
     def cli(*args):
-        return _main(capsys, monkeypatch, *args)
+        return run_main(capsys, monkeypatch, *args)
 
     _one_line_error(cli("report", str(tmp_path / "nothing")), "nothing", "run.json")
     _one_line_error(cli("evaluate", str(tmp_path / "nothing")), "nothing", "run.json")
@@ -343,7 +327,7 @@ def test_validation_roads_are_held_out_layouts_of_the_training_regions(tiny_run,
     check_validation_roads(store, run.cfg)
     copy = tmp_path / "run"
     shutil.copytree(root / "run", copy)
-    res = _main(capsys, monkeypatch, "evaluate", str(copy), "--roads", "validation", "--workers", "1")
+    res = run_main(capsys, monkeypatch, "evaluate", str(copy), "--roads", "validation", "--workers", "1")
     assert res.returncode == 0, res.stderr[-3000:]
     ev = json.loads((copy / "validation" / "evaluation.json").read_text())
     assert ev["roads"] == ["train-1"] and len(ev["attempts"]) == 3  # three policies, one attempt each
@@ -363,12 +347,12 @@ def test_the_test_roads_again_among_recorded_people(tiny_run, tmp_path, capsys, 
     root, _ = tiny_run
     copy = tmp_path / "run"
     shutil.copytree(root / "run", copy)
-    _one_line_error(_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "nowhere"),
+    _one_line_error(run_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "nowhere"),
                     "recorded crowd 'nowhere': neither a shipped recording")
     assert not (copy / "crowds").exists()
-    _one_line_error(_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--roads",
+    _one_line_error(run_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--roads",
                           "validation"), "--recorded-crowd: the test roads only")
-    res = _main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--workers", "1")
+    res = run_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--workers", "1")
     assert res.returncode == 0, res.stderr[-3000:]
     main = json.loads((copy / "evaluation.json").read_text())
     ev = json.loads((copy / "crowds" / "zara01" / "evaluation.json").read_text())
