@@ -101,9 +101,11 @@ def test_dagger_iterations_write_checkpoints_stats_and_resume(tmp_path):
     model = new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=32))
     augment = AugmentConfig(side_cameras=False, flip=False)
     train_bc(model, cache_samples(store, store.episode_ids(), model, augment), tmp_path / "bc.pt",
-             TrainConfig(epochs=1))
+             TrainConfig(epochs=1, samples_per_epoch=128))
+    # a batch an epoch, and the learner on PyTorch (an ONNX export is seconds a policy; the learner on
+    # ONNX Runtime: test_methods.py and the demo in test_experiment.py)
     cfg = DaggerConfig(iterations=2, episodes_per_iteration=2, scenarios=("path_following", "crossing"),
-                       regions=("train-1",), train=TrainConfig(epochs=1))
+                       regions=("train-1",), train=TrainConfig(epochs=1, samples_per_epoch=128), inference="torch")
     stats = run_dagger(store, tmp_path / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
                        backend=Backend(kind="serial"))
     assert [s["iteration"] for s in stats] == [1, 2]
@@ -126,38 +128,43 @@ def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_
     import textwrap
     import time
 
+    from crowdpilot.data.collect import collect_expert
+    from crowdpilot.learning.augment import AugmentConfig
+    from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+    from crowdpilot.learning.dataset import cache_samples
+    from crowdpilot.policy.model import PolicyConfig
+    from crowdpilot.sim.scenarios import Scenario
+
+    # the warm start here; only the DAgger run, the one killed, in a process of its own
+    world = WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=12.0)
+    augment = AugmentConfig(side_cameras=False, flip=False)
+    store = EpisodeStore.create(tmp_path / "s", 32, 24)
+    collect_expert(store, [Scenario.PATH_FOLLOWING], ["train-1"], 1, world=world)
+    model = new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=32))
+    train_bc(model, cache_samples(store, store.episode_ids(), model, augment), tmp_path / "bc.pt",
+             TrainConfig(epochs=1, samples_per_epoch=128))
+    # a batch an epoch, the learner on PyTorch (no ONNX export, seconds a policy, in either run)
     script = textwrap.dedent(f"""
-        import sys
-        from crowdpilot.data.collect import collect_expert
         from crowdpilot.data.store import EpisodeStore
         from crowdpilot.drive.parallel import Backend
         from crowdpilot.learning.augment import AugmentConfig
-        from crowdpilot.learning.bc import TrainConfig, new_policy, train_bc
+        from crowdpilot.learning.bc import TrainConfig
         from crowdpilot.learning.dagger import run_dagger
         from crowdpilot.learning.dagger_config import DaggerConfig
-        from crowdpilot.learning.dataset import cache_samples
-        from crowdpilot.policy.model import PolicyConfig
-        from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
+        from crowdpilot.sim.scenarios import ScenarioConfig
         from crowdpilot.sim.world import WorldConfig
 
         root = {str(tmp_path)!r}
         world = WorldConfig(scenario=ScenarioConfig(n_background=0), time_limit_s=12.0)
         augment = AugmentConfig(side_cameras=False, flip=False)
-        store = EpisodeStore.create(root + "/s", 32, 24)
-        if sys.argv[1] == "prepare":
-            collect_expert(store, [Scenario.PATH_FOLLOWING], ["train-1"], 1, world=world)
-            model = new_policy(PolicyConfig(image_height=24, image_width=32, crop_top=4, hidden=32))
-            train_bc(model, cache_samples(store, store.episode_ids(), model, augment), root + "/bc.pt",
-                     TrainConfig(epochs=1))
-        else:
-            cfg = DaggerConfig(iterations=2, episodes_per_iteration=2, scenarios=("path_following", "crossing"),
-                               regions=("train-1",), train=TrainConfig(epochs=1))
-            run_dagger(store, root + "/bc.pt", root + "/run", cfg, world, augment, log=lambda _: None,
-                       backend=Backend(kind="serial"))
+        cfg = DaggerConfig(iterations=2, episodes_per_iteration=2, scenarios=("path_following", "crossing"),
+                           regions=("train-1",), train=TrainConfig(epochs=1, samples_per_epoch=128),
+                           inference="torch")
+        run_dagger(EpisodeStore.open(root + "/s"), root + "/bc.pt", root + "/run", cfg, world, augment,
+                   log=lambda _: None, backend=Backend(kind="serial"))
         """)
     run = [sys.executable, "-c", script]
-    assert subprocess.run([*run, "prepare"], capture_output=True, timeout=300).returncode == 0
-    proc = subprocess.Popen([*run, "dagger"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(run, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     episodes_dir = tmp_path / "s" / "episodes"
     deadline = time.monotonic() + 240
     try:
@@ -171,7 +178,7 @@ def test_dagger_killed_mid_run_resumes_without_losing_or_duplicating_frames(tmp_
         proc.kill()
     assert proc.returncode == -signal.SIGKILL
     assert not (tmp_path / "run" / "policy-002.pt").exists()
-    assert subprocess.run([*run, "dagger"], capture_output=True, timeout=300).returncode == 0
+    assert subprocess.run(run, capture_output=True, timeout=300).returncode == 0
     store = EpisodeStore.open(tmp_path / "s")
     metas = [store.verify(e) for e in store.episode_ids()]
     keys = [(m["source"], m.get("iteration"), m["seed"]) for m in metas]
