@@ -1,9 +1,7 @@
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
+from helpers import run_main
 
 from crowdpilot.data.store import EpisodeStore, Frame
 from crowdpilot.errors import CheckpointError
@@ -117,15 +115,18 @@ def test_a_policy_for_other_images_is_refused(tmp_path):
         meta_confusion(model, store)
 
 
-def test_cli_prints_the_table(tmp_path):
+def test_cli_prints_the_table(tmp_path, capsys, monkeypatch):
     store = _store(tmp_path)
     ckpt = tmp_path / "p.pt"
     save_checkpoint(ckpt, _always_naming(SubTask.CONFRONTING))
-    res = subprocess.run([sys.executable, "-m", "crowdpilot.cli", "confusion", str(ckpt), str(store.root),
-                          "--threads", "1"], capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    learner = next(line for line in res.stdout.splitlines() if "learner" in line)
-    assert "7/7 (7)" in learner  # confronting named on all 7 of the learner's confronting frames
-    bad = subprocess.run([sys.executable, "-m", "crowdpilot.cli", "confusion", str(ckpt), str(tmp_path / "nowhere")],
-                         capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
+    threads = torch.get_num_threads()
+    try:  # the command in this process, which it sets to --threads torch threads
+        res = run_main(capsys, monkeypatch, "confusion", str(ckpt), str(store.root), "--threads", "1")
+        assert res.returncode == 0, res.stderr
+        assert torch.get_num_threads() == 1
+        learner = next(line for line in res.stdout.splitlines() if "learner" in line)
+        assert "7/7 (7)" in learner  # confronting named on all 7 of the learner's confronting frames
+        bad = run_main(capsys, monkeypatch, "confusion", str(ckpt), str(tmp_path / "nowhere"))
+        assert bad.returncode == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
+    finally:
+        torch.set_num_threads(threads)
