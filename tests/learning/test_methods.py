@@ -11,6 +11,7 @@ from crowdpilot.errors import ConfigError
 from crowdpilot.expert import ScriptedExpert
 from crowdpilot.labels import Driver, Source, SubTask
 from crowdpilot.learning.aggregate import episode_counts
+from crowdpilot.learning.bc import TrainConfig
 from crowdpilot.learning.dagger_config import DaggerConfig
 from crowdpilot.learning.methods import METHODS, DownWeighting, MethodSettings, get_method, meta_mask
 from crowdpilot.learning.rollouts import EpisodeRecorder
@@ -23,6 +24,11 @@ from crowdpilot.sim.world import WorldConfig
 pytestmark = pytest.mark.xdist_group("learning.test_methods")
 
 RIG = CameraRig(width=32, height=24)
+# the runs below from the warm start train a batch an iteration, and their learner drives on PyTorch: an
+# ONNX export is seconds a policy, and none of them asserts anything of the runtime (the learner on ONNX
+# Runtime, serially and in worker processes: the two collection tests that drive the warm start's own
+# export; a whole DAgger run on it: the demo in test_experiment.py)
+ONE_BATCH = TrainConfig(epochs=1, samples_per_epoch=128)
 
 
 def _env(region, time_limit_s=None):
@@ -139,7 +145,6 @@ def warm_start(tmp_path_factory):
 @pytest.mark.parametrize("name", list(METHODS))
 def test_every_method_runs_one_short_iteration_end_to_end(name, warm_start, tmp_path):
     from crowdpilot.learning.aggregate import training_episodes
-    from crowdpilot.learning.bc import TrainConfig
     from crowdpilot.learning.dagger import run_dagger
 
     root, world, augment = warm_start
@@ -147,7 +152,7 @@ def test_every_method_runs_one_short_iteration_end_to_end(name, warm_start, tmp_
     store = EpisodeStore.open(tmp_path / "s")
     demos = set(store.episode_ids())
     cfg = DaggerConfig(method=name, iterations=1, episodes_per_iteration=1, scenarios=("crossing",),
-                       regions=("train-1",), label_budget=(37,), train=TrainConfig(epochs=1))
+                       regions=("train-1",), label_budget=(37,), train=ONE_BATCH, inference="torch")
     stats = run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
                        backend=Backend(kind="serial"))
     assert (tmp_path / "run" / "policy-001.pt").exists()
@@ -267,7 +272,6 @@ def test_each_iteration_fine_tunes_the_last_policy(warm_start, tmp_path, monkeyp
     import torch
 
     from crowdpilot.learning import dagger
-    from crowdpilot.learning.bc import TrainConfig
     from crowdpilot.policy.checkpoint import load_checkpoint
 
     root, world, augment = warm_start
@@ -281,7 +285,7 @@ def test_each_iteration_fine_tunes_the_last_policy(warm_start, tmp_path, monkeyp
 
     monkeypatch.setattr(dagger, "train_bc", recording)
     cfg = DaggerConfig(iterations=2, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
-                       train=TrainConfig(epochs=1))
+                       train=ONE_BATCH, inference="torch")
     dagger.run_dagger(EpisodeStore.open(tmp_path / "s"), root / "bc.pt", tmp_path / "run", cfg, world, augment,
                       log=lambda _: None, backend=Backend(kind="serial"))
     policies = [load_checkpoint(tmp_path / "run" / f"policy-00{i}.pt")[0].state_dict() for i in range(2)]
@@ -302,7 +306,6 @@ def test_the_iterations_share_is_given_by_their_loss_weight(warm_start, tmp_path
 
     from crowdpilot.learning import dagger
     from crowdpilot.learning.aggregate import training_episodes
-    from crowdpilot.learning.bc import TrainConfig
 
     root, world, augment = warm_start
     shutil.copytree(root / "s", tmp_path / "s")
@@ -315,7 +318,7 @@ def test_the_iterations_share_is_given_by_their_loss_weight(warm_start, tmp_path
 
     monkeypatch.setattr(dagger, "train_bc", recording)
     cfg = DaggerConfig(iterations=1, episodes_per_iteration=1, scenarios=("crossing",), regions=("train-1",),
-                       interactive_share=0.5, train=TrainConfig(epochs=1, samples_per_epoch=256))
+                       interactive_share=0.5, train=TrainConfig(epochs=1, samples_per_epoch=256), inference="torch")
     store, cache = EpisodeStore.open(tmp_path / "s"), {}
     dagger.run_dagger(store, root / "bc.pt", tmp_path / "run", cfg, world, augment, log=lambda _: None,
                       cache=cache, backend=Backend(kind="serial"))
