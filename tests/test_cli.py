@@ -45,7 +45,7 @@ def test_regions_lists_both_splits():
     assert "train-1" in res.stdout and "test-4" in res.stdout
 
 
-def test_export_refuses_to_overwrite_its_checkpoint_or_a_folder(tmp_path):
+def test_export_refuses_to_overwrite_its_checkpoint_or_a_folder(tmp_path, monkeypatch, capsys):
     from crowdpilot.policy.checkpoint import save_checkpoint
     from crowdpilot.policy.model import HierarchicalPolicy, PolicyConfig
 
@@ -57,9 +57,10 @@ def test_export_refuses_to_overwrite_its_checkpoint_or_a_folder(tmp_path):
     for out, message in ((ckpt, f"error: --out {ckpt}: is the input {ckpt} itself"),
                          (tmp_path / "link.pt", "itself; write to another file"),
                          (tmp_path / "folder", f"error: --out {tmp_path / 'folder'}: is a folder")):
-        res = _cli("export", str(ckpt), "--out", str(out))
-        assert res.returncode == 2 and message in res.stderr, res.stderr
-        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+        # in this process (a torch start-up a refusal; the exit status of a process: the tests above)
+        code, stderr = _main(monkeypatch, capsys, "export", str(ckpt), "--out", str(out))
+        assert code == 2 and message in stderr, stderr
+        assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr
     assert ckpt.read_bytes() == before and list((tmp_path / "folder").iterdir()) == []
 
 
