@@ -98,7 +98,7 @@ def test_pretrain_writes_a_stem_that_train_loads(tmp_path, capsys, monkeypatch):
 
     out = tmp_path / "stem.pth"
     res = cli("pretrain", str(out), "--episodes", "2", "--every", "40", "--steps", "3", "--width", "32",
-               "--height", "24", "--crop-top", "4", "--freeze-until", "layer1", "--pedestrians", "2", "--workers", "1")
+              "--height", "24", "--crop-top", "4", "--freeze-until", "layer1", "--pedestrians", "2", "--workers", "1")
     assert res.returncode == 0, res.stderr
     assert f"weights written to {out}" in res.stdout and "none held out" in res.stdout
     record = json.loads((tmp_path / "stem.pth.json").read_text())
