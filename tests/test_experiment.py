@@ -351,7 +351,7 @@ def test_the_test_roads_again_among_recorded_people(tiny_run, tmp_path, capsys, 
                     "recorded crowd 'nowhere': neither a shipped recording")
     assert not (copy / "crowds").exists()
     _one_line_error(run_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--roads",
-                          "validation"), "--recorded-crowd: the test roads only")
+                             "validation"), "--recorded-crowd: the test roads only")
     res = run_main(capsys, monkeypatch, "evaluate", str(copy), "--recorded-crowd", "zara01", "--workers", "1")
     assert res.returncode == 0, res.stderr[-3000:]
     main = json.loads((copy / "evaluation.json").read_text())
