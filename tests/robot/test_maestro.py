@@ -211,5 +211,9 @@ def test_a_maestro_that_stops_answering_trips_the_watchdog_and_gets_neutral():
     assert trip.neutral_s - lost <= 0.05 + 0.05 + 0.01  # a command's poll goes out within 50 ms; 50 ms to answer
     targets = line.maestro_targets()
     assert [(ch, q) for _, ch, q in targets[-2:]] == [(1, NEUTRAL_Q), (0, NEUTRAL_Q)]
-    assert all(q == NEUTRAL_Q for t, _, q in targets if t > trip.neutral_s)
+    # in wire order nothing but neutral follows the trip's neutral pair (arrival times lag sending
+    # under load, so a command sent before the trip may be read after neutral_s)
+    k = next(i for i in range(len(targets) - 1) if targets[i][0] >= trip.neutral_s
+             and [(ch, q) for _, ch, q in targets[i:i + 2]] == [(1, NEUTRAL_Q), (0, NEUTRAL_Q)])
+    assert all(q == NEUTRAL_Q for _, _, q in targets[k:])
     assert line.data().count(0xA1) >= 4  # one Get Errors a command while one is not outstanding
