@@ -52,10 +52,16 @@ class FakeMaestro:
             if not cmd:
                 return
             if cmd[0] == 0x84:
-                ch, lo, hi = self._take(3)
+                data = self._take(3)
+                if len(data) < 3:  # closed mid-command
+                    return
+                ch, lo, hi = data
                 self.targets[ch] = lo | hi << 7
             elif cmd[0] == 0x90:
-                (ch,) = self._take(1)
+                data = self._take(1)
+                if not data:
+                    return
+                ch = data[0]
                 q = self.targets.get(ch, 0)
                 os.write(self.master, bytes((q & 0xFF, q >> 8)))
             elif cmd[0] == 0xA1:
@@ -211,9 +217,11 @@ def test_a_maestro_that_stops_answering_trips_the_watchdog_and_gets_neutral():
     assert trip.neutral_s - lost <= 0.05 + 0.05 + 0.01  # a command's poll goes out within 50 ms; 50 ms to answer
     targets = line.maestro_targets()
     assert [(ch, q) for _, ch, q in targets[-2:]] == [(1, NEUTRAL_Q), (0, NEUTRAL_Q)]
-    # in wire order nothing but neutral follows the trip's neutral pair (arrival times lag sending
-    # under load, so a command sent before the trip may be read after neutral_s)
-    k = next(i for i in range(len(targets) - 1) if targets[i][0] >= trip.neutral_s
-             and [(ch, q) for _, ch, q in targets[i:i + 2]] == [(1, NEUTRAL_Q), (0, NEUTRAL_Q)])
+    # the commands before the trip steer 20 degrees, so the first neutral pair on the wire is the trip's:
+    # it arrives after the trip was found (neutral_s is stamped once the write returned, which the far
+    # end may beat), and in wire order nothing but neutral follows it
+    k = next(i for i in range(len(targets) - 1)
+             if [(ch, q) for _, ch, q in targets[i:i + 2]] == [(1, NEUTRAL_Q), (0, NEUTRAL_Q)])
+    assert targets[k][0] >= trip.found_s
     assert all(q == NEUTRAL_Q for _, _, q in targets[k:])
     assert line.data().count(0xA1) >= 4  # one Get Errors a command while one is not outstanding
