@@ -7,6 +7,7 @@ import sys
 import numpy as np
 from helpers import run_main
 
+from crowdpilot import seeds
 from crowdpilot.data.store import EpisodeStore
 from crowdpilot.evaluation.closed_loop import evaluate
 from crowdpilot.policy.checkpoint import load_checkpoint
@@ -103,6 +104,18 @@ def test_pretrain_writes_a_stem_that_train_loads(tmp_path, capsys, monkeypatch):
     assert f"weights written to {out}" in res.stdout and "none held out" in res.stdout
     record = json.loads((tmp_path / "stem.pth.json").read_text())
     assert record["stages"] == "layer1" and record["image"] == [24, 32] and record["config"]["steps"] == 3
+    # the trunk above that stem, on the episodes' privileged targets: what a policy frozen to layer4 loads
+    trunk = tmp_path / "trunk.pth"
+    res = cli("pretrain", str(trunk), "--trunk", "--stem", str(out), "--episodes", "2", "--every", "40", "--steps",
+              "2", "--width", "32", "--height", "24", "--crop-top", "4", "--freeze-until", "layer1", "--pedestrians",
+              "2", "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    assert 'freeze_until = "layer4"' in res.stdout and "none held out" in res.stdout
+    record = json.loads((tmp_path / "trunk.pth.json").read_text())
+    assert record["trunk"] == ["layer2", "layer3", "layer4"] and record["stem_weights"] == str(out)
+    assert record["config"]["seed"] == seeds.PERCEPTION and record["image"] == [24, 32]
+    res = cli("pretrain", str(tmp_path / "bad.pth"), "--trunk", "--freeze-until", "layer4")
+    assert res.returncode == 2 and "--trunk needs stages above the stem" in res.stderr, res.stderr
     res = cli("pretrain", str(out), "--episodes", "0")
     assert res.returncode != 0 and "pretrain.episodes" in res.stderr and "Traceback" not in res.stderr
     for flag, value, culprit in (("--freeze-until", "none", "policy.freeze_until"),

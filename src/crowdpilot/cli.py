@@ -16,7 +16,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from crowdpilot import seeds
-from crowdpilot.errors import CrowdpilotError, ExpertStopped, StoreError
+from crowdpilot.errors import ConfigError, CrowdpilotError, ExpertStopped, StoreError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Teach a small robot car to drive among pedestrians by imitation.")
@@ -46,6 +46,9 @@ def _defaults() -> Any:
 
     return ExperimentConfig()
 
+
+# the last stage of the shipped campus stem (part segmentation), below the trunk pretrained on it
+STEM_STAGE = "layer2"
 
 def _or_default(value: Any, default: Callable[[Any], Any]) -> Any:
     """``value``, or ``default(the experiment's config)`` when the option was left out (None)."""
@@ -631,50 +634,88 @@ def confusion(
 @app.command()
 def pretrain(
     out: Path = typer.Argument(..., help="weights file to write (.pth; its record goes to OUT.pth.json)"),
-    episodes: int = typer.Option(None, help="expert episodes in the training regions (default: PretrainConfig's)"),
-    every: int = typer.Option(None, help="keep every n-th frame of an episode, its three cameras (default: "
-                              "PretrainConfig's)"),
-    steps: int = typer.Option(None, help="optimiser steps (default: PretrainConfig's)"),
+    trunk: bool = typer.Option(False, "--trunk", help="pretrain the stages above the stem on the episodes' "
+                               "privileged targets (where the path and the people are), on the --stem weights; "
+                               "without it, the stem on part segmentation"),
+    stem: str = typer.Option("campus", help="with --trunk: the stem's weights below the trunk (\"campus\": the "
+                             "shipped one, or a .pth file)"),
+    episodes: int = typer.Option(None, help="expert episodes in the training regions (default: PretrainConfig's, "
+                                 "with --trunk PerceptionConfig's)"),
+    every: int = typer.Option(None, help="keep every n-th frame of an episode, its three cameras (default: the "
+                              "config's)"),
+    steps: int = typer.Option(None, help="optimiser steps (default: the config's)"),
     width: Width = None,
     height: Height = None,
     crop_top: int = typer.Option(None, help="rows cropped off the top, as the policy does (default: the "
                                  "experiment's)"),
     backbone: str = typer.Option(None, help="any torchvision classification model by name (default: the "
                                  "experiment's)"),
-    freeze_until: str = typer.Option(None, help="the last stage to pretrain, the policy's frozen stem (default: "
-                                     "the experiment's)"),
+    freeze_until: str = typer.Option(STEM_STAGE, help="the stem's last stage: what part segmentation pretrains, "
+                                     "and what the trunk (the stages above it) sits on with --trunk"),
     pedestrians: Pedestrians = None,
-    seed: int = typer.Option(seeds.PRETRAIN, help="seed of the first episode; episode k uses seed + k"),
+    seed: int = typer.Option(None, help="seed of the first episode; episode k uses seed + k (default: "
+                             f"{seeds.PRETRAIN}, with --trunk {seeds.PERCEPTION})"),
     workers: Workers = 0,
     ray: Ray = None,
 ) -> None:
-    """Pretrain the policy's frozen stem on the campus's part segmentation (the stand-in for
-    ImageNet weights); use the file as [policy] weights."""
+    """Pretrain the policy's backbone on the simulated campus (the stand-in for ImageNet weights):
+    the stem on part segmentation, or with --trunk the stages above it on where the path and the
+    people are; use the file as [policy] weights."""
     import dataclasses
 
     from crowdpilot.learning.pretrain import PretrainConfig, check_pretrainable, collect_parts, pretrain_stem
-    from crowdpilot.policy.model import PolicyConfig
+    from crowdpilot.policy.model import PolicyConfig, check_policy_config
     from crowdpilot.sim.scene import CameraRig
 
+    seed = (seeds.PERCEPTION if trunk else seeds.PRETRAIN) if seed is None else seed
     _check_seed(seed)
-    base, given = PretrainConfig(), _given(episodes=episodes, every=every, steps=steps)
+    given = _given(episodes=episodes, every=every, steps=steps)
+    if trunk:
+        from crowdpilot.learning.perception import PerceptionConfig
+
+        base = PerceptionConfig()
+    else:
+        base = PretrainConfig()
     held_out = min(base.held_out, given.get("episodes", base.episodes) // 10)  # a tenth at most held out
     cfg = dataclasses.replace(base, seed=seed, held_out=held_out, **given)
-    # the stem of the experiment's policy by default: its network, stages, image size and crop
-    policy = PolicyConfig(backbone=_or_default(backbone, lambda d: d.policy.backbone),
-                          freeze_until=_or_default(freeze_until, lambda d: d.policy.freeze_until),
+    # the experiment's network, image size and crop by default
+    policy = PolicyConfig(backbone=_or_default(backbone, lambda d: d.policy.backbone), freeze_until=freeze_until,
+                          weights=stem if trunk else None,
                           image_height=_or_default(height, lambda d: d.policy.image_height),
                           image_width=_or_default(width, lambda d: d.policy.image_width),
                           crop_top=_or_default(crop_top, lambda d: d.policy.crop_top))
     check_pretrainable(policy)  # before minutes of driving
     world = _world(pedestrians)
+    rig = CameraRig(width=policy.image_width, height=policy.image_height)
     with _progress("{task.completed:.0f}/{task.total:.0f}") as progress:
-        task = progress.add_task("expert episodes with part labels", total=cfg.episodes)
-        data = collect_parts(cfg, CameraRig(width=policy.image_width, height=policy.image_height), world,
-                             _backend(workers, ray), on_episode=lambda: progress.advance(task))
-        task = progress.add_task("pretraining the stem", total=cfg.steps)
-        record = pretrain_stem(policy, data, cfg, out, on_step=lambda k, loss: progress.update(task, completed=k + 1),
-                               world=world)
+        if trunk:
+            from crowdpilot.learning.perception import collect_scenes, pretrain_trunk, trunk_stage_names
+
+            if not trunk_stage_names(policy):
+                raise ConfigError(f"--freeze-until={freeze_until}: the backbone's last stage; --trunk needs "
+                                  "stages above the stem")
+            check_policy_config(policy)
+            task = progress.add_task("expert episodes with privileged targets", total=cfg.episodes)
+            data = collect_scenes(cfg, rig, world, _backend(workers, ray), on_episode=lambda: progress.advance(task))
+            task = progress.add_task("pretraining the trunk", total=cfg.steps)
+            record = pretrain_trunk(policy, data, cfg, out,
+                                    on_step=lambda k, loss: progress.update(task, completed=k + 1), world=world)
+        else:
+            task = progress.add_task("expert episodes with part labels", total=cfg.episodes)
+            data = collect_parts(cfg, rig, world, _backend(workers, ray), on_episode=lambda: progress.advance(task))
+            task = progress.add_task("pretraining the stem", total=cfg.steps)
+            record = pretrain_stem(policy, data, cfg, out,
+                                   on_step=lambda k, loss: progress.update(task, completed=k + 1), world=world)
+    if trunk:
+        held = record["held_out"]
+        sides = ", ".join(f"{k} m {v['right']:.2f}" for k, v in held.get("side_right", {}).items()
+                          if v["right"] is not None) or "none held out"
+        console.print(f"{record['train_samples']} samples, {cfg.steps} steps in {record['seconds']:.0f} s; loss "
+                      f"{record['loss_first']:.3f} -> {record['loss_last']:.3f}; held-out side of the path right: "
+                      f"{sides}")
+        console.print(f"weights written to {out} (record in {out}.json); use them as \\[policy] weights = "
+                      f"\"{out}\" with freeze_until = \"{record['stages']}\"")
+        return
     iou = ", ".join(f"{k} {v:.2f}" for k, v in record["held_out_iou"].items() if v is not None) or "none held out"
     console.print(f"{record['train_frames']} frames, {cfg.steps} steps in {record['seconds']:.0f} s; loss "
                   f"{record['loss_first']:.3f} -> {record['loss_last']:.3f}; held-out IoU: {iou}")

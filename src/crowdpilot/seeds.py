@@ -17,6 +17,7 @@ CLOSED_LOOP = 10_000  # `crowdpilot rollout`'s quick closed-loop check
 EVALUATION = 50_000  # the paper's protocol on the test roads (ProtocolConfig.seed)
 VALIDATION = 60_000  # the protocol on the validation roads
 PRETRAIN = 70_000  # the stem pretraining's recorded episodes (PretrainConfig.seed)
+PERCEPTION = 80_000  # the trunk pretraining's recorded episodes (PerceptionConfig.seed)
 VALIDATION_LAYOUT = 424_242  # the validation roads' layout, one no recorded episode has
 
 ITERATION_STRIDE = 1_000_000  # DAgger iteration i's episodes start at seed + i * this
