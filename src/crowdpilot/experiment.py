@@ -77,24 +77,27 @@ class ExperimentConfig:
     demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
     pedestrians: int = ScenarioConfig().n_background  # background walkers per episode, 0..20
     seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
-    # 64x48 images (128x96 in --config full) on the shipped campus stem (the simulator's stand-in for
-    # ImageNet weights), layer3 onwards trained: why each, in docs/experiments.md ("Why the defaults")
+    # 64x48 images on the shipped campus backbone (the simulator's stand-in for ImageNet weights: the
+    # stem pretrained on part segmentation, the trunk above it on where the path and the people are),
+    # all of it frozen so the heads train to convergence on its cached features; why, in
+    # docs/experiments.md ("A frozen backbone that knows where the people are", "Why the defaults")
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(
-        weights="campus", freeze_until="layer2", image_height=48, image_width=64, crop_top=8))
+        weights="campus", freeze_until="layer4", image_height=48, image_width=64, crop_top=8))
     # per-sample lighting (off in the library): without it the warm start crept on unseen roads' empty starts
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(photometric=0.3))
-    # sized for the demo's 20 minutes on 2 cores: 2 x 12,288 of the ~99,000 samples drawn; the
-    # meta-controller's logits corrected by its training prior (tau 1)
-    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=2, samples_per_epoch=12_288,
+    # the heads on the frozen backbone's features: 20 passes over every sample (a pass takes seconds),
+    # the meta-controller's logits corrected by its training prior (tau 1)
+    bc: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20, samples_per_epoch=0, warmup_frac=0.05,
                                                                 meta_prior_correction=1.0))
     # each iteration the learner drives 5 minutes of the encounters, then the last policy is
     # fine-tuned on everything so far (Algorithm 2's pi_i from pi_{i-1}) with its own samples at half
-    # the loss, the meta-controller taught its agreements too; warm-up then cosine from 3e-4
+    # the loss, the meta-controller taught its agreements too; 5 passes over every sample, warm-up then
+    # cosine from 3e-4
     dagger: DaggerConfig = field(default_factory=lambda: DaggerConfig(
         iterations=3, episodes_per_iteration=20, seconds_per_iteration=300.0,
         interactive_share=0.5, meta_agreements=1.0, action_share=0.5,
         scenarios=("confronting", "pedestrian_following", "crossing", "mixed"),
-        train=TrainConfig(epochs=1, samples_per_epoch=10_240, lr=3e-4, warmup_frac=0.1, meta_prior_correction=1.0)))
+        train=TrainConfig(epochs=5, samples_per_epoch=0, lr=3e-4, warmup_frac=0.1, meta_prior_correction=1.0)))
     evaluation: ProtocolConfig = field(default_factory=lambda: ProtocolConfig(attempts=3))
     # the validation roads: the training regions with a layout no recorded episode has (checked,
     # :func:`check_validation_roads`); settings are chosen on them, never on the test roads

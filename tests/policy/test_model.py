@@ -92,8 +92,19 @@ def test_campus_weights_are_the_shipped_stem_or_a_clear_error():
     record = json.loads(path.with_suffix(".pth.json").read_text())
     assert record["backbone"] == "resnet18" and record["stages"] == "layer2" and record["image"] == [48, 64]
     assert record["config"]["regions"] == ["train"]  # never the test roads
+    # the whole backbone the experiment freezes: that stem, and the trunk pretrained above it
+    cfg4 = PolicyConfig(weights="campus", freeze_until="layer4", image_height=48, image_width=64, crop_top=8)
+    path4 = CAMPUS_WEIGHTS / "campus-resnet18-layer4.pth"
+    state4 = torch.load(path4, weights_only=True)
+    ours4 = HierarchicalPolicy(cfg4).state_dict()
+    for key, tv in stem_names(cfg4).items():
+        assert torch.equal(ours4[key], state4[tv].to(ours4[key].dtype))
+    assert torch.equal(state4["conv1.weight"].float(), state["conv1.weight"].half().float())  # the stem it sat on
+    record4 = json.loads(path4.with_suffix(".pth.json").read_text())
+    assert record4["stem"] == "layer2" and record4["trunk"] == ["layer3", "layer4"] and record4["image"] == [48, 64]
+    assert record4["stem_weights"] == "campus" and record4["config"]["regions"] == ["train"]
     with pytest.raises(ConfigError, match="policy.weights='campus': none shipped for mobilenet_v3_small up to "
-                                          "features.3 \\(shipped: resnet18-layer2\\)"):
+                                          "features.3 \\(shipped: resnet18-layer2, resnet18-layer4\\)"):
         HierarchicalPolicy(PolicyConfig(backbone="mobilenet_v3_small", freeze_until="features.3", weights="campus"))
 
 
