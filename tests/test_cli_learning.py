@@ -114,8 +114,18 @@ def test_pretrain_writes_a_stem_that_train_loads(tmp_path, capsys, monkeypatch):
     record = json.loads((tmp_path / "trunk.pth.json").read_text())
     assert record["trunk"] == ["layer2", "layer3", "layer4"] and record["stem_weights"] == str(out)
     assert record["config"]["seed"] == seeds.PERCEPTION and record["image"] == [24, 32]
-    res = cli("pretrain", str(tmp_path / "bad.pth"), "--trunk", "--freeze-until", "layer4")
-    assert res.returncode == 2 and "--trunk needs stages above the stem" in res.stderr, res.stderr
+    (tmp_path / "junk.pth").write_bytes(b"junk")
+    for args, culprit in (((("--trunk", "--freeze-until", "layer4")), "--trunk needs stages above the stem"),
+                          (("--stem", str(out)), f"--stem {out}: only with --trunk"),
+                          (("--trunk", "--stem", str(tmp_path / "none.pth")), "no such file"),
+                          (("--trunk", "--stem", str(tmp_path / "junk.pth")), "not a state dict torch can load"),
+                          (("--trunk", "--stem", str(out)), "lacks 30 of the stem's tensors up to layer2"),
+                          (("--trunk", "--backbone", "resnet34"),
+                           "--stem campus: policy.weights='campus': none shipped")):
+        res = cli("pretrain", str(tmp_path / "bad.pth"), *args)  # a layer1 stem below layer2: the culprit named
+        assert res.returncode == 2 and culprit in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
+        assert len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bad.pth").exists()
     res = cli("pretrain", str(out), "--episodes", "0")
     assert res.returncode != 0 and "pretrain.episodes" in res.stderr and "Traceback" not in res.stderr
     for flag, value, culprit in (("--freeze-until", "none", "policy.freeze_until"),

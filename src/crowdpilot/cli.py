@@ -637,8 +637,8 @@ def pretrain(
     trunk: bool = typer.Option(False, "--trunk", help="pretrain the stages above the stem on the episodes' "
                                "privileged targets (where the path and the people are), on the --stem weights; "
                                "without it, the stem on part segmentation"),
-    stem: str = typer.Option("campus", help="with --trunk: the stem's weights below the trunk (\"campus\": the "
-                             "shipped one, or a .pth file)"),
+    stem: str = typer.Option(None, help="with --trunk: the stem's weights below the trunk (\"campus\", the "
+                             "default: the shipped one, or a .pth file)"),
     episodes: int = typer.Option(None, help="expert episodes in the training regions (default: PretrainConfig's, "
                                  "with --trunk PerceptionConfig's)"),
     every: int = typer.Option(None, help="keep every n-th frame of an episode, its three cameras (default: the "
@@ -664,11 +664,14 @@ def pretrain(
     import dataclasses
 
     from crowdpilot.learning.pretrain import PretrainConfig, check_pretrainable, collect_parts, pretrain_stem
-    from crowdpilot.policy.model import PolicyConfig, check_policy_config
+    from crowdpilot.policy.model import PolicyConfig
     from crowdpilot.sim.scene import CameraRig
 
     seed = (seeds.PERCEPTION if trunk else seeds.PRETRAIN) if seed is None else seed
     _check_seed(seed)
+    if stem is not None and not trunk:
+        raise ConfigError(f"--stem {stem}: only with --trunk (the stem the trunk is pretrained on)")
+    stem = stem or "campus"
     given = _given(episodes=episodes, every=every, steps=steps)
     if trunk:
         from crowdpilot.learning.perception import PerceptionConfig
@@ -694,12 +697,12 @@ def pretrain(
             if not trunk_stage_names(policy):
                 raise ConfigError(f"--freeze-until={freeze_until}: the backbone's last stage; --trunk needs "
                                   "stages above the stem")
-            check_policy_config(policy)
+            _check_stem(policy, stem)
             task = progress.add_task("expert episodes with privileged targets", total=cfg.episodes)
             data = collect_scenes(cfg, rig, world, _backend(workers, ray), on_episode=lambda: progress.advance(task))
             task = progress.add_task("pretraining the trunk", total=cfg.steps)
-            record = pretrain_trunk(policy, data, cfg, out,
-                                    on_step=lambda k, loss: progress.update(task, completed=k + 1), world=world)
+            record = pretrain_trunk(policy, data, cfg, out, world=world, rig=rig,
+                                    on_step=lambda k, loss: progress.update(task, completed=k + 1))
         else:
             task = progress.add_task("expert episodes with part labels", total=cfg.episodes)
             data = collect_parts(cfg, rig, world, _backend(workers, ray), on_episode=lambda: progress.advance(task))
@@ -720,6 +723,28 @@ def pretrain(
     console.print(f"{record['train_frames']} frames, {cfg.steps} steps in {record['seconds']:.0f} s; loss "
                   f"{record['loss_first']:.3f} -> {record['loss_last']:.3f}; held-out IoU: {iou}")
     console.print(f"weights written to {out} (record in {out}.json); use them as \\[policy] weights = \"{out}\"")
+
+
+def _check_stem(policy, stem: str) -> None:
+    """ConfigError (one line, naming --stem) unless ``stem`` holds every tensor of ``policy``'s stem."""
+    import torch
+
+    from crowdpilot.policy.model import check_policy_config, stem_names
+
+    try:
+        check_policy_config(policy)
+    except ConfigError as exc:
+        raise ConfigError(f"--stem {stem}: {exc}") from None
+    if stem == "campus":
+        return
+    try:
+        state = torch.load(stem, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a file of anything else: pickle, zip or EOF errors
+        raise ConfigError(f"--stem {stem}: not a state dict torch can load ({type(exc).__name__})") from None
+    missing = [k for k in stem_names(policy).values() if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise ConfigError(f"--stem {stem}: lacks {len(missing)} of the stem's tensors up to {policy.freeze_until} "
+                          f"(first {missing[0]}); give the stem pretrained to --freeze-until")
 
 
 @app.command("export")

@@ -63,9 +63,22 @@ def test_samples_are_every_camera_and_its_mirror_image():
     with torch.no_grad():
         mirrored = model.stem_features(torch.from_numpy(np.ascontiguousarray(episodes[0].images[:, 1, :, ::-1])))
     assert torch.equal(s.features[15:20], mirrored.half())
-    side, known = path_side(s.targets)
-    assert bool(known.all())
-    assert torch.equal(side[10:15], 1.0 - side[15:20])  # a mirror image swaps the side
+    assert bool(s.known.all())
+    assert torch.equal(s.side[10:15], 1.0 - s.side[15:20])  # a mirror image swaps the side
+
+
+def test_the_side_is_the_worlds_whatever_the_camera():
+    """A person 0.05-0.2 m off the centre line is on that side for every camera of the frame (a side
+    camera's row seen as the centre camera's moves the line by the mount's forward offset times the
+    sine of its yaw: 0.1 m on the default rig)."""
+    rows = np.array([[0.0, 0.0, 5.0, y, 0.0, 0.0] for y in (0.08, -0.08, 0.15, -0.2, 0.01)])
+    images = np.zeros((len(rows), 3, 48, 64, 3), np.uint8)
+    s = perception_samples(HierarchicalPolicy(POLICY).eval(), [SceneEpisode(images, rows)])
+    n = len(rows)
+    for c in range(3):  # each camera's unmirrored rows, then its mirrored ones
+        assert s.side[2 * c * n:(2 * c + 1) * n].tolist() == [1.0, 0.0, 1.0, 0.0, 1.0]
+        assert s.known[2 * c * n:(2 * c + 1) * n].tolist() == [True, True, True, True, False]
+        assert s.side[(2 * c + 1) * n:(2 * c + 2) * n].tolist()[:4] == [0.0, 1.0, 0.0, 1.0]
 
 
 def test_pretraining_learns_the_side_and_writes_a_backbone_the_policy_loads_frozen(tmp_path):
@@ -77,6 +90,9 @@ def test_pretraining_learns_the_side_and_writes_a_backbone_the_policy_loads_froz
     assert record["held_out"]["side_right"]["2-5"]["right"] > 0.9
     assert record["held_out"]["person_ahead_right"] > 0.9
     state = torch.load(tmp_path / "trunk.pth", weights_only=True)
+    assert state["conv1.weight"].dtype == torch.float16 and state["bn1.num_batches_tracked"].dtype == torch.int64
+    tracked = state["layer4.0.bn1.num_batches_tracked"]
+    assert tracked.dtype == torch.int64 and int(tracked) == 30  # one a step
     assert "conv1.weight" in state and "layer3.1.bn2.running_var" in state and "layer4.1.conv2.weight" in state
     frozen = PolicyConfig(**{**POLICY.__dict__, "weights": str(tmp_path / "trunk.pth"), "freeze_until": "layer4"})
     model = HierarchicalPolicy(frozen)

@@ -100,6 +100,7 @@ def test_campus_weights_are_the_shipped_stem_or_a_clear_error():
     for key, tv in stem_names(cfg4).items():
         assert torch.equal(ours4[key], state4[tv].to(ours4[key].dtype))
     assert torch.equal(state4["conv1.weight"].float(), state["conv1.weight"].half().float())  # the stem it sat on
+    assert all(v.dtype == torch.int64 for k, v in state4.items() if k.endswith("num_batches_tracked"))
     record4 = json.loads(path4.with_suffix(".pth.json").read_text())
     assert record4["stem"] == "layer2" and record4["trunk"] == ["layer3", "layer4"] and record4["image"] == [48, 64]
     assert record4["stem_weights"] == "campus" and record4["config"]["regions"] == ["train"]

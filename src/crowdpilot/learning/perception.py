@@ -178,11 +178,15 @@ class PerceptionHead(nn.Module):
 @dataclass
 class PerceptionSamples:
     """Cached stem features and their privileged rows: ``features`` float16 (N, C, h, w), ``targets``
-    float32 (N, 6) in the sample's camera frame (NaN where no person is ahead), ``episode`` (N,)
-    the index of the episode each came from."""
+    float32 (N, 6) in the sample's camera frame (NaN where no person is ahead), ``side`` (N,) float
+    0/1 and ``known`` (N,) bool, the person's side of the path (:func:`path_side` of the frame's
+    centre-camera row, swapped in a mirror image), ``episode`` (N,) the index of the episode each
+    came from."""
 
     features: torch.Tensor
     targets: torch.Tensor
+    side: torch.Tensor
+    known: torch.Tensor
     episode: np.ndarray
 
     def __len__(self) -> int:
@@ -192,10 +196,13 @@ class PerceptionSamples:
 @torch.no_grad()
 def perception_samples(model: HierarchicalPolicy, episodes: Sequence[SceneEpisode], rig: CameraRig = CameraRig(),
                        on_episode: Callable[[], None] | None = None) -> PerceptionSamples:
-    """Every frame of ``episodes``, each camera as if it were the centre one (``camera_targets``) and
-    mirrored (``mirror_targets``), through ``model``'s frozen stem."""
-    feats, targets, index = [], [], []
+    """Every frame of ``episodes``, each camera as if it were the centre one (``camera_targets``, for
+    the cameras of ``rig``) and mirrored (``mirror_targets``), through ``model``'s frozen stem. The
+    person's side of the path is the world's, the same for every camera: it comes from the centre
+    row (a side camera's row seen as the centre camera's shifts the line by the mount's offset)."""
+    feats, targets, sides, knowns, index = [], [], [], [], []
     for k, ep in enumerate(episodes):
+        side, known = path_side(torch.from_numpy(np.asarray(ep.targets, dtype=np.float64)))
         for c, camera in enumerate(CAMERAS):
             position, yaw = rig.pose(camera)
             t = camera_targets(ep.targets, position[:2], yaw)
@@ -206,10 +213,12 @@ def perception_samples(model: HierarchicalPolicy, episodes: Sequence[SceneEpisod
                     feats.append(model.stem_features(torch.from_numpy(x[i:i + 256])).half())
                 targets.append(tt)
                 index.append(np.full(len(tt), k))
+            sides += [side, 1.0 - side]
+            knowns += [known, known]
         if on_episode:
             on_episode()
     return PerceptionSamples(torch.cat(feats), torch.from_numpy(np.concatenate(targets)).float(),
-                             np.concatenate(index))
+                             torch.cat(sides).float(), torch.cat(knowns), np.concatenate(index))
 
 
 def _learning_rate(cfg: PerceptionConfig, step: int) -> float:
@@ -230,7 +239,7 @@ def measure(trunk: nn.Module, head: PerceptionHead, samples: PerceptionSamples, 
     idx = torch.from_numpy(rows)
     out = torch.cat([head(trunk(samples.features[i].float())) for i in idx.split(512)])
     t = samples.targets[idx]
-    side, known = path_side(t)
+    side, known = samples.side[idx], samples.known[idx]
     right = (out[:, -1] > 0).float() == side
     dist = t[:, 2]
     bands = {}
@@ -252,6 +261,10 @@ def measure(trunk: nn.Module, head: PerceptionHead, samples: PerceptionSamples, 
     }
 
 
+def _half(value: torch.Tensor) -> torch.Tensor:
+    return value.detach().half() if value.is_floating_point() else value.detach()
+
+
 def trunk_stage_names(policy: PolicyConfig) -> list[str]:
     """The torchvision names of the trunk's stages, in order (``layer3``, ``layer4`` after a layer2 stem)."""
     import torchvision
@@ -262,7 +275,7 @@ def trunk_stage_names(policy: PolicyConfig) -> list[str]:
 
 def pretrain_trunk(policy: PolicyConfig, episodes: Sequence[SceneEpisode], cfg: PerceptionConfig,
                    out: str | Path, on_step: Callable[[int, float], None] | None = None,
-                   world: WorldConfig | None = None) -> dict:
+                   world: WorldConfig | None = None, rig: CameraRig = CameraRig()) -> dict:
     """Train the trunk of ``policy`` (its stages after ``policy.freeze_until``, on ``policy.weights``'
     stem) on the privileged targets of ``episodes``; write the stem's and the trunk's state dict
     (torchvision's names, float16 to halve the file: loading casts it back) to ``out`` and a JSON
@@ -274,17 +287,19 @@ def pretrain_trunk(policy: PolicyConfig, episodes: Sequence[SceneEpisode], cfg: 
     bfloat16 units). The policy that loads the file freezes everything up to ``trunk_stage_names``' last.
     """
     check_pretrainable(policy)
+    require(len(episodes) > cfg.held_out, "perception.held_out", cfg.held_out,
+            f"fewer than the {len(episodes)} episodes given")
     require(len(trunk_stage_names(policy)) > 0, "policy.freeze_until", policy.freeze_until,
             "a stage below the last, so a trunk is left to pretrain")
     out = Path(out)
     torch.manual_seed(cfg.train_seed)
     model = HierarchicalPolicy(dataclasses.replace(policy, motion_gap=0, state_head=False))
     model.eval()
-    samples = perception_samples(model, episodes)
+    samples = perception_samples(model, episodes, rig)
     n_train = len(episodes) - cfg.held_out
     train = np.flatnonzero(samples.episode < n_train)
     held = np.flatnonzero(samples.episode >= n_train)
-    side, known = path_side(samples.targets)
+    side, known = samples.side, samples.known
     trunk, head = model.trunk, PerceptionHead(model.feature_dim)
     opt = torch.optim.AdamW([*trunk.parameters(), *head.parameters()], lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.train_seed)
@@ -310,12 +325,13 @@ def pretrain_trunk(policy: PolicyConfig, episodes: Sequence[SceneEpisode], cfg: 
     trunk.eval()
     held_out = measure(trunk, head, samples, held)
     ours = model.state_dict()
-    state = {tv: ours[key].detach().half() for key, tv in stem_names(policy).items()}
+    # float16 halves the file; integer buffers (batch norm's num_batches_tracked) stay as they are
+    state = {tv: _half(ours[key]) for key, tv in stem_names(policy).items()}
     stages = trunk_stage_names(policy)
     for key, value in trunk.state_dict().items():
         i, rest = key.split(".", 1)
         if int(i) < len(stages):  # the pooling after the stages has no state
-            state[f"{stages[int(i)]}.{rest}"] = value.detach().half() if value.is_floating_point() else value
+            state[f"{stages[int(i)]}.{rest}"] = _half(value)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_atomically(out, lambda tmp: torch.save(state, tmp))
     tenth = max(1, cfg.steps // 10)
