@@ -50,6 +50,7 @@ def _defaults() -> Any:
 # the last stage of the shipped campus stem (part segmentation), below the trunk pretrained on it
 STEM_STAGE = "layer2"
 
+
 def _or_default(value: Any, default: Callable[[Any], Any]) -> Any:
     """``value``, or ``default(the experiment's config)`` when the option was left out (None)."""
     return default(_defaults()) if value is None else value
