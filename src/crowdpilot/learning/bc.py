@@ -235,11 +235,16 @@ def learning_rate(cfg: TrainConfig, step: int, total_steps: int) -> float:
     (Loshchilov and Hutter's SGDR without restarts). A function of the step alone: a resumed run
     continues on the same curve.
     """
-    warmup = int(cfg.warmup_frac * total_steps)
+    return cosine_rate(cfg.lr, cfg.warmup_frac, step, total_steps)
+
+
+def cosine_rate(lr: float, warmup_frac: float, step: int, total_steps: int) -> float:
+    """:func:`learning_rate`'s curve for any optimiser: peak ``lr``, warm-up share ``warmup_frac``."""
+    warmup = int(warmup_frac * total_steps)
     if step < warmup:
-        return cfg.lr * (step + 1) / (warmup + 1)
+        return lr * (step + 1) / (warmup + 1)
     p = (step - warmup) / max(total_steps - warmup, 1)
-    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * p))
+    return lr * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
 def _epoch_row(epoch: int, stats: dict, seconds: float) -> dict:

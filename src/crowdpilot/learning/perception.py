@@ -16,7 +16,6 @@ computed once per sample, and the heads trained to convergence on them.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
@@ -31,15 +30,18 @@ from torch import nn
 from crowdpilot import library_versions, seeds
 from crowdpilot.config import require, require_positive
 from crowdpilot.data.files import standard_json, write_atomically
-from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
-from crowdpilot.expert.rollout import expert_episode
-from crowdpilot.expert.scripted import ScriptedExpert
-from crowdpilot.learning.pretrain import check_pretrainable
+from crowdpilot.drive.parallel import Backend, run_jobs
+from crowdpilot.learning.bc import cosine_rate
+from crowdpilot.learning.pretrain import (
+    RecordingJob,
+    check_pretrainable,
+    expert_frames,
+    recording_jobs,
+    require_train_regions,
+)
 from crowdpilot.policy.model import STATE_SCALES, HierarchicalPolicy, PolicyConfig, _stages, stem_names
 from crowdpilot.policy.runtime import cpu_has_bf16
-from crowdpilot.sim.env import CampusEnv, resolve_regions
 from crowdpilot.sim.privileged import camera_targets, mirror_targets, scene_targets
-from crowdpilot.sim.regions import get_region
 from crowdpilot.sim.scenarios import Scenario
 from crowdpilot.sim.scene import CAMERAS, CameraRig
 from crowdpilot.sim.world import WorldConfig
@@ -81,21 +83,7 @@ class PerceptionConfig:
         names = {s.value for s in Scenario}
         require(len(self.scenarios) > 0 and all(s in names for s in self.scenarios), "perception.scenarios",
                 self.scenarios, f"one or more of {', '.join(sorted(names))}")
-        for region in resolve_regions(list(self.regions)):
-            require(get_region(region).split == "train", "perception.regions", region,
-                    "a train region (the test roads are never used for data)")
-
-
-@dataclass(frozen=True)
-class SceneJob:
-    """One expert episode whose frames and privileged targets to record."""
-
-    scenario: str
-    seed: int
-    regions: tuple[str, ...]
-    every: int
-    world: WorldConfig
-    camera: CameraRig
+        require_train_regions("perception.regions", self.regions)
 
 
 @dataclass
@@ -108,34 +96,18 @@ class SceneEpisode:
     targets: np.ndarray
 
 
-def run_scene_job(job: SceneJob) -> SceneEpisode:
+def run_scene_job(job: RecordingJob) -> SceneEpisode:
     """Drive one episode in this worker and keep every ``every``-th frame with its targets."""
-    env = worker_cache(("scene-env", job.regions, job.world, job.camera),
-                       lambda: CampusEnv(scenario="path_following", region=list(job.regions), camera=job.camera,
-                                         world=job.world))
-    expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
-    images: list[np.ndarray] = []
-    targets: list[tuple[float, ...]] = []
-    step = [0]
-
-    def record(obs: dict, info: dict, action, executed) -> None:
-        step[0] += 1
-        if action is None or (step[0] - 1) % job.every:
-            return
-        images.append(np.stack([obs[c] for c in CAMERAS]))
-        targets.append(dataclasses.astuple(scene_targets(info["state"])))
-
-    expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario})
-    return SceneEpisode(np.stack(images), np.asarray(targets, dtype=np.float64))
+    frames = expert_frames(job, lambda env, obs, info: (np.stack([obs[c] for c in CAMERAS]),
+                                                        dataclasses.astuple(scene_targets(info["state"]))))
+    return SceneEpisode(np.stack([f[0] for f in frames]), np.asarray([f[1] for f in frames], dtype=np.float64))
 
 
 def collect_scenes(cfg: PerceptionConfig, camera: CameraRig, world: WorldConfig = WorldConfig(),
                    backend: Backend = Backend(kind="serial"),
                    on_episode: Callable[[], None] | None = None) -> list[SceneEpisode]:
     """The recorded episodes, in episode order (whichever backend drove them)."""
-    regions = resolve_regions(list(cfg.regions))
-    jobs = [SceneJob(cfg.scenarios[k % len(cfg.scenarios)], cfg.seed + k, regions, cfg.every, world, camera)
-            for k in range(cfg.episodes)]
+    jobs = recording_jobs(cfg.scenarios, cfg.episodes, cfg.seed, cfg.regions, cfg.every, world, camera)
     return run_jobs(run_scene_job, jobs, backend, on_result=(lambda i, r: on_episode()) if on_episode else None)
 
 
@@ -221,14 +193,6 @@ def perception_samples(model: HierarchicalPolicy, episodes: Sequence[SceneEpisod
                              torch.cat(sides).float(), torch.cat(knowns), np.concatenate(index))
 
 
-def _learning_rate(cfg: PerceptionConfig, step: int) -> float:
-    warm = int(cfg.warmup_frac * cfg.steps)
-    if step < warm:
-        return cfg.lr * (step + 1) / (warm + 1)
-    p = (step - warm) / max(cfg.steps - warm, 1)
-    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * p))
-
-
 @torch.no_grad()
 def measure(trunk: nn.Module, head: PerceptionHead, samples: PerceptionSamples, rows: np.ndarray) -> dict:
     """What the trunk reads on ``rows`` of ``samples``: the side right per distance band (and the
@@ -309,7 +273,7 @@ def pretrain_trunk(policy: PolicyConfig, episodes: Sequence[SceneEpisode], cfg: 
     t0 = time.perf_counter()
     for step in range(cfg.steps):
         for group in opt.param_groups:
-            group["lr"] = _learning_rate(cfg, step)
+            group["lr"] = cosine_rate(cfg.lr, cfg.warmup_frac, step, cfg.steps)
         idx = torch.from_numpy(train[rng.integers(len(train), size=cfg.batch_size)])
         with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else nullcontext():
             o = head(trunk(samples.features[idx].float())).float()

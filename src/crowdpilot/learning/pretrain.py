@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -43,6 +44,7 @@ from crowdpilot.sim.scene import CAMERAS, PARTS, CameraRig
 from crowdpilot.sim.world import WorldConfig
 
 FORMAT = 1  # of the sidecar JSON written beside the weights
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -67,14 +69,12 @@ class PretrainConfig:
         require_positive(self, "pretrain", ("episodes", "every", "steps", "batch_size", "lr"))
         require(0 <= self.held_out < self.episodes, "pretrain.held_out", self.held_out, "within 0..episodes - 1")
         require(self.photometric >= 0, "pretrain.photometric", self.photometric, "must not be negative")
-        for region in resolve_regions(list(self.regions)):
-            require(get_region(region).split == "train", "pretrain.regions", region,
-                    "a train region (the test roads are never used for data)")
+        require_train_regions("pretrain.regions", self.regions)
 
 
 @dataclass(frozen=True)
-class PartsJob:
-    """One expert episode whose frames and part labels to record."""
+class RecordingJob:
+    """One expert episode whose every ``every``-th frame to record (the stem's and the trunk's pretraining)."""
 
     scenario: str
     seed: int
@@ -84,27 +84,37 @@ class PartsJob:
     camera: CameraRig
 
 
-def run_parts_job(job: PartsJob) -> tuple[np.ndarray, np.ndarray]:
-    """Drive one episode in this worker; (images uint8 (N, H, W, 3), parts uint8 (N, H, W)), the
-    three cameras of every ``every``-th frame."""
-    env = worker_cache(("parts-env", job.regions, job.world, job.camera),
+def recording_jobs(scenarios: Sequence[str], episodes: int, seed: int, regions: Sequence[str], every: int,
+                   world: WorldConfig, camera: CameraRig) -> list[RecordingJob]:
+    """Episode k plays ``scenarios[k % len]`` with seed ``seed + k`` in ``regions`` (resolved)."""
+    regions = resolve_regions(list(regions))
+    return [RecordingJob(scenarios[k % len(scenarios)], seed + k, regions, every, world, camera)
+            for k in range(episodes)]
+
+
+def expert_frames(job: RecordingJob, keep: Callable[[CampusEnv, dict, dict], T]) -> list[T]:
+    """Drive ``job``'s episode in this worker; ``keep(env, obs, info)`` of every ``every``-th frame."""
+    env = worker_cache(("recording-env", job.regions, job.world, job.camera),
                        lambda: CampusEnv(scenario="path_following", region=list(job.regions), camera=job.camera,
                                          world=job.world))
     expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
-    images: list[np.ndarray] = []
-    parts: list[np.ndarray] = []
+    kept: list[T] = []
     step = [0]
 
     def record(obs: dict, info: dict, action, executed) -> None:
         step[0] += 1
-        if action is None or (step[0] - 1) % job.every:
-            return
-        labels = env.parts()
-        for c in CAMERAS:
-            images.append(obs[c])
-            parts.append(labels[c])
+        if action is not None and (step[0] - 1) % job.every == 0:
+            kept.append(keep(env, obs, info))
 
     expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario})
+    return kept
+
+
+def run_parts_job(job: RecordingJob) -> tuple[np.ndarray, np.ndarray]:
+    """(images uint8 (N, H, W, 3), parts uint8 (N, H, W)), the three cameras of every ``every``-th frame."""
+    frames = expert_frames(job, lambda env, obs, info: (obs, env.parts()))
+    images = [obs[c] for obs, _ in frames for c in CAMERAS]
+    parts = [labels[c] for _, labels in frames for c in CAMERAS]
     return np.stack(images), np.stack(parts)
 
 
@@ -113,11 +123,16 @@ def collect_parts(cfg: PretrainConfig, camera: CameraRig, world: WorldConfig = W
                   on_episode: Callable[[], None] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """The recorded (images, parts) of every episode, in episode order (whichever backend drove them)."""
     scenarios = [s.value for s in Scenario if s is not Scenario.MIXED]
-    regions = resolve_regions(list(cfg.regions))
-    jobs = [PartsJob(scenarios[k % len(scenarios)], cfg.seed + k, regions, cfg.every, world, camera)
-            for k in range(cfg.episodes)]
+    jobs = recording_jobs(scenarios, cfg.episodes, cfg.seed, cfg.regions, cfg.every, world, camera)
     return run_jobs(run_parts_job, jobs, backend,
                     on_result=(lambda i, r: on_episode()) if on_episode else None)
+
+
+def require_train_regions(name: str, regions: Sequence[str]) -> None:
+    """ConfigError unless every region ``regions`` names is a training one (never the test roads)."""
+    for region in resolve_regions(list(regions)):
+        require(get_region(region).split == "train", name, region,
+                "a train region (the test roads are never used for data)")
 
 
 def part_weights(parts: np.ndarray) -> np.ndarray:
