@@ -231,6 +231,11 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     run = open_run(older)
     assert run.cfg.policy.motion_gap == 0 and run.cfg.dagger.teach_meta and run.done("evaluate")
     assert not run.cfg.demo_noise.active
+    # one made before the late bypass existed opens as what it did (nominal demonstrations: ADDED),
+    # and a resume at today's default is refused, naming it
+    nominal = copy_with("nominal", lambda info: info["config"].pop("demo_late_bypass"))
+    assert open_run(nominal).cfg.demo_late_bypass.share == 0.0 and run.cfg.demo_late_bypass.share == 1.0
+    _one_line_error(resume(nominal), "run.json", "another configuration", "config.demo_late_bypass.share: 0.0 there")
     # but a recorded value other than the default still differs
     changed = copy_with("changed", lambda info: info["config"]["dagger"].update(teach_meta=False))
     _one_line_error(resume(changed), "run.json", "another configuration", "config.dagger.teach_meta: False there")

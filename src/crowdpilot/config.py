@@ -146,6 +146,16 @@ def without_retired(cls: Any, data: Any) -> Any:
     return out
 
 
+def with_added(cls: Any, data: Any) -> Any:
+    """``data``, a recorded mapping of dataclass ``cls``, with each field ``cls`` added since at the
+    value records made before it ran with (``cls.ADDED``: name -> that value, where the field's
+    default does something else): so an old run reads as what it was, not as the new default."""
+    if not isinstance(data, Mapping):
+        return data
+    added = getattr(cls, "ADDED", {})
+    return {**{k: v for k, v in added.items() if k not in data}, **data}
+
+
 def first_difference(have: Any, want: Any, where: str = "config") -> str:
     """The first place where two JSON-like values differ, as "where: <have> there, <want> now" (a
     recorded setting against the one asked for now; nested dicts walked key by key)."""

@@ -38,15 +38,15 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from crowdpilot import library_versions, seeds
-from crowdpilot.config import first_difference, from_mapping, require, without_retired
+from crowdpilot.config import first_difference, from_mapping, require, with_added, without_retired
 from crowdpilot.data.files import standard_json
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
 from crowdpilot.evaluation.protocol import EXPERT, SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
-from crowdpilot.expert.noise import SteeringNoise
+from crowdpilot.expert.noise import LateBypass, SteeringNoise
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.bc import TrainConfig
 from crowdpilot.learning.dagger_config import DaggerConfig
@@ -69,12 +69,18 @@ META_EVERY = 2
 class ExperimentConfig:
     """Everything a run depends on; saved in ``run.json`` and checked when a run is resumed."""
 
+    # fields added since whose default differs from what runs made before them did (config.with_added)
+    ADDED: ClassVar[dict[str, Any]] = {"demo_late_bypass": {"share": 0.0, "start_m": [5.0, 9.0]}}
+
     # 48 demonstrations: with 20 the meta-controller memorised them; 48 keeps the demo within 20 minutes
     demo_episodes: int = 48
     demo_regions: tuple[str, ...] = ("train",)
     demo_scenarios: tuple[str, ...] = tuple(s.value for s in Scenario)
     # steering impulses while the expert demonstrates (expert.noise; the labels stay the expert's)
     demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
+    # every demonstration's bypass of an oncoming walker driven late, from 5-9 m, labelled by the
+    # nominal expert (expert.noise): the heads see the late swerve a learner needs
+    demo_late_bypass: LateBypass = field(default_factory=lambda: LateBypass(share=1.0, start_m=(5.0, 9.0)))
     pedestrians: int = ScenarioConfig().n_background  # background walkers per episode, 0..20
     seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
     # 64x48 images on the shipped campus backbone (the simulator's stand-in for ImageNet weights: the
@@ -257,15 +263,16 @@ class Run:
 
 def _with_defaults(recorded: Any, path: Path) -> Any:
     """A run's recorded config with the fields added to crowdpilot since at their defaults (a field
-    is added with the default that does what runs made before it did) and the fields retired since
-    dropped where they held the value that now always runs (:func:`~crowdpilot.config.without_retired`),
+    is added with the default that does what runs made before it did, or named in
+    ``ExperimentConfig.ADDED`` with that value: :func:`~crowdpilot.config.with_added`) and the fields
+    retired since dropped where they held the value that now always runs (:func:`~crowdpilot.config.without_retired`),
     so an upgrade alone does not refuse a run; as recorded when it does not load (a field since
     removed, or retired at another value: named as a difference)."""
     if not isinstance(recorded, dict):
         return recorded
     try:
-        return _jsonable(asdict(from_mapping(ExperimentConfig, without_retired(ExperimentConfig, recorded),
-                                             source=str(path))))
+        recorded = with_added(ExperimentConfig, without_retired(ExperimentConfig, recorded))
+        return _jsonable(asdict(from_mapping(ExperimentConfig, recorded, source=str(path))))
     except ConfigError:
         return recorded
 
@@ -291,7 +298,8 @@ def open_run(root: str | Path) -> Run:
         config = json.loads(path.read_text())["config"]
     except (json.JSONDecodeError, KeyError) as exc:
         raise RunError(f"{path}: damaged ({exc})") from None
-    return Run(root, from_mapping(ExperimentConfig, without_retired(ExperimentConfig, config), source=str(path)))
+    config = with_added(ExperimentConfig, without_retired(ExperimentConfig, config))
+    return Run(root, from_mapping(ExperimentConfig, config, source=str(path)))
 
 
 Log = Callable[[str], None]
@@ -332,7 +340,8 @@ def stage_collect(ctx: Context) -> None:
             progress("expert frames", count[0], 0)
 
     collect_expert(store, [Scenario.parse(s) for s in cfg.demo_scenarios], resolve_regions(list(cfg.demo_regions)),
-                   cfg.demo_episodes, cfg.seed, cfg.world, on_frame=frame, backend=ctx.backend, noise=cfg.demo_noise)
+                   cfg.demo_episodes, cfg.seed, cfg.world, on_frame=frame, backend=ctx.backend, noise=cfg.demo_noise,
+                   late=cfg.demo_late_bypass)
     log(f"collect: {len(store.episode_ids())} demonstrations in {store.root}")
 
 

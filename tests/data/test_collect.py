@@ -122,6 +122,36 @@ def test_injected_steering_noise_moves_the_car_and_leaves_the_expert_labels(tmp_
     assert stores["clean"].meta("ep-000001")["noise"]["rate_per_s"] == 0.5
 
 
+def test_a_late_bypass_is_driven_late_and_labelled_by_the_nominal_expert(tmp_path):
+    from crowdpilot.expert.noise import LateBypass
+
+    world = WorldConfig(scenario=ScenarioConfig(n_background=0))
+    late = LateBypass(share=1.0, start_m=(4.0, 4.0))
+    stores = {}
+    for name, lb in (("nominal", LateBypass()), ("late", late)):
+        stores[name] = EpisodeStore.create(tmp_path / name, 32, 24)
+        collect_expert(stores[name], [Scenario.CONFRONTING], ["test-1"], 1, seed=4, world=world, late=lb)
+    assert "late_bypass" not in stores["nominal"].meta("ep-000000")
+    assert stores["late"].meta("ep-000000")["late_bypass"] == {"share": 1.0, "start_m": [4.0, 4.0]}
+    nominal, driven = (stores[k].frames("ep-000000") for k in ("nominal", "late"))
+    assert np.array_equal(nominal.column("executed_steer_deg").to_numpy(),
+                          nominal.column("expert_steer_deg").to_numpy())
+    label = driven.column("expert_steer_deg").to_numpy()
+    executed = driven.column("executed_steer_deg").to_numpy()
+    # before the late bypass starts the car holds the centre line while the label already swerves
+    late_frames = np.flatnonzero((np.abs(label) > 5.0) & (np.abs(executed) < 2.0))
+    assert len(late_frames) >= 5
+    # the same drive as the nominal episode until the nominal expert decides (the first late frame),
+    # which the late one does not execute: the labels part on the frame after
+    n = min(nominal.num_rows, driven.num_rows)
+    first = int(np.flatnonzero(nominal.column("expert_steer_deg").to_numpy()[:n] != label[:n])[0])
+    assert first == late_frames[0] + 1
+    # a late collection into the nominal store is a new episode, not a resume; rerun, it resumes
+    for k in range(2):
+        assert collect_expert(stores["nominal"], [Scenario.CONFRONTING], ["test-1"], 1, seed=4, world=world,
+                              late=late) == (["ep-000001"] if k == 0 else [])
+
+
 def test_two_collections_into_one_store_at_once_one_is_refused_at_start(tmp_path):
     """`crowdpilot collect` twice into the same store at the same time: the second is refused with one
     line naming the first, which lands its episodes whole; nothing is recorded twice."""

@@ -148,7 +148,8 @@ def test_crowdpilot_dagger_with_the_keyboard_expert_stops_cleanly_on_escape(tmp_
     res = CliRunner().invoke(app, ["dagger", str(store.root), "--init", str(tmp_path / "bc.pt"), "--out",
                                    str(tmp_path / "run"), "--expert", "keyboard", "--pedestrians", "0"])
     assert res.exit_code == 0, res.output
-    assert "the person stopped the session" in res.output and "run the same command to go on" in res.output
+    said = " ".join(res.output.split())  # the console wraps long lines (a long temporary path)
+    assert "the person stopped the session" in said and "run the same command to go on" in said
     assert len(store.episode_ids()) == 2  # the demonstrations only: the stopped episode was not stored
     res = CliRunner().invoke(app, ["dagger", str(store.root), "--init", str(tmp_path / "bc.pt"), "--out",
                                    str(tmp_path / "run"), "--expert", "keyboard", "--method", "dagger"])

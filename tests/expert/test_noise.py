@@ -39,3 +39,25 @@ def test_no_rate_no_noise_and_the_seed_alone_draws_the_impulses():
 def test_bad_noise_settings_name_the_field(field, value):
     with pytest.raises(ConfigError, match=f"noise.{field}="):
         SteeringNoise(**{field: value})
+
+
+def test_late_bypass_draws_per_episode_from_the_seed_alone():
+    from crowdpilot.expert.noise import LateBypass
+
+    assert LateBypass().draw(3) is None and not LateBypass().active
+    late = LateBypass(share=0.5, start_m=(5.0, 9.0))
+    draws = [late.draw(s) for s in range(400)]
+    assert draws == [late.draw(s) for s in range(400)]  # repeatable
+    drawn = [d for d in draws if d is not None]
+    assert 150 < len(drawn) < 250  # half of the episodes
+    assert min(drawn) >= 5.0 and max(drawn) <= 9.0 and max(drawn) - min(drawn) > 3.5
+    assert all(LateBypass(share=1.0, start_m=(4.0, 4.0)).draw(s) == 4.0 for s in range(20))
+
+
+@pytest.mark.parametrize("field, value", [("share", -0.1), ("share", 1.5), ("start_m", (0.0, 5.0)),
+                                          ("start_m", (6.0, 5.0))])
+def test_bad_late_bypass_settings_name_the_field(field, value):
+    from crowdpilot.expert.noise import LateBypass
+
+    with pytest.raises(ConfigError, match=f"late_bypass.{field}="):
+        LateBypass(**{field: value})

@@ -2,8 +2,9 @@
 
 Each frame keeps the three images, what the simulator knew of it (``state.parquet``,
 :mod:`crowdpilot.sim.privileged`), the expert's action (also the executed one: the expert drives,
-unless steering noise is injected, :mod:`crowdpilot.expert.noise`),
-``mu*`` as ``subtask_expert`` and the sim clock. Episodes are keyed by (source, scenario, seed, noise):
+unless steering noise is injected or the bypass is driven late, :mod:`crowdpilot.expert.noise`),
+``mu*`` as ``subtask_expert`` and the sim clock. Episodes are keyed by (source, scenario, seed, noise,
+late bypass):
 re-running a collection skips the episodes already stored, so an interrupted one resumes. Episodes
 are independent rollouts, driven in parallel like DAgger's (:mod:`crowdpilot.drive.parallel`).
 """
@@ -22,7 +23,7 @@ from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
 from crowdpilot.errors import ConfigError
-from crowdpilot.expert.noise import SteeringNoise
+from crowdpilot.expert.noise import LateBypass, SteeringNoise
 from crowdpilot.expert.rollout import expert_episode
 from crowdpilot.expert.scripted import ScriptedExpert
 from crowdpilot.labels import Driver, Source
@@ -48,6 +49,7 @@ class DemoJob:
     world: WorldConfig
     camera: CameraRig
     noise: SteeringNoise = SteeringNoise()
+    late: LateBypass = LateBypass()
 
 
 def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict]:
@@ -73,7 +75,8 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
         for c in CAMERAS:
             images[c].append(obs[c])
 
-    final = expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario}, noise=job.noise)
+    final = expert_episode(env, expert, job.seed, record, options={"scenario": job.scenario}, noise=job.noise,
+                           late=job.late)
     return frames, {c: np.stack(v) for c, v in images.items()}, {
         **{k: final[k] for k in ("region", "outcome", "metrics")}, "targets": targets}
 
@@ -81,12 +84,13 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
 def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int,
                    seed: int = 0, world: WorldConfig = WorldConfig(), camera: CameraRig | None = None,
                    on_frame: Callable[[], None] | None = None, backend: Backend = Backend(kind="serial"),
-                   noise: SteeringNoise = SteeringNoise()) -> list[str]:
+                   noise: SteeringNoise = SteeringNoise(), late: LateBypass = LateBypass()) -> list[str]:
     """Record ``episodes`` expert episodes, cycling through ``scenarios``; returns the new episode ids.
 
     Episode ``k`` uses scenario ``scenarios[k % len]`` and seed ``seed + k`` (which also draws its
     region from ``regions``, and with ``noise`` active its steering impulses: the labels stay the
-    expert's, the executed steering is perturbed; the episode's metadata keeps ``noise``). The
+    expert's, the executed steering is perturbed; with ``late`` active, whether and how late the
+    executed bypass starts; the episode's metadata keeps ``noise`` and ``late_bypass``). The
     episodes are driven on ``backend`` and stored in episode order as they finish (the same store
     whichever backend drove them); ``on_frame`` is called once per stored frame.
     """
@@ -96,28 +100,30 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
     require(1 <= episodes <= MAX_EPISODES, "episodes", episodes, f"within 1..{MAX_EPISODES:,}")
     camera = camera or CameraRig(width=store.info["width"], height=store.info["height"])
     with store.collection(f"collecting {episodes} expert episodes from seed {seed}"):
-        return _collect(store, scenarios, regions, episodes, seed, world, camera, on_frame, backend, noise)
+        return _collect(store, scenarios, regions, episodes, seed, world, camera, on_frame, backend, noise, late)
 
 
 def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int, seed: int,
              world: WorldConfig, camera: CameraRig, on_frame: Callable[[], None] | None, backend: Backend,
-             noise: SteeringNoise) -> list[str]:
+             noise: SteeringNoise, late: LateBypass) -> list[str]:
     """``collect_expert``'s work, while the collection holds the store (so what is there stays what it found)."""
     # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
     tag = dataclasses.asdict(noise) if noise.active else None
+    late_tag = dataclasses.asdict(late) if late.active else None
     # ... and in the same world: a resume with other regions or another crowd is refused, not skipped
     setting = {"regions": list(regions), "world": json.loads(standard_json(dataclasses.asdict(world)))}
     done: dict[tuple, tuple[str, dict]] = {}
     for ep in store.episode_ids():
         m = store.meta(ep)
-        done[(m.get("source"), m.get("scenario"), m.get("seed"), json.dumps(m.get("noise"), sort_keys=True))] = (ep, m)
-    key = json.dumps(tag, sort_keys=True)  # tuples and the stored lists dump alike
+        done[(m.get("source"), m.get("scenario"), m.get("seed"), json.dumps(m.get("noise"), sort_keys=True),
+              json.dumps(m.get("late_bypass"), sort_keys=True))] = (ep, m)
+    key = json.dumps(tag, sort_keys=True), json.dumps(late_tag, sort_keys=True)  # tuples and stored lists dump alike
     jobs = []
     for k in range(episodes):
         scenario = scenarios[k % len(scenarios)].value
-        there = done.get((SOURCE, scenario, seed + k, key))
+        there = done.get((SOURCE, scenario, seed + k, *key))
         if there is None:
-            jobs.append(DemoJob(scenario, seed + k, tuple(regions), world, camera, noise))
+            jobs.append(DemoJob(scenario, seed + k, tuple(regions), world, camera, noise, late))
             continue
         ep, meta = there
         for field, want in setting.items():
@@ -126,7 +132,7 @@ def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequen
                                   f"another setting ({first_difference(meta[field], want, field)}); a resume must "
                                   "ask for the same (or collect into another store)")
     new_ids: list[str] = []
-    extra = {"noise": tag} if tag else {}
+    extra = {**({"noise": tag} if tag else {}), **({"late_bypass": late_tag} if late_tag else {})}
 
     def write(job: DemoJob, result: tuple) -> None:
         frames, images, final = result

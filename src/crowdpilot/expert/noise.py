@@ -11,6 +11,13 @@ An impulse starts with probability ``rate_per_s * dt`` on each step with none ru
 duration drawn from ``duration_s``, and adds a steering offset that rises linearly from 0 to a peak
 drawn from ``peak_deg`` (either side alike) at its midpoint and falls back to 0 at its end. The
 draws come from the episode's seed alone, so a collection is repeatable.
+
+:class:`LateBypass` perturbs the decision instead of the steering: in a share of the episodes the
+car is driven by an expert whose bypass of an oncoming walker starts late (a distance drawn per
+episode), while the label stays the nominal expert's. The nominal expert is on its bypass line
+long before the walker, so its demonstrations never show the state a learner that swerves late is
+in (the car still on the centre line a few metres before the walker) nor the hard swerve the
+expert answers it with; these do.
 """
 
 from __future__ import annotations
@@ -69,3 +76,30 @@ class NoiseInjector:
             return action
         steer = float(np.clip(action[0] + offset, -self.max_steer_deg, self.max_steer_deg))
         return steer, action[1]
+
+
+@dataclass(frozen=True)
+class LateBypass:
+    """Demonstrations that decide late: with probability ``share`` an episode is driven by the
+    expert with its bypass of an oncoming walker starting ``start_m`` metres before the walker
+    (drawn per episode from the range, uniformly) instead of ``ExpertConfig.bypass_start_m``; the
+    labels stay the nominal expert's. ``share = 0`` turns it off."""
+
+    share: float = 0.0
+    start_m: tuple[float, float] = (5.0, 9.0)
+
+    def __post_init__(self) -> None:
+        require(0.0 <= self.share <= 1.0, "late_bypass.share", self.share, "within 0..1 (0: off)")
+        require(0 < self.start_m[0] <= self.start_m[1], "late_bypass.start_m", self.start_m,
+                "two distances, 0 < low <= high")
+
+    @property
+    def active(self) -> bool:
+        return self.share > 0
+
+    def draw(self, seed: int) -> float | None:
+        """The executed bypass start (metres) of episode ``seed``, or None where it is driven as labelled."""
+        if not self.active:
+            return None
+        rng = np.random.default_rng([seed, 0x1A7E])
+        return float(rng.uniform(*self.start_m)) if rng.random() < self.share else None
