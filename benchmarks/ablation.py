@@ -7,7 +7,10 @@ at the held-out layout ``validation.layout_seed``, the same people for every var
 drives them too, as the ceiling. Prints one row per variant: successful attempts per scenario with
 95% Wilson intervals, and the McNemar test against the first variant on the same attempts. A
 variant of two (`--variants base,flatten --attempts 1`) took ~15 minutes on 2 cores.
-Variants are kept in ``RUN/ablation/<name>/`` and reused when rerun (a killed run resumes).
+Variants are kept in ``RUN/ablation/<name>/`` and reused when rerun (a killed run resumes). A
+variant that changes how the demonstrations are driven (``COLLECTION``: the late bypass, steering
+noise) records its own, from the same seeds, in ``RUN/ablation/<name>/data`` (the demo's 48 in ~1
+minute on 2 cores).
 
     python benchmarks/ablation.py RUN [--variants base,state_head,...] [--attempts 6]
 
@@ -29,7 +32,10 @@ VARIANTS: dict[str, dict] = {
     "no_side_cameras": {"augment": {"side_cameras": False}},
     "no_flip": {"augment": {"flip": False}},
     "balanced": {"bc": {"balance": "subtask"}},
+    "nominal_bypass": {"demo_late_bypass": {"share": 0.0}},
 }
+# the fields that change the demonstrations themselves: such a variant records its own
+COLLECTION = ("demo_late_bypass", "demo_noise")
 
 
 def main() -> None:
@@ -42,6 +48,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from crowdpilot.config import from_mapping
+    from crowdpilot.data.collect import collect_expert
     from crowdpilot.data.files import standard_json
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.drive.parallel import Backend
@@ -51,6 +58,8 @@ def main() -> None:
     from crowdpilot.labels import Source
     from crowdpilot.learning.bc import new_policy, train_bc
     from crowdpilot.learning.dataset import cache_episodes
+    from crowdpilot.sim.env import resolve_regions
+    from crowdpilot.sim.scenarios import Scenario
 
     run = open_run(args.run)
     store = EpisodeStore.open(args.run / "data")
@@ -75,9 +84,16 @@ def main() -> None:
         folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
+        own, own_demos = store, demos
+        if any(k in VARIANTS[name] for k in COLLECTION):  # its own demonstrations, the run's seeds
+            own = EpisodeStore.create(folder / "data", cfg.policy.image_width, cfg.policy.image_height)
+            collect_expert(own, [Scenario.parse(s) for s in cfg.demo_scenarios],
+                           resolve_regions(list(cfg.demo_regions)), cfg.demo_episodes, cfg.seed, cfg.world,
+                           backend=backend, noise=cfg.demo_noise, late=cfg.demo_late_bypass)
+            own_demos = own.episode_ids()
         model = new_policy(cfg.policy, cfg.bc.seed)
-        samples = cache_episodes(store, demos, model, cfg.augment, cfg.dagger.seed, {})
-        train_bc(model, samples, folder / "bc.pt", cfg.bc, store.fingerprint(demos))
+        samples = cache_episodes(own, own_demos, model, cfg.augment, cfg.dagger.seed, {})
+        train_bc(model, samples, folder / "bc.pt", cfg.bc, own.fingerprint(own_demos))
         ev = evaluate_policies([(name, 0, str(folder / "bc.pt"))], folder, protocol, cfg.world, backend, clips=False)
         (folder / "variant.json").write_text(standard_json({"overrides": VARIANTS[name], "roads": ev["roads"],
                                                          "layout_seed": protocol.layout_seed,
