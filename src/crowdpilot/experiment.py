@@ -70,7 +70,7 @@ class ExperimentConfig:
     """Everything a run depends on; saved in ``run.json`` and checked when a run is resumed."""
 
     # fields added since whose default differs from what runs made before them did (config.with_added)
-    ADDED: ClassVar[dict[str, Any]] = {"demo_late_bypass": {"share": 0.0, "start_m": [5.0, 9.0]}}
+    ADDED: ClassVar[dict[str, Any]] = {"demo_late_bypass": {"share": 0.0}}
 
     # 48 demonstrations: with 20 the meta-controller memorised them; 48 keeps the demo within 20 minutes
     demo_episodes: int = 48
@@ -80,7 +80,7 @@ class ExperimentConfig:
     demo_noise: SteeringNoise = field(default_factory=SteeringNoise)
     # every demonstration's bypass of an oncoming walker driven late, from 5-9 m, labelled by the
     # nominal expert (expert.noise): the heads see the late swerve a learner needs
-    demo_late_bypass: LateBypass = field(default_factory=lambda: LateBypass(share=1.0, start_m=(5.0, 9.0)))
+    demo_late_bypass: LateBypass = field(default_factory=lambda: LateBypass(share=1.0))
     pedestrians: int = ScenarioConfig().n_background  # background walkers per episode, 0..20
     seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
     # 64x48 images on the shipped campus backbone (the simulator's stand-in for ImageNet weights: the

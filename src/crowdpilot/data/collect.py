@@ -107,17 +107,16 @@ def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequen
              world: WorldConfig, camera: CameraRig, on_frame: Callable[[], None] | None, backend: Backend,
              noise: SteeringNoise, late: LateBypass) -> list[str]:
     """``collect_expert``'s work, while the collection holds the store (so what is there stays what it found)."""
-    # an episode is the same one only with the same noise (a clean episode is no noisy one's resume)
-    tag = dataclasses.asdict(noise) if noise.active else None
-    late_tag = dataclasses.asdict(late) if late.active else None
+    # an episode is the same one only with the same perturbations (a clean episode is no noisy one's resume)
+    tags = {name: dataclasses.asdict(p) if p.active else None for name, p in (("noise", noise), ("late_bypass", late))}
     # ... and in the same world: a resume with other regions or another crowd is refused, not skipped
     setting = {"regions": list(regions), "world": json.loads(standard_json(dataclasses.asdict(world)))}
     done: dict[tuple, tuple[str, dict]] = {}
     for ep in store.episode_ids():
         m = store.meta(ep)
-        done[(m.get("source"), m.get("scenario"), m.get("seed"), json.dumps(m.get("noise"), sort_keys=True),
-              json.dumps(m.get("late_bypass"), sort_keys=True))] = (ep, m)
-    key = json.dumps(tag, sort_keys=True), json.dumps(late_tag, sort_keys=True)  # tuples and stored lists dump alike
+        done[(m.get("source"), m.get("scenario"), m.get("seed"),
+              *(json.dumps(m.get(name), sort_keys=True) for name in tags))] = (ep, m)
+    key = tuple(json.dumps(t, sort_keys=True) for t in tags.values())  # tuples and stored lists dump alike
     jobs = []
     for k in range(episodes):
         scenario = scenarios[k % len(scenarios)].value
@@ -132,7 +131,7 @@ def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequen
                                   f"another setting ({first_difference(meta[field], want, field)}); a resume must "
                                   "ask for the same (or collect into another store)")
     new_ids: list[str] = []
-    extra = {**({"noise": tag} if tag else {}), **({"late_bypass": late_tag} if late_tag else {})}
+    extra = {name: t for name, t in tags.items() if t}
 
     def write(job: DemoJob, result: tuple) -> None:
         frames, images, final = result
