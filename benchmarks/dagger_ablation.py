@@ -30,11 +30,20 @@ from pathlib import Path
 VARIANTS: dict[str, dict] = {
     "base": {},
     # the intervention frame alone gets a*: nothing before it is relabelled
-    "no_backtrack": {"backtrack_length": 1},
+    "no_backtrack": {"backtrack_length": 0},
     "exponential": {"weight": "exponential"},
     "logarithmic": {"weight": "logarithmic"},
+    # 2.5 s instead of 1: back to where the expert decides its bypass (9 m before the walker)
+    "backtrack_25": {"backtrack_length": 25},
     # the iterations teach the meta-controller nothing: D_h left empty
     "no_d_h": {"teach_meta": False},
+    # the iterations' own samples and action targets at their plain share of the loss
+    "no_action_share": {"action_share": 0.0},
+    "plain_merge": {"interactive_share": 0.0, "action_share": 0.0},
+    # three times the demo's driving per iteration (15 minutes): about three times the takeovers
+    "drive_900s": {"seconds_per_iteration": 900.0},
+    # the expert hands control back after its correction instead of ending the episode
+    "return": {"takeover": "return"},
 }
 
 
@@ -73,6 +82,7 @@ def main() -> None:
     from crowdpilot.evaluation.protocol import EXPERT, evaluate_policies
     from crowdpilot.evaluation.stats import paired_change, wilson_interval
     from crowdpilot.experiment import check_validation_roads, open_run
+    from crowdpilot.learning.aggregate import is_demonstration
     from crowdpilot.learning.dagger import run_dagger
     from crowdpilot.learning.dagger_config import DaggerConfig
 
@@ -105,19 +115,23 @@ def main() -> None:
                               run.cfg.world, backend, clips=False)
     reference = {p: [a for a in floor["attempts"] if a["policy"] == p] for p in ("expert", "warm-start")}
 
+    demo_ids = {e for e in run_store.episode_ids() if is_demonstration(run_store.meta(e))}
     records: dict[str, dict[int, list[dict]]] = {name: {} for name in names}
     growth: dict[str, list[list[dict]]] = {name: [] for name in names}
     dagger_table = dataclasses.asdict(run.cfg.dagger)
     for seed in seeds:  # every variant's first seed before any second: a short session still compares them
+        demo_cache: dict = {}  # the demonstrations' samples at this seed, the same for every variant
         for name in names:
             over = VARIANTS[name] | {"seed": seed, "train": dagger_table["train"] | {"seed": seed}}
             cfg = from_mapping(DaggerConfig, dagger_table | over, source=f"variant {name}, seed {seed}")
             folder = out / name / f"seed-{seed}"
             t0 = time.perf_counter()
             store = link_demonstrations(run_store, folder / "data")
+            cache = dict(demo_cache)  # the iterations' episodes differ by variant under the same ids
             stats = run_dagger(store, warm, folder / "dagger", cfg, run.cfg.world, run.cfg.augment,
                                log=lambda s, tag=f"{name} seed {seed}": print(f"{tag}: {s}", flush=True),
-                               backend=backend)
+                               cache=cache, backend=backend)
+            demo_cache.update({e: cache[e] for e in demo_ids if e in cache})
             final = str(folder / "dagger" / f"policy-{cfg.iterations:03d}.pt")
             ev = evaluate_policies([(name, cfg.iterations, final)], folder / "validation", protocol, run.cfg.world,
                                    backend, clips=False)

@@ -257,6 +257,19 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     _one_line_error(resume(drawn), "run.json", "another configuration", "config.dagger.share_by: 'draw' there")
 
 
+def test_the_packaged_full_config_is_the_papers_size():
+    from crowdpilot.experiment import ExperimentConfig, load_config
+
+    full, demo = load_config("full"), ExperimentConfig()
+    # 5 iterations, 20 attempts a road and sub-task on all four test roads: 80 a sub-task per policy
+    assert full.dagger.iterations == 5 and full.evaluation.attempts == 20
+    assert full.evaluation.roads == ("test-1", "test-2", "test-3", "test-4") and len(full.evaluation.scenarios) == 4
+    assert full.demo_episodes == 60 and full.dagger.seconds_per_iteration == 420.0
+    # the rest is the demo's: its images, training, weighting and validation roads; baselines apart
+    assert full.baselines == () and full.policy == demo.policy and full.bc == demo.bc
+    assert full.dagger.train == demo.dagger.train and full.validation == demo.validation
+
+
 @pytest.mark.parametrize("toml, fragments", [
     ("[bc]\nepoch = 3\n", ("x.toml", "bc", "unknown field 'epoch'")),
     ("[dagger]\niterations = 0\n", ("x.toml", "dagger.iterations=0")),

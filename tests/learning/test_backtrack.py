@@ -28,8 +28,11 @@ def test_queue_never_exceeds_L_and_clears():
     assert [x.frame for x in q.items()] == [7, 8, 9]
     q.clear()
     assert len(q) == 0
-    with pytest.raises(ValueError, match="L=0"):
-        LearnerQueue(0)
+    with pytest.raises(ValueError, match="L=-1"):
+        LearnerQueue(-1)
+    none = LearnerQueue(0)  # the backtrack ablation: nothing queued, only the intervention frame relabelled
+    none.push(Queued(0, 0.0, 1.0))
+    assert none.items() == []
 
 
 def test_relabelling_on_a_hand_made_queue():

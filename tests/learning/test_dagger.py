@@ -17,12 +17,12 @@ from crowdpilot.sim.scene import CameraRig
 from crowdpilot.sim.world import WorldConfig
 
 
-def test_gate_fires_at_a_known_step_and_exactly_delta_is_relabelled(straight_region, monkeypatch):
+@pytest.mark.parametrize("L", [5, 0])  # 0: the backtrack ablation, the intervention frame alone
+def test_gate_fires_at_a_known_step_and_exactly_delta_is_relabelled(L, straight_region, monkeypatch):
     person_ahead(monkeypatch)
     env = CampusEnv(scenario="path_following", region=straight_region, camera=CameraRig(width=32, height=24),
                     world=WorldConfig(scenario=ScenarioConfig(n_background=0)))
     expert = ScriptedExpert()
-    L = 5
     rec = EpisodeRecorder(Backtracking(L, WEIGHTS["linear"]))
     final = drive_episode(env, 0, expert, StraightLearner(), DriveConfig(takeover="restart"), rec)
     env.close()

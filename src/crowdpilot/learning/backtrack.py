@@ -55,11 +55,12 @@ class Queued:
 
 
 class LearnerQueue:
-    """delta: the learner's last ``length`` steps; older ones fall out unused."""
+    """delta: the learner's last ``length`` steps; older ones fall out unused (``length`` 0: none is
+    kept, so an intervention relabels only its own frame)."""
 
     def __init__(self, length: int):
-        if length < 1:
-            raise ValueError(f"backtrack length L={length}: must be at least 1")
+        if length < 0:
+            raise ValueError(f"backtrack length L={length}: must be at least 0")
         self.length = length
         self._q: deque[Queued] = deque(maxlen=length)
 

@@ -35,7 +35,7 @@ class DaggerConfig:
     # policy that drives longer before a takeover is not given more frames to make mistakes on;
     # episodes_per_iteration is then unused (episodes are drawn until the budget is met)
     seconds_per_iteration: float = 0.0
-    backtrack_length: int = 10  # L, steps (1 s at 10 Hz)
+    backtrack_length: int = 10  # L, steps (1 s at 10 Hz); 0: only the intervention frame gets a target
     weight: str = "linear"
     takeover: str = "restart"
     correction_s: float = 1.0  # seconds the expert keeps control under takeover "return"
@@ -71,7 +71,8 @@ class DaggerConfig:
                 "at least 1")
         require(self.seconds_per_iteration >= 0, "dagger.seconds_per_iteration", self.seconds_per_iteration,
                 "at least 0 (0: episodes_per_iteration episodes)")
-        require(self.backtrack_length >= 1, "dagger.backtrack_length", self.backtrack_length, "at least 1")
+        require(self.backtrack_length >= 0, "dagger.backtrack_length", self.backtrack_length,
+                "at least 0 (0: only the intervention frame)")
         require(len(self.scenarios) >= 1, "dagger.scenarios", self.scenarios, "name at least one scenario")
         require(self.weight in WEIGHTS, "dagger.weight", self.weight, f"one of {', '.join(WEIGHTS)}")
         require(0.0 <= self.interactive_share < 1.0, "dagger.interactive_share", self.interactive_share,
