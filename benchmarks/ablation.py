@@ -33,6 +33,8 @@ VARIANTS: dict[str, dict] = {
     "no_flip": {"augment": {"flip": False}},
     "balanced": {"bc": {"balance": "subtask"}},
     "nominal_bypass": {"demo_late_bypass": {"share": 0.0}},
+    # the image 0.5 s earlier beside the current one, joined on the frozen backbone's maps
+    "motion_gap_5": {"policy": {"motion_gap": 5}},
 }
 # the fields that change the demonstrations themselves: such a variant records its own
 COLLECTION = ("demo_late_bypass", "demo_noise")
