@@ -120,7 +120,9 @@ def main() -> None:
     growth: dict[str, list[list[dict]]] = {name: [] for name in names}
     dagger_table = dataclasses.asdict(run.cfg.dagger)
     for seed in seeds:  # every variant's first seed before any second: a short session still compares them
-        demo_cache: dict = {}  # the demonstrations' samples at this seed, the same for every variant
+        # the demonstrations' samples at this seed: the same for every variant (none changes the
+        # augmentation or the backbone, and a demonstration has no learner naming to weigh)
+        demo_cache: dict = {}
         for name in names:
             over = VARIANTS[name] | {"seed": seed, "train": dagger_table["train"] | {"seed": seed}}
             cfg = from_mapping(DaggerConfig, dagger_table | over, source=f"variant {name}, seed {seed}")
