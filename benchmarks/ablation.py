@@ -5,12 +5,14 @@ From a run folder whose demonstrations are collected (``crowdpilot demo RUN`` at
 configuration changed in one place, and drives the same validation attempts (the training regions
 at the held-out layout ``validation.layout_seed``, the same people for every variant); the expert
 drives them too, as the ceiling. Prints one row per variant: successful attempts per scenario with
-95% Wilson intervals, and the McNemar test against the first variant on the same attempts. A
-variant of two (`--variants base,flatten --attempts 1`) took ~15 minutes on 2 cores.
+95% Wilson intervals, and the McNemar test against the first variant on the same attempts. That
+test counts the attempts' noise, not the training's: the ``bc_seed_*`` variants show how far the
+training seed alone moves a row (at 12 attempts, 30-35 of 48 confronting). A variant at
+``--attempts 12`` took ~6 minutes on 2 cores (one that records its own demonstrations ~8).
 Variants are kept in ``RUN/ablation/<name>/`` and reused when rerun (a killed run resumes). A
-variant that changes how the demonstrations are driven (``COLLECTION``: the late bypass, steering
-noise) records its own, from the same seeds, in ``RUN/ablation/<name>/data`` (the demo's 48 in ~1
-minute on 2 cores).
+variant that changes how the demonstrations are driven or how many there are (``COLLECTION``: the
+late bypass, steering noise, their number and scenarios) records its own, from the same seeds, in
+``RUN/ablation/<name>/data`` (the demo's 48 in ~1 minute on 2 cores).
 
     python benchmarks/ablation.py RUN [--variants base,state_head,...] [--attempts 6]
 
@@ -35,9 +37,20 @@ VARIANTS: dict[str, dict] = {
     "nominal_bypass": {"demo_late_bypass": {"share": 0.0}},
     # the image 0.5 s earlier beside the current one, joined on the frozen backbone's maps
     "motion_gap_5": {"policy": {"motion_gap": 5}},
+    # wider heads
+    "hidden_512": {"policy": {"hidden": 512}},
+    # the side cameras' recovery: the steering that rejoins the centre line 1.5 m or 3 m ahead (2 m by default)
+    "recovery_1_5": {"augment": {"recovery_distance_m": 1.5}},
+    "recovery_3": {"augment": {"recovery_distance_m": 3.0}},
+    "dropout_0_3": {"policy": {"dropout": 0.3}},
+    # more demonstrations of every scenario, the run's seeds continued
+    "demos_96": {"demo_episodes": 96},
+    # the same training from other initial weights and sample orders: how far seeds alone move a row
+    "bc_seed_1": {"bc": {"seed": 1}},
+    "bc_seed_2": {"bc": {"seed": 2}},
 }
 # the fields that change the demonstrations themselves: such a variant records its own
-COLLECTION = ("demo_late_bypass", "demo_noise")
+COLLECTION = ("demo_late_bypass", "demo_noise", "demo_episodes", "demo_scenarios")
 
 
 def main() -> None:

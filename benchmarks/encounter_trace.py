@@ -1,0 +1,116 @@
+"""How a policy stands against the oncoming walker, attempt by attempt, on the validation roads.
+
+Drives the validation confronting attempts of one checkpoint through the protocol's gate (the same
+attempts and people as ``crowdpilot evaluate --roads validation``) with a second scripted expert
+riding along to say what it would do, and prints for each attempt the car's and the walker's
+offsets from the path's centre line (metres, left positive), the policy's steering against the
+expert's (degrees, left positive) and the sub-task the meta-controller named (P path following,
+C confronting, F following, X crossing) when the walker is 14, 11, 9, 7, 5 and 3 m ahead. The
+expert's side (+1: it passes left of the walker) is decided once, 9 m before the walker.
+The summary sorts the failures: at 5 m the car on the other side of the walker than the expert's
+(``wrong side``), or on its side without the room (``too little``); and it counts the attempts whose
+car moved more than 0.1 m towards the walker's side of the centre line between 14 and 9 m, before
+the expert decides.
+
+    python benchmarks/encounter_trace.py CHECKPOINT [--attempts 6]
+
+48 attempts took ~3 minutes on 2 cores. Never the test roads: what this shows chooses designs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+DISTANCES_M = (14.0, 11.0, 9.0, 7.0, 5.0, 3.0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", type=Path, help="a policy checkpoint (.pt)")
+    parser.add_argument("--attempts", type=int, default=6, help="attempts per validation road")
+    args = parser.parse_args()
+    if not args.checkpoint.is_file():
+        raise SystemExit(f"{args.checkpoint}: no such checkpoint")
+    if args.attempts < 1:
+        raise SystemExit(f"--attempts {args.attempts}: at least 1")
+
+    from crowdpilot.drive.loop import Tick, answer_steps, drive_steps
+    from crowdpilot.evaluation.protocol import UNASSISTED, _env, attempt_record, plan_attempts
+    from crowdpilot.experiment import ExperimentConfig
+    from crowdpilot.expert.scripted import ScriptedExpert
+    from crowdpilot.labels import SubTask
+    from crowdpilot.policy.runtime import load_driver
+
+    cfg = ExperimentConfig()
+    protocol = dataclasses.replace(cfg.validation, attempts=args.attempts, scenarios=("confronting",))
+    jobs = plan_attempts([("policy", 0, str(args.checkpoint))], protocol, cfg.world)
+    learner, policy = load_driver(args.checkpoint, "torch")
+    env = _env(cfg.world, policy.image_width, policy.image_height, ("center",))
+    letters = "PCFX"
+    counts = {"passed": 0, "wrong side": 0, "too little": 0, "no walker": 0}
+    drifted = {"passed": 0, "failed": 0}
+    print(f"validation roads at layout {protocol.layout_seed}, {args.attempts} confronting attempts a road; "
+          "per distance: car offset, walker offset, steering policy/expert, sub-task named")
+    for job in jobs:
+        gate = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+        shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+        rows: list[tuple] = []
+        takeover: list[float] = []
+
+        def on_tick(tick: Tick, shadow=shadow, rows=rows, takeover=takeover) -> None:
+            state = tick.info["state"]
+            if tick.intervention and not takeover:
+                takeover.append(state.t_s)
+            expert_steer = shadow.act(state)[0]  # every step, so its bypass side is decided as the gate's
+            walkers = [e for e in state.encounters if e.kind is SubTask.CONFRONTING]
+            if walkers and tick.learner is not None:
+                e = walkers[0]
+                rows.append((e.ped_s - state.car_s, e.ped_d, state.car_d, tick.learner.steer_deg, expert_steer,
+                             int(tick.learner.subtask), shadow._mem.bypass_side.get(e.ped, 0.0)))
+
+        final = answer_steps(drive_steps(env, job.seed, gate, True, UNASSISTED, on_tick, options={
+            "scenario": job.scenario, "region": job.road, "layout_seed": job.layout_seed}), learner)
+        record = attempt_record(job, final, env.world, takeover[0] if takeover else None, (0, 0))
+        record = json.loads(record) if isinstance(record, str) else record
+        if not rows:
+            counts["no walker"] += 1
+            print(f"{job.road} {job.attempt:2d} {record['outcome']}: the walker never came ahead")
+            continue
+        table = np.asarray(rows, dtype=np.float64)
+        side = table[-1, 6]
+        cells = []
+        for d in DISTANCES_M:
+            i = int(np.argmin(np.abs(table[:, 0] - d)))
+            if abs(table[i, 0] - d) > 0.6:
+                cells.append(f"{d:.0f}m -")
+                continue
+            _, ped, car, steer, expert, named, _ = table[i]
+            cells.append(f"{d:.0f}m car {car:+.2f} ped {ped:+.2f} st {steer:+5.1f}/{expert:+5.1f} "
+                         f"{letters[int(named)]}")
+        if record["success"]:
+            kind = "passed"
+        else:
+            i = int(np.argmin(np.abs(table[:, 0] - 5.0)))
+            kind = "wrong side" if np.sign(table[i, 2] - table[i, 1]) != side else "too little"
+        counts[kind] += 1
+        far, near = (int(np.argmin(np.abs(table[:, 0] - d))) for d in (14.0, 9.0))
+        moved = table[near, 2] - table[far, 2]
+        seen = max(abs(table[far, 0] - 14.0), abs(table[near, 0] - 9.0)) <= 0.6
+        if seen and abs(moved) > 0.1 and moved * table[near, 1] > 0:
+            drifted["passed" if record["success"] else "failed"] += 1
+        reason = record.get("takeover_reason") or ("" if record["success"] else record["outcome"])
+        print(f"{job.road} {job.attempt:2d} {kind:10s} side {side:+.0f} | " + " | ".join(cells) + f" | {reason}",
+              flush=True)
+    print(", ".join(f"{k} {v}" for k, v in counts.items()) + f" of {len(jobs)}")
+    failed = len(jobs) - counts["passed"] - counts["no walker"]
+    print(f"drifted towards the walker's side 14-9 m before it: {drifted['failed']} of {failed} failures, "
+          f"{drifted['passed']} of {counts['passed']} successes")
+
+
+if __name__ == "__main__":
+    main()
