@@ -8,9 +8,9 @@ expert's (degrees, left positive) and the sub-task the meta-controller named (P 
 C confronting, F following, X crossing) when the walker is 14, 11, 9, 7, 5 and 3 m ahead. The
 expert's side (+1: it passes left of the walker) is decided once, 9 m before the walker.
 The summary sorts the failures: at 5 m the car on the other side of the walker than the expert's
-(``wrong side``), or on its side without the room (``too little``); and it counts the attempts whose
-car moved more than 0.1 m towards the walker's side of the centre line between 14 and 9 m, before
-the expert decides.
+(``wrong side``), on its side without the room (``too little``), or ended before the expert
+decided (``before the decision``); and it counts the attempts whose car moved more than 0.1 m
+towards the walker's side of the centre line between 14 and 9 m, before the expert decides.
 
     python benchmarks/encounter_trace.py CHECKPOINT [--attempts 6]
 
@@ -52,7 +52,7 @@ def main() -> None:
     learner, policy = load_driver(args.checkpoint, "torch")
     env = _env(cfg.world, policy.image_width, policy.image_height, ("center",))
     letters = "PCFX"
-    counts = {"passed": 0, "wrong side": 0, "too little": 0, "no walker": 0}
+    counts = {"passed": 0, "wrong side": 0, "too little": 0, "before the decision": 0, "no walker": 0}
     drifted = {"passed": 0, "failed": 0}
     print(f"validation roads at layout {protocol.layout_seed}, {args.attempts} confronting attempts a road; "
           "per distance: car offset, walker offset, steering policy/expert, sub-task named")
@@ -94,6 +94,8 @@ def main() -> None:
                          f"{letters[int(named)]}")
         if record["success"]:
             kind = "passed"
+        elif side == 0.0:  # ended (a takeover, the path left) before the walker was 9 m ahead
+            kind = "before the decision"
         else:
             i = int(np.argmin(np.abs(table[:, 0] - 5.0)))
             kind = "wrong side" if np.sign(table[i, 2] - table[i, 1]) != side else "too little"
@@ -104,7 +106,7 @@ def main() -> None:
         if seen and abs(moved) > 0.1 and moved * table[near, 1] > 0:
             drifted["passed" if record["success"] else "failed"] += 1
         reason = record.get("takeover_reason") or ("" if record["success"] else record["outcome"])
-        print(f"{job.road} {job.attempt:2d} {kind:10s} side {side:+.0f} | " + " | ".join(cells) + f" | {reason}",
+        print(f"{job.road} {job.attempt:2d} {kind:19s} side {side:+.0f} | " + " | ".join(cells) + f" | {reason}",
               flush=True)
     print(", ".join(f"{k} {v}" for k, v in counts.items()) + f" of {len(jobs)}")
     failed = len(jobs) - counts["passed"] - counts["no walker"]
