@@ -1,12 +1,13 @@
 """How a policy stands against the oncoming walker, attempt by attempt, on the validation roads.
 
-Drives the validation confronting attempts of one checkpoint through the protocol's gate (the same
-attempts and people as ``crowdpilot evaluate --roads validation``) with a second scripted expert
-riding along to say what it would do, and prints for each attempt the car's and the walker's
-offsets from the path's centre line (metres, left positive), the policy's steering against the
-expert's (degrees, left positive) and the sub-task the meta-controller named (P path following,
-C confronting, F following, X crossing) when the walker is 14, 11, 9, 7, 5 and 3 m ahead. The
-expert's side (+1: it passes left of the walker) is decided once, 9 m before the walker.
+Drives the validation confronting attempts of one checkpoint through the protocol's own attempt
+(the same attempts, people, gate and inference runtime as ``crowdpilot evaluate --roads
+validation``) with a second scripted expert riding along to say what it would do, and prints for
+each attempt the car's and the walker's offsets from the path's centre line (metres, left
+positive), the policy's steering against the expert's (degrees, left positive) and the sub-task
+the meta-controller named (P path following, C confronting, F following, X crossing) when the
+walker is 14, 11, 9, 7, 5 and 3 m ahead. The expert's side (+1: it passes left of the walker) is
+decided once, 9 m before the walker.
 The summary sorts the failures: at 5 m the car on the other side of the walker than the expert's
 (``wrong side``), on its side without the room (``too little``), or ended before the expert
 decided (``before the decision``); and it counts the attempts whose car moved more than 0.1 m
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +39,8 @@ def main() -> None:
     if args.attempts < 1:
         raise SystemExit(f"--attempts {args.attempts}: at least 1")
 
-    from crowdpilot.drive.loop import Tick, answer_steps, drive_steps
-    from crowdpilot.evaluation.protocol import UNASSISTED, _env, attempt_record, plan_attempts
+    from crowdpilot.drive.loop import Tick, answer_steps
+    from crowdpilot.evaluation.protocol import _env, attempt_steps, plan_attempts
     from crowdpilot.experiment import ExperimentConfig
     from crowdpilot.expert.scripted import ScriptedExpert
     from crowdpilot.labels import SubTask
@@ -49,7 +49,7 @@ def main() -> None:
     cfg = ExperimentConfig()
     protocol = dataclasses.replace(cfg.validation, attempts=args.attempts, scenarios=("confronting",))
     jobs = plan_attempts([("policy", 0, str(args.checkpoint))], protocol, cfg.world)
-    learner, policy = load_driver(args.checkpoint, "torch")
+    learner, policy = load_driver(args.checkpoint, jobs[0].inference)  # the runtime the protocol drives with
     env = _env(cfg.world, policy.image_width, policy.image_height, ("center",))
     letters = "PCFX"
     counts = {"passed": 0, "wrong side": 0, "too little": 0, "before the decision": 0, "no walker": 0}
@@ -57,15 +57,11 @@ def main() -> None:
     print(f"validation roads at layout {protocol.layout_seed}, {args.attempts} confronting attempts a road; "
           "per distance: car offset, walker offset, steering policy/expert, sub-task named")
     for job in jobs:
-        gate = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
         shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
         rows: list[tuple] = []
-        takeover: list[float] = []
 
-        def on_tick(tick: Tick, shadow=shadow, rows=rows, takeover=takeover) -> None:
+        def observe(tick: Tick, shadow=shadow, rows=rows) -> None:
             state = tick.info["state"]
-            if tick.intervention and not takeover:
-                takeover.append(state.t_s)
             expert_steer = shadow.act(state)[0]  # every step, so its bypass side is decided as the gate's
             walkers = [e for e in state.encounters if e.kind is SubTask.CONFRONTING]
             if walkers and tick.learner is not None:
@@ -73,10 +69,7 @@ def main() -> None:
                 rows.append((e.ped_s - state.car_s, e.ped_d, state.car_d, tick.learner.steer_deg, expert_steer,
                              int(tick.learner.subtask), shadow._mem.bypass_side.get(e.ped, 0.0)))
 
-        final = answer_steps(drive_steps(env, job.seed, gate, True, UNASSISTED, on_tick, options={
-            "scenario": job.scenario, "region": job.road, "layout_seed": job.layout_seed}), learner)
-        record = attempt_record(job, final, env.world, takeover[0] if takeover else None, (0, 0))
-        record = json.loads(record) if isinstance(record, str) else record
+        record = answer_steps(attempt_steps(env, job, observe), learner)
         if not rows:
             counts["no walker"] += 1
             print(f"{job.road} {job.attempt:2d} {record['outcome']}: the walker never came ahead")

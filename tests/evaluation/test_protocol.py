@@ -4,7 +4,8 @@ from dataclasses import replace
 import pytest
 from helpers import StraightLearner, person_ahead
 
-from crowdpilot.evaluation.protocol import Attempt, ProtocolConfig, drive_attempt, plan_attempts
+from crowdpilot.drive.loop import answer_steps
+from crowdpilot.evaluation.protocol import Attempt, ProtocolConfig, attempt_steps, drive_attempt, plan_attempts
 from crowdpilot.sim.env import CampusEnv
 from crowdpilot.sim.scenarios import ScenarioConfig
 from crowdpilot.sim.scene import CameraRig
@@ -39,6 +40,21 @@ def test_a_takeover_ends_the_attempt_and_its_time_is_the_twi(straight_region, mo
     assert rec["twi_s"] == pytest.approx(ticks[-1]) and 4.5 < rec["twi_s"] < 7.5
     assert rec["duration_s"] == pytest.approx(rec["twi_s"] + 0.1)
     assert rec["walk_time_s"] == pytest.approx(rec["route_length_m"] / 1.3)
+
+
+def test_an_observer_sees_every_tick_of_the_attempt_up_to_the_takeover(straight_region, monkeypatch):
+    """The diagnostics' hook (benchmarks/encounter_trace.py): the attempt and its record unchanged."""
+    person_ahead(monkeypatch)
+    env = _env(straight_region)
+    seen = []
+    rec = answer_steps(attempt_steps(env, _attempt(straight_region), seen.append), StraightLearner())
+    env.close()
+    assert [t.index for t in seen] == list(range(len(seen))) and len(seen) > 40
+    assert [t.intervention for t in seen].count(True) == 1 and seen[-1].intervention
+    assert rec["twi_s"] == pytest.approx(seen[-1].info["state"].t_s)
+    env = _env(straight_region)
+    assert drive_attempt(env, StraightLearner(), _attempt(straight_region)) == rec
+    env.close()
 
 
 def test_an_attempt_nobody_takes_over_is_censored_at_its_length(straight_region):

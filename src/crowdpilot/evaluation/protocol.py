@@ -187,9 +187,10 @@ def drive_attempt(env, learner, job: Attempt) -> dict:
     return answer_steps(attempt_steps(env, job), learner)
 
 
-def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
+def attempt_steps(env, job: Attempt, observe: Callable[[Tick], None] | None = None) -> Generator[Query, object, dict]:
     """One attempt as a drive-loop generator (:func:`~crowdpilot.drive.loop.drive_steps`): it yields
-    the learner's queries and returns the attempt's record."""
+    the learner's queries and returns the attempt's record; ``observe`` (a diagnostic's) sees every
+    tick too."""
     from crowdpilot.expert.scripted import ScriptedExpert
 
     expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
@@ -206,6 +207,8 @@ def attempt_steps(env, job: Attempt) -> Generator[Query, object, dict]:
             named[1] += tick.learner.subtask == tick.subtask_expert
         if clip:
             clip(tick)
+        if observe:
+            observe(tick)
 
     try:
         drive = ORACLE_SUBTASK if job.oracle_subtask else UNASSISTED
