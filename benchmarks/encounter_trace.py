@@ -67,7 +67,7 @@ def main() -> None:
             if walkers and tick.learner is not None:
                 e = walkers[0]
                 rows.append((e.ped_s - state.car_s, e.ped_d, state.car_d, tick.learner.steer_deg, expert_steer,
-                             int(tick.learner.subtask), shadow._mem.bypass_side.get(e.ped, 0.0)))
+                             int(tick.learner.subtask), shadow.decided_side(e.ped) or 0.0))
 
         record = answer_steps(attempt_steps(env, job, observe), learner)
         if not rows:

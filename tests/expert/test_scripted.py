@@ -119,3 +119,21 @@ def test_gate_names_the_first_step_of_the_horizon_that_leaves_the_path():
         else:
             assert verdict.reason == f"about to leave the path in {(first + 1) * ex.car.dt_s:.1f} s"
     assert firsts[0] is None and firsts[1] is None and None not in firsts[2:], firsts
+
+
+def test_the_bypass_side_is_decided_once_bypass_start_m_before_the_walker_and_kept():
+    ex = ScriptedExpert()
+    w = World(Scenario.CONFRONTING, get_region("train-1"), 4, WorldConfig(scenario=ScenarioConfig(n_background=0)))
+    seen = []  # (metres ahead, decided side) per step, until the walker is passed
+    while w.outcome is None:
+        s = w.privileged()
+        enc = next(e for e in s.encounters if e.kind is SubTask.CONFRONTING)
+        if enc.done or enc.ped_s < s.car_s:
+            break
+        w.step(*ex.act(s))
+        seen.append((enc.ped_s - s.car_s, ex.decided_side(enc.ped), enc.ped_d))
+    before = [side for ahead, side, _ in seen if ahead > ex.cfg.bypass_start_m]
+    after = [(side, d) for ahead, side, d in seen if ahead <= ex.cfg.bypass_start_m]
+    assert before and all(side is None for side in before)
+    assert after and len({side for side, _ in after}) == 1  # decided once, kept
+    assert after[0][0] == (-1.0 if after[0][1] > 0 else 1.0)  # away from the walker's side of the centre line

@@ -120,6 +120,11 @@ class ScriptedExpert:
             target = float(np.clip(enc.ped_d + side * need, -limit, limit))
         return target
 
+    def decided_side(self, ped: int) -> float | None:
+        """The side (-1 right, +1 left) this expert decided to pass oncoming walker ``ped`` on in the
+        current episode, or None before it decided (``bypass_start_m`` before the walker)."""
+        return self._mem.bypass_side.get(ped)
+
     def bypass_side(self, enc: EncounterInfo) -> float:
         """The side (-1 right, +1 left of the path's centre line) to pass an oncoming walker on: the
         one with more room."""
