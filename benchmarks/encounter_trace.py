@@ -1,4 +1,4 @@
-"""How a policy stands against the oncoming walker, attempt by attempt, on the validation roads.
+"""How a policy meets the oncoming walker or the crosser, attempt by attempt, on the validation roads.
 
 Drives the validation confronting attempts of one checkpoint through the protocol's own attempt
 (the same attempts, people, gate and inference runtime as ``crowdpilot evaluate --roads
@@ -13,7 +13,13 @@ The summary sorts the failures: at 5 m the car on the other side of the walker t
 decided (``before the decision``); and it counts the attempts whose car moved more than 0.1 m
 towards the walker's side of the centre line between 14 and 9 m, before the expert decides.
 
-    python benchmarks/encounter_trace.py CHECKPOINT [--attempts 6]
+With ``--scenario crossing`` it drives the crossing attempts instead and prints, when the car is
+5, 4, 3 and 2.5 m short of the crosser's crossing line, how far the crosser is from the car's
+lateral place (metres, its side of the car positive), the car's speed and the policy's speed
+against the expert's (m/s) and the sub-task named; the summary counts the failures whose policy
+asked more than 0.2 m/s above the expert 3 m before the line (``too fast``).
+
+    python benchmarks/encounter_trace.py CHECKPOINT [--attempts 6] [--scenario crossing]
 
 48 attempts took ~3 minutes on 2 cores. Never the test roads: what this shows chooses designs.
 """
@@ -27,35 +33,44 @@ from pathlib import Path
 import numpy as np
 
 DISTANCES_M = (14.0, 11.0, 9.0, 7.0, 5.0, 3.0)
+LINE_DISTANCES_M = (5.0, 4.0, 3.0, 2.5)  # the car short of the crosser's crossing line
+LETTERS = "PCFX"  # the sub-tasks named, in SubTask order
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", type=Path, help="a policy checkpoint (.pt)")
     parser.add_argument("--attempts", type=int, default=6, help="attempts per validation road")
+    parser.add_argument("--scenario", choices=("confronting", "crossing"), default="confronting")
     args = parser.parse_args()
     if not args.checkpoint.is_file():
         raise SystemExit(f"{args.checkpoint}: no such checkpoint")
     if args.attempts < 1:
         raise SystemExit(f"--attempts {args.attempts}: at least 1")
 
-    from crowdpilot.drive.loop import Tick, answer_steps
-    from crowdpilot.evaluation.protocol import _env, attempt_steps, plan_attempts
+    from crowdpilot.evaluation.protocol import _env, plan_attempts
     from crowdpilot.experiment import ExperimentConfig
-    from crowdpilot.expert.scripted import ScriptedExpert
-    from crowdpilot.labels import SubTask
     from crowdpilot.policy.runtime import load_driver
 
     cfg = ExperimentConfig()
-    protocol = dataclasses.replace(cfg.validation, attempts=args.attempts, scenarios=("confronting",))
+    protocol = dataclasses.replace(cfg.validation, attempts=args.attempts, scenarios=(args.scenario,))
     jobs = plan_attempts([("policy", 0, str(args.checkpoint))], protocol, cfg.world)
     learner, policy = load_driver(args.checkpoint, jobs[0].inference)  # the runtime the protocol drives with
     env = _env(cfg.world, policy.image_width, policy.image_height, ("center",))
-    letters = "PCFX"
+    print(f"validation roads at layout {protocol.layout_seed}, {args.attempts} {args.scenario} attempts a road; ",
+          end="")
+    (trace_confronting if args.scenario == "confronting" else trace_crossing)(env, jobs, learner)
+
+
+def trace_confronting(env, jobs, learner) -> None:
+    from crowdpilot.drive.loop import Tick, answer_steps
+    from crowdpilot.evaluation.protocol import attempt_steps
+    from crowdpilot.expert.scripted import ScriptedExpert
+    from crowdpilot.labels import SubTask
+
     counts = {"passed": 0, "wrong side": 0, "too little": 0, "before the decision": 0, "no walker": 0}
     drifted = {"passed": 0, "failed": 0}
-    print(f"validation roads at layout {protocol.layout_seed}, {args.attempts} confronting attempts a road; "
-          "per distance: car offset, walker offset, steering policy/expert, sub-task named")
+    print("per distance: car offset, walker offset, steering policy/expert, sub-task named")
     for job in jobs:
         shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
         rows: list[tuple] = []
@@ -84,7 +99,7 @@ def main() -> None:
                 continue
             _, ped, car, steer, expert, named, _ = table[i]
             cells.append(f"{d:.0f}m car {car:+.2f} ped {ped:+.2f} st {steer:+5.1f}/{expert:+5.1f} "
-                         f"{letters[int(named)]}")
+                         f"{LETTERS[int(named)]}")
         if record["success"]:
             kind = "passed"
         elif side == 0.0:  # ended (a takeover, the path left) before the walker was 9 m ahead
@@ -105,6 +120,53 @@ def main() -> None:
     failed = len(jobs) - counts["passed"] - counts["no walker"]
     print(f"drifted towards the walker's side 14-9 m before it: {drifted['failed']} of {failed} failures, "
           f"{drifted['passed']} of {counts['passed']} successes")
+
+
+
+def trace_crossing(env, jobs, learner) -> None:
+    from crowdpilot.drive.loop import Tick, answer_steps
+    from crowdpilot.evaluation.protocol import attempt_steps
+    from crowdpilot.expert.scripted import ScriptedExpert
+    from crowdpilot.labels import SubTask
+
+    print("per distance to the crossing line: crosser from the car, car speed, speed policy/expert, sub-task named")
+    counts = {"passed": 0, "too fast": 0, "other": 0, "no crosser": 0}
+    for job in jobs:
+        shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+        rows: list[tuple] = []
+
+        def observe(tick: Tick, shadow=shadow, rows=rows) -> None:
+            state = tick.info["state"]
+            expert_speed = shadow.act(state)[1]
+            crossers = [e for e in state.encounters if e.kind is SubTask.CROSSING and not e.done]
+            if crossers and tick.learner is not None:
+                e = crossers[0]
+                rows.append((e.anchor_s - state.car_s, e.ped_d - state.car_d, state.car.speed_mps,
+                             tick.learner.speed_mps, expert_speed, int(tick.learner.subtask)))
+
+        record = answer_steps(attempt_steps(env, job, observe), learner)
+        if not rows:
+            counts["no crosser"] += 1
+            print(f"{job.road} {job.attempt:2d} {record['outcome']}: no crosser came")
+            continue
+        table = np.asarray(rows, dtype=np.float64)
+        cells, at_3 = [], None
+        for d in LINE_DISTANCES_M:
+            i = int(np.argmin(np.abs(table[:, 0] - d)))
+            if abs(table[i, 0] - d) > 0.3:
+                cells.append(f"{d:g}m -")
+                continue
+            _, rel, v, speed, expert, named = table[i]
+            at_3 = (speed, expert) if d == 3.0 else at_3
+            cells.append(f"{d:g}m ped {rel:+.2f} v {v:.2f} sp {speed:.2f}/{expert:.2f} {LETTERS[int(named)]}")
+        if record["success"]:
+            kind = "passed"
+        else:
+            kind = "too fast" if at_3 is not None and at_3[0] > at_3[1] + 0.2 else "other"
+        counts[kind] += 1
+        reason = record.get("takeover_reason") or ("" if record["success"] else record["outcome"])
+        print(f"{job.road} {job.attempt:2d} {kind:8s} | " + " | ".join(cells) + f" | {reason}", flush=True)
+    print(", ".join(f"{k} {v}" for k, v in counts.items()) + f" of {len(jobs)}")
 
 
 if __name__ == "__main__":
