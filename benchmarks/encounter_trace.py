@@ -16,8 +16,8 @@ towards the walker's side of the centre line between 14 and 9 m, before the expe
 With ``--scenario crossing`` it drives the crossing attempts instead and prints, when the car is
 5, 4, 3 and 2.5 m short of the crosser's crossing line, how far the crosser is from the car's
 lateral place (metres, its side of the car positive), the car's speed and the policy's speed
-against the expert's (m/s) and the sub-task named; the summary counts the failures whose policy
-asked more than 0.2 m/s above the expert 3 m before the line (``too fast``).
+against the expert's (m/s) and the sub-task named; the summary gives, for the failures and the
+successes, the median over attempts of the most the policy asked above the expert 4-2 m before the line.
 
     python benchmarks/encounter_trace.py CHECKPOINT [--attempts 6] [--scenario crossing]
 
@@ -130,7 +130,8 @@ def trace_crossing(env, jobs, learner) -> None:
     from crowdpilot.labels import SubTask
 
     print("per distance to the crossing line: crosser from the car, car speed, speed policy/expert, sub-task named")
-    counts = {"passed": 0, "too fast": 0, "other": 0, "no crosser": 0}
+    counts = {"passed": 0, "failed": 0, "no crosser": 0}
+    excess: dict[str, list[float]] = {"passed": [], "failed": []}  # per attempt: most above the expert, 4-2 m
     for job in jobs:
         shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
         rows: list[tuple] = []
@@ -150,23 +151,24 @@ def trace_crossing(env, jobs, learner) -> None:
             print(f"{job.road} {job.attempt:2d} {record['outcome']}: no crosser came")
             continue
         table = np.asarray(rows, dtype=np.float64)
-        cells, at_3 = [], None
+        cells = []
         for d in LINE_DISTANCES_M:
             i = int(np.argmin(np.abs(table[:, 0] - d)))
             if abs(table[i, 0] - d) > 0.3:
                 cells.append(f"{d:g}m -")
                 continue
             _, rel, v, speed, expert, named = table[i]
-            at_3 = (speed, expert) if d == 3.0 else at_3
             cells.append(f"{d:g}m ped {rel:+.2f} v {v:.2f} sp {speed:.2f}/{expert:.2f} {LETTERS[int(named)]}")
-        if record["success"]:
-            kind = "passed"
-        else:
-            kind = "too fast" if at_3 is not None and at_3[0] > at_3[1] + 0.2 else "other"
+        kind = "passed" if record["success"] else "failed"
         counts[kind] += 1
+        near = (table[:, 0] <= 4.0) & (table[:, 0] >= 2.0)
+        if near.any():
+            excess[kind].append(float((table[near, 3] - table[near, 4]).max()))
         reason = record.get("takeover_reason") or ("" if record["success"] else record["outcome"])
-        print(f"{job.road} {job.attempt:2d} {kind:8s} | " + " | ".join(cells) + f" | {reason}", flush=True)
+        print(f"{job.road} {job.attempt:2d} {kind:6s} | " + " | ".join(cells) + f" | {reason}", flush=True)
     print(", ".join(f"{k} {v}" for k, v in counts.items()) + f" of {len(jobs)}")
+    print("most the policy asked above the expert's speed 4-2 m before the line, median over attempts: " + ", ".join(
+        f"{k} {np.median(v):+.2f} m/s" if v else f"{k} -" for k, v in excess.items()))
 
 
 if __name__ == "__main__":
