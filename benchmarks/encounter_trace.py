@@ -122,7 +122,6 @@ def trace_confronting(env, jobs, learner) -> None:
           f"{drifted['passed']} of {counts['passed']} successes")
 
 
-
 def trace_crossing(env, jobs, learner) -> None:
     from crowdpilot.drive.loop import Tick, answer_steps
     from crowdpilot.evaluation.protocol import attempt_steps

@@ -124,7 +124,7 @@ def test_gate_names_the_first_step_of_the_horizon_that_leaves_the_path():
 def test_the_bypass_side_is_decided_once_bypass_start_m_before_the_walker_and_kept():
     ex = ScriptedExpert()
     w = World(Scenario.CONFRONTING, get_region("train-1"), 4, WorldConfig(scenario=ScenarioConfig(n_background=0)))
-    seen = []  # (metres ahead, decided side) per step, until the walker is passed
+    seen = []  # (metres ahead, decided side, walker's offset m) per step, until the walker is passed
     while w.outcome is None:
         s = w.privileged()
         enc = next(e for e in s.encounters if e.kind is SubTask.CONFRONTING)
