@@ -62,39 +62,59 @@ def main() -> None:
     (trace_confronting if args.scenario == "confronting" else trace_crossing)(env, jobs, learner)
 
 
-def trace_confronting(env, jobs, learner) -> None:
-    from crowdpilot.drive.loop import Tick, answer_steps
+def drive_rows(env, job, learner, row):
+    """Drive ``job`` through the protocol's attempt with a second expert riding along; ``row(state,
+    learner_output, shadow)`` gives a tuple per tick (None: nothing to keep). Returns the attempt's
+    record and the rows as an array (None if no tick gave one)."""
+    from crowdpilot.drive.loop import answer_steps
     from crowdpilot.evaluation.protocol import attempt_steps
     from crowdpilot.expert.scripted import ScriptedExpert
+
+    shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    rows: list[tuple] = []
+
+    def observe(tick) -> None:
+        if tick.learner is not None:
+            kept = row(tick.info["state"], tick.learner, shadow)
+            if kept is not None:
+                rows.append(kept)
+
+    record = answer_steps(attempt_steps(env, job, observe), learner)
+    return record, (np.asarray(rows, dtype=np.float64) if rows else None)
+
+
+def nearest(table: np.ndarray, d: float, within: float) -> int | None:
+    """The row whose first column (metres ahead) is nearest ``d``, or None if none is within ``within``."""
+    i = int(np.argmin(np.abs(table[:, 0] - d)))
+    return i if abs(table[i, 0] - d) <= within else None
+
+
+def trace_confronting(env, jobs, learner) -> None:
     from crowdpilot.labels import SubTask
+
+    def row(state, out, shadow):
+        expert_steer = shadow.act(state)[0]  # every step, so its bypass side is decided as the gate's
+        walkers = [e for e in state.encounters if e.kind is SubTask.CONFRONTING]
+        if not walkers:
+            return None
+        e = walkers[0]
+        return (e.ped_s - state.car_s, e.ped_d, state.car_d, out.steer_deg, expert_steer, int(out.subtask),
+                shadow.decided_side(e.ped) or 0.0)
 
     counts = {"passed": 0, "wrong side": 0, "too little": 0, "before the decision": 0, "no walker": 0}
     drifted = {"passed": 0, "failed": 0}
     print("per distance: car offset, walker offset, steering policy/expert, sub-task named")
     for job in jobs:
-        shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
-        rows: list[tuple] = []
-
-        def observe(tick: Tick, shadow=shadow, rows=rows) -> None:
-            state = tick.info["state"]
-            expert_steer = shadow.act(state)[0]  # every step, so its bypass side is decided as the gate's
-            walkers = [e for e in state.encounters if e.kind is SubTask.CONFRONTING]
-            if walkers and tick.learner is not None:
-                e = walkers[0]
-                rows.append((e.ped_s - state.car_s, e.ped_d, state.car_d, tick.learner.steer_deg, expert_steer,
-                             int(tick.learner.subtask), shadow.decided_side(e.ped) or 0.0))
-
-        record = answer_steps(attempt_steps(env, job, observe), learner)
-        if not rows:
+        record, table = drive_rows(env, job, learner, row)
+        if table is None:
             counts["no walker"] += 1
             print(f"{job.road} {job.attempt:2d} {record['outcome']}: the walker never came ahead")
             continue
-        table = np.asarray(rows, dtype=np.float64)
         side = table[-1, 6]
         cells = []
         for d in DISTANCES_M:
-            i = int(np.argmin(np.abs(table[:, 0] - d)))
-            if abs(table[i, 0] - d) > 0.6:
+            i = nearest(table, d, 0.6)
+            if i is None:
                 cells.append(f"{d:.0f}m -")
                 continue
             _, ped, car, steer, expert, named, _ = table[i]
@@ -123,37 +143,30 @@ def trace_confronting(env, jobs, learner) -> None:
 
 
 def trace_crossing(env, jobs, learner) -> None:
-    from crowdpilot.drive.loop import Tick, answer_steps
-    from crowdpilot.evaluation.protocol import attempt_steps
-    from crowdpilot.expert.scripted import ScriptedExpert
     from crowdpilot.labels import SubTask
+
+    def row(state, out, shadow):
+        expert_speed = shadow.act(state)[1]
+        crossers = [e for e in state.encounters if e.kind is SubTask.CROSSING and not e.done]
+        if not crossers:
+            return None
+        e = crossers[0]
+        return (e.anchor_s - state.car_s, e.ped_d - state.car_d, state.car.speed_mps, out.speed_mps, expert_speed,
+                int(out.subtask))
 
     print("per distance to the crossing line: crosser from the car, car speed, speed policy/expert, sub-task named")
     counts = {"passed": 0, "failed": 0, "no crosser": 0}
     excess: dict[str, list[float]] = {"passed": [], "failed": []}  # per attempt: most above the expert, 4-2 m
     for job in jobs:
-        shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
-        rows: list[tuple] = []
-
-        def observe(tick: Tick, shadow=shadow, rows=rows) -> None:
-            state = tick.info["state"]
-            expert_speed = shadow.act(state)[1]
-            crossers = [e for e in state.encounters if e.kind is SubTask.CROSSING and not e.done]
-            if crossers and tick.learner is not None:
-                e = crossers[0]
-                rows.append((e.anchor_s - state.car_s, e.ped_d - state.car_d, state.car.speed_mps,
-                             tick.learner.speed_mps, expert_speed, int(tick.learner.subtask)))
-
-        record = answer_steps(attempt_steps(env, job, observe), learner)
-        if not rows:
+        record, table = drive_rows(env, job, learner, row)
+        if table is None:
             counts["no crosser"] += 1
             print(f"{job.road} {job.attempt:2d} {record['outcome']}: no crosser came")
             continue
-        table = np.asarray(rows, dtype=np.float64)
         cells = []
         for d in LINE_DISTANCES_M:
-            i = int(np.argmin(np.abs(table[:, 0] - d)))
-            if abs(table[i, 0] - d) > 0.3:
+            i = nearest(table, d, 0.3)
+            if i is None:
                 cells.append(f"{d:g}m -")
                 continue
             _, rel, v, speed, expert, named = table[i]
