@@ -11,8 +11,9 @@ training seed alone moves a row (at 12 attempts, 30-35 of 48 confronting). A var
 ``--attempts 12`` took ~6 minutes on 2 cores (one that records its own demonstrations ~8).
 Variants are kept in ``RUN/ablation/<name>/`` and reused when rerun (a killed run resumes). A
 variant that changes how the demonstrations are driven or how many there are (``COLLECTION``: the
-late bypass, steering noise, their number and scenarios) records its own, from the same seeds, in
-``RUN/ablation/<name>/data`` (the demo's 48 in ~1 minute on 2 cores).
+late bypass, steering noise, their number and scenarios, the expert) records its own, from the same
+seeds, in ``RUN/ablation/<name>/data`` (the demo's 48 in ~1 minute on 2 cores); one that changes
+the expert is also judged by it, and that expert's own row follows.
 
     python benchmarks/ablation.py RUN [--variants base,state_head,...] [--attempts 6]
 
@@ -48,9 +49,12 @@ VARIANTS: dict[str, dict] = {
     # the same training from other initial weights and sample orders: how far seeds alone move a row
     "bc_seed_1": {"bc": {"seed": 1}},
     "bc_seed_2": {"bc": {"seed": 2}},
+    # an expert that yields to a crosser earlier (it demonstrates, labels and judges the attempts so)
+    "yield_0_5": {"expert": {"yield_gain_per_s": 0.5}},
 }
-# the fields that change the demonstrations themselves: such a variant records its own
-COLLECTION = ("demo_late_bypass", "demo_noise", "demo_episodes", "demo_scenarios")
+# the fields that change the demonstrations themselves: such a variant records its own; one that
+# changes the expert is judged by its expert too, whose own row is printed beside it
+COLLECTION = ("demo_late_bypass", "demo_noise", "demo_episodes", "demo_scenarios", "expert")
 
 
 def main() -> None:
@@ -114,6 +118,10 @@ def main() -> None:
                                                          "layout_seed": protocol.layout_seed,
                                                          "seconds": time.perf_counter() - t0}, indent=1))
         records[name] = ev["attempts"]
+        if "expert" in VARIANTS[name]:  # its own ceiling: another expert judges it
+            own_ceiling = evaluate_policies([("expert", None, EXPERT)], folder / "expert", protocol, cfg.world, backend,
+                                            clips=False)
+            records[f"expert as in {name}"] = own_ceiling["attempts"]
     scenarios = list(protocol.scenarios)
     first = names[0] if names else None
     print(f"validation roads {', '.join(ceiling['roads'])} at layout {protocol.layout_seed}, "

@@ -44,6 +44,8 @@ VARIANTS: dict[str, dict] = {
     "drive_900s": {"seconds_per_iteration": 900.0},
     # the expert hands control back after its correction instead of ending the episode
     "return": {"takeover": "return"},
+    # a gentler fine-tuning: 2 passes at a peak of 1e-4 instead of 5 at 3e-4
+    "gentle": {"train": {"epochs": 2, "lr": 1e-4}},
 }
 
 
@@ -124,7 +126,8 @@ def main() -> None:
         # augmentation or the backbone, and a demonstration has no learner naming to weigh)
         demo_cache: dict = {}
         for name in names:
-            over = VARIANTS[name] | {"seed": seed, "train": dagger_table["train"] | {"seed": seed}}
+            train = dagger_table["train"] | VARIANTS[name].get("train", {}) | {"seed": seed}
+            over = VARIANTS[name] | {"seed": seed, "train": train}
             cfg = from_mapping(DaggerConfig, dagger_table | over, source=f"variant {name}, seed {seed}")
             folder = out / name / f"seed-{seed}"
             t0 = time.perf_counter()

@@ -70,7 +70,7 @@ def drive_rows(env, job, learner, row):
     from crowdpilot.evaluation.protocol import attempt_steps
     from crowdpilot.expert.scripted import ScriptedExpert
 
-    shadow = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    shadow = ScriptedExpert.of(job.world)
     rows: list[tuple] = []
 
     def observe(tick) -> None:

@@ -40,7 +40,7 @@ def _env(render: bool, pedestrians: int, width: int, height: int):
     world = WorldConfig(scenario=ScenarioConfig(n_background=pedestrians))
     env = CampusEnv(scenario="mixed", region="train", render_cameras=render, camera=CameraRig(width, height),
                     world=world)
-    return env, ScriptedExpert(car=world.car, scenario=world.scenario)
+    return env, ScriptedExpert.of(world)
 
 
 def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: int) -> dict:
@@ -50,7 +50,7 @@ def bench_env(render: bool, steps: int, pedestrians: int, width: int, height: in
     from crowdpilot.expert import ScriptedExpert
 
     env, expert = _env(render, pedestrians, width, height)
-    gate = ScriptedExpert(car=expert.car)
+    gate = ScriptedExpert(expert.cfg, expert.car, expert.rules)
     step_times, act_times, gate_times = [], [], []
     seed = 0
     _, info = env.reset(seed=seed)

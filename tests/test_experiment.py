@@ -190,6 +190,7 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     assert world["config"]["scenario"]["n_background"] == 2 and world["config"]["scenario"]["label_view_deg"] == 75.0
     assert sorted(world["regions"]) == ["test-1", "test-2", "train-1", "train-2", "train-3", "train-4"]
     assert world["regions"]["train-1"]["randomize"]["colour"] == 0.3 and world["regions"]["test-1"]["split"] == "test"
+    assert world["config"]["expert"]["yield_gain_per_s"] == 0.9  # the expert is part of the world
 
     def resume(run):
         return run_main(capsys, monkeypatch, "demo", str(run), "--config", str(root / "tiny.toml"))
@@ -205,6 +206,9 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     # scenario rules of another library version (the label's view angle before it existed)
     old_rule = copy_with("rule", lambda info: info["world"]["config"]["scenario"].update(label_view_deg=360.0))
     _one_line_error(resume(old_rule), "run.json", "another world", "world.config.scenario.label_view_deg: 360.0")
+    # another expert (it demonstrates, takes over and judges the attempts)
+    expert = copy_with("expert", lambda info: info["world"]["config"]["expert"].update(yield_gain_per_s=0.5))
+    _one_line_error(resume(expert), "run.json", "another world", "world.config.expert.yield_gain_per_s: 0.5")
     # a run made before run.json kept its world
     no_world = copy_with("old", lambda info: info.pop("world"))
     _one_line_error(resume(no_world), "run.json", "no 'world' entry")
@@ -222,14 +226,17 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
     assert json.loads((same / "run.json").read_text())["world"] == world  # nothing was rewritten
     monkeypatch.delenv("CROWDPILOT_REGIONS")
     # a run made before some config fields existed opens with them at their defaults (what it did)
-    from crowdpilot.experiment import open_run
+    from crowdpilot.experiment import Run, open_run
+    from crowdpilot.expert import ExpertConfig
 
     older = copy_with("older", lambda info: (info["config"]["policy"].pop("motion_gap"),
                                              info["config"]["dagger"].pop("teach_meta"),
                                              info["config"].pop("demo_noise"),
-                                             info["config"]["evaluation"].pop("side_by_side")))
+                                             info["config"]["evaluation"].pop("side_by_side"),
+                                             info["config"].pop("expert"), info["world"]["config"].pop("expert")))
     run = open_run(older)
     assert run.cfg.policy.motion_gap == 0 and run.cfg.dagger.teach_meta and run.done("evaluate")
+    assert run.cfg.expert == ExpertConfig() and Run(older, run.cfg).done("evaluate")  # its world reads as now
     assert not run.cfg.demo_noise.active
     # one made before the late bypass existed opens as what it did (nominal demonstrations: ADDED),
     # and a resume at today's default is refused, naming it
@@ -247,7 +254,7 @@ def test_run_json_records_the_world_and_a_changed_world_is_refused(tiny_run, tmp
         for train in (info["config"]["bc"], info["config"]["dagger"]["train"]):
             train.update(meta_classes="none", schedule="cosine")
 
-    from crowdpilot.experiment import Run, load_config
+    from crowdpilot.experiment import load_config
 
     retired = copy_with("retired", with_retired)
     assert open_run(retired).cfg == run.cfg

@@ -116,7 +116,7 @@ def _run_sim(scenario: str, region: str, seed: int, out: Path | None, pedestrian
     world = _world(pedestrians)
     rig = CameraRig(**{k: v for k, v in (("width", width), ("height", height)) if v is not None})
     env = CampusEnv(scenario=scenario, region=region, render_cameras=cameras, camera=rig, world=world)
-    expert = ScriptedExpert(car=world.car, scenario=world.scenario)
+    expert = ScriptedExpert.of(world)
     writer = composer = None
     if out is not None:
         from crowdpilot.data.video import Mp4Writer

@@ -46,6 +46,7 @@ from crowdpilot.data.files import standard_json
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
 from crowdpilot.evaluation.protocol import EXPERT, SUCCESS_SCENARIOS, ProtocolConfig, evaluate_policies, success_table
+from crowdpilot.expert.config import ExpertConfig
 from crowdpilot.expert.noise import LateBypass, SteeringNoise
 from crowdpilot.learning.augment import AugmentConfig
 from crowdpilot.learning.bc import TrainConfig
@@ -82,6 +83,9 @@ class ExperimentConfig:
     # nominal expert (expert.noise): the heads see the late swerve a learner needs
     demo_late_bypass: LateBypass = field(default_factory=lambda: LateBypass(share=1.0))
     pedestrians: int = ScenarioConfig().n_background  # background walkers per episode, 0..20
+    # the scripted expert who plays the human: it demonstrates, labels, takes over in the iterations
+    # and judges every protocol attempt (the run's world carries it)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
     seed: int = seeds.DEMONSTRATIONS  # the first demonstration's (episode k: seed + k)
     # 64x48 images on the shipped campus backbone (the simulator's stand-in for ImageNet weights: the
     # stem pretrained on part segmentation, the trunk above it on where the path and the people are),
@@ -145,7 +149,7 @@ class ExperimentConfig:
 
     @property
     def world(self) -> WorldConfig:
-        return WorldConfig(scenario=ScenarioConfig(n_background=self.pedestrians))
+        return WorldConfig(scenario=ScenarioConfig(n_background=self.pedestrians), expert=self.expert)
 
     def world_record(self) -> dict:
         """The simulator a run's episodes come from, as ``run.json`` keeps it: the world's settings

@@ -45,7 +45,20 @@ def test_collect_records_expert_frames_and_resumes(tmp_path):
         collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 4, seed=5, world=crowd)
     with pytest.raises(ConfigError, match=r"regions: \['test-1'\] there, \['test-2'\] now"):
         collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-2"], 4, seed=5, world=world)
+    # ... or with another expert: it is part of the world each episode records
+    from crowdpilot.expert import ExpertConfig
+
+    assert store.meta("ep-000000")["world"]["expert"]["yield_gain_per_s"] == ExpertConfig().yield_gain_per_s
+    other = WorldConfig(scenario=ScenarioConfig(n_background=2), expert=ExpertConfig(yield_gain_per_s=0.5))
+    with pytest.raises(ConfigError, match=r"world.expert.yield_gain_per_s: 0.9 there, 0.5 now"):
+        collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 4, seed=5, world=other)
     assert summarize(store)["episodes"] == 3
+    # an episode recorded before the world carried its expert reads as one of the default expert
+    from crowdpilot.data.collect import _with_defaults
+
+    recorded = store.meta("ep-000000")["world"]
+    older = {k: v for k, v in recorded.items() if k != "expert"}
+    assert _with_defaults("world", older) == recorded and _with_defaults("world", {"car": 1}) == {"car": 1}
     # a count no store could hold is refused before any job is made
     with pytest.raises(ConfigError, match="episodes=1000000000000: within 1..1,000,000"):
         collect_expert(store, [Scenario.CROSSING], ["test-1"], 10**12, seed=5, world=world)

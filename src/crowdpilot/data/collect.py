@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crowdpilot.config import first_difference, require
+from crowdpilot.config import first_difference, from_mapping, require
 from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
@@ -57,7 +57,7 @@ def run_demo_job(job: DemoJob) -> tuple[list[Frame], dict[str, np.ndarray], dict
     env = worker_cache(("demo-env", job.regions, job.world, job.camera),
                        lambda: CampusEnv(scenario="path_following", region=list(job.regions), camera=job.camera,
                                          world=job.world))
-    expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    expert = ScriptedExpert.of(job.world)
     frames: list[Frame] = []
     targets: list[SceneTargets] = []
     images: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
@@ -103,6 +103,17 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
         return _collect(store, scenarios, regions, episodes, seed, world, camera, on_frame, backend, noise, late)
 
 
+def _with_defaults(field: str, recorded):
+    """An episode's recorded ``world`` with the settings added to crowdpilot since at their defaults
+    (what it was collected with); other fields, and a world that no longer loads, as recorded."""
+    if field != "world" or not isinstance(recorded, dict):
+        return recorded
+    try:
+        return json.loads(standard_json(dataclasses.asdict(from_mapping(WorldConfig, recorded, source="episode"))))
+    except ConfigError:
+        return recorded
+
+
 def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int, seed: int,
              world: WorldConfig, camera: CameraRig, on_frame: Callable[[], None] | None, backend: Backend,
              noise: SteeringNoise, late: LateBypass) -> list[str]:
@@ -126,7 +137,7 @@ def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequen
             continue
         ep, meta = there
         for field, want in setting.items():
-            if field in meta and meta[field] != want:  # episodes of older stores do not say: not checked
+            if field in meta and _with_defaults(field, meta[field]) != want:  # older stores' do not say: not checked
                 raise ConfigError(f"{store.root}: episode {ep} ({scenario}, seed {seed + k}) was collected in "
                                   f"another setting ({first_difference(meta[field], want, field)}); a resume must "
                                   "ask for the same (or collect into another store)")

@@ -29,7 +29,7 @@ def policy_episode(env: CampusEnv, model: HierarchicalPolicy, seed: int, options
     expert only gives ``mu*``); returns the final info (outcome, metrics) plus how often the
     meta-controller agreed with ``mu*``."""
     agreed: list[bool] = []  # per step: the meta-controller named mu*
-    final = drive_episode(env, seed, ScriptedExpert(car=world.car, scenario=world.scenario),
+    final = drive_episode(env, seed, ScriptedExpert.of(world),
                           TorchPolicy(model),  # with the earlier frames a motion_gap policy sees
                           DriveConfig(gate=False, assist_subtask=False),
                           lambda tick: agreed.append(not tick.meta_disagrees), options=options)

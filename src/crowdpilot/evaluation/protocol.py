@@ -193,7 +193,7 @@ def attempt_steps(env, job: Attempt, observe: Callable[[Tick], None] | None = No
     tick too."""
     from crowdpilot.expert.scripted import ScriptedExpert
 
-    expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    expert = ScriptedExpert.of(job.world)
     takeover_s: list[float] = []
     named = [0, 0]  # the learner's frames of an encounter (mu* not path following), and those mu named
     clip = _ClipRecorder(job.clip, env) if job.clip else None

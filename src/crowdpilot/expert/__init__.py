@@ -2,10 +2,11 @@
 expert (:mod:`crowdpilot.expert.contract`; at a keyboard or gamepad: :mod:`crowdpilot.expert.keyboard`;
 with the car's RC transmitter: :mod:`crowdpilot.expert.transmitter`)."""
 
+from crowdpilot.expert.config import ExpertConfig
 from crowdpilot.expert.contract import ExpertInput, ExpertView, InterveningExpert
 
 __all__ = ["ExpertConfig", "ExpertInput", "ExpertView", "InterveningExpert", "ScriptedExpert", "Takeover"]
-_SCRIPTED = ("ExpertConfig", "ScriptedExpert", "Takeover")
+_SCRIPTED = ("ScriptedExpert", "Takeover")
 
 
 def __getattr__(name: str):

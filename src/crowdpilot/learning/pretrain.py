@@ -97,7 +97,7 @@ def expert_frames(job: RecordingJob, keep: Callable[[CampusEnv, dict, dict], T])
     env = worker_cache(("recording-env", job.regions, job.world, job.camera),
                        lambda: CampusEnv(scenario="path_following", region=list(job.regions), camera=job.camera,
                                          world=job.world))
-    expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+    expert = ScriptedExpert.of(job.world)
     kept: list[T] = []
     step = [0]
 

@@ -72,7 +72,7 @@ def run_collect_job(job: CollectJob, expert: InterveningExpert | None = None
         learner = worker_cache(key, lambda: load_driver(job.checkpoint, job.cfg.inference))[0]
     settings = job.cfg.settings(job.world.car)
     if expert is None:
-        expert = ScriptedExpert(car=job.world.car, scenario=job.world.scenario)
+        expert = ScriptedExpert.of(job.world)
     else:
         settings = dataclasses.replace(settings, correction_ticks=expert.correction_ticks)
     rec = EpisodeRecorder(method.labeller(settings))

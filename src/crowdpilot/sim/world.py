@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from crowdpilot.config import require
+from crowdpilot.expert.config import ExpertConfig
 from crowdpilot.labels import Outcome, SubTask
 from crowdpilot.sim.campus import Campus, generate_campus
 from crowdpilot.sim.car import CarConfig, CarState, step_car, velocity_xy
@@ -35,10 +36,12 @@ from crowdpilot.sim.scenarios import (
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """The car, the scenario rules and the episode limits."""
+    """The car, the scenario rules, the scripted expert who plays the human (demonstrates, takes
+    over, and judges the protocol's attempts) and the episode limits."""
 
     car: CarConfig = field(default_factory=CarConfig)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
     end_margin_m: float = 0.5
     time_limit_s: float | None = None  # None: route length / min speed + 20 s
 
