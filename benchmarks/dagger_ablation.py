@@ -15,8 +15,8 @@ exact McNemar test. The warm start and the expert drive the same attempts, as fl
 
 Each variant and seed keeps its own store in ``RUN/dagger-ablation/<variant>/seed-<s>/`` (the run's
 demonstrations as hard links, then its own iterations) and is reused when rerun: a killed run
-resumes from its last finished iteration and attempt. A variant and seed takes about 5 minutes on
-2 cores at the demo's size (3 iterations, then 48 validation attempts).
+resumes from its last finished iteration and attempt. A variant and seed took 5-10 minutes on
+2 cores at the demo's size (3 iterations, then 48 validation attempts), by the machine.
 """
 
 from __future__ import annotations
