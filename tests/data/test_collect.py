@@ -11,7 +11,7 @@ from crowdpilot.sim.scenarios import Scenario, ScenarioConfig
 from crowdpilot.sim.world import WorldConfig
 
 
-def test_collect_records_expert_frames_and_resumes(tmp_path):
+def test_collect_records_expert_frames_and_resumes(tmp_path, monkeypatch):
     store = EpisodeStore.create(tmp_path / "demos", 32, 24)
     world = WorldConfig(scenario=ScenarioConfig(n_background=2))
     ids = collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 2, seed=5, world=world)
@@ -59,6 +59,12 @@ def test_collect_records_expert_frames_and_resumes(tmp_path):
     recorded = store.meta("ep-000000")["world"]
     older = {k: v for k, v in recorded.items() if k != "expert"}
     assert _with_defaults("world", older) == recorded and _with_defaults("world", {"car": 1}) == {"car": 1}
+    stored = store.meta
+    monkeypatch.setattr(store, "meta", lambda ep: stored(ep) | {"world": older})
+    assert collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 3, seed=5,
+                          world=world) == []  # resumes as the same setting
+    with pytest.raises(ConfigError, match=r"\(world.scenario.n_background: 2 there, 5 now\)"):  # not the expert
+        collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 4, seed=5, world=crowd)
     # a count no store could hold is refused before any job is made
     with pytest.raises(ConfigError, match="episodes=1000000000000: within 1..1,000,000"):
         collect_expert(store, [Scenario.CROSSING], ["test-1"], 10**12, seed=5, world=world)

@@ -137,9 +137,10 @@ def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequen
             continue
         ep, meta = there
         for field, want in setting.items():
-            if field in meta and _with_defaults(field, meta[field]) != want:  # older stores' do not say: not checked
+            have = _with_defaults(field, meta[field]) if field in meta else want  # older stores' do not say
+            if have != want:
                 raise ConfigError(f"{store.root}: episode {ep} ({scenario}, seed {seed + k}) was collected in "
-                                  f"another setting ({first_difference(meta[field], want, field)}); a resume must "
+                                  f"another setting ({first_difference(have, want, field)}); a resume must "
                                   "ask for the same (or collect into another store)")
     new_ids: list[str] = []
     extra = {name: t for name, t in tags.items() if t}
