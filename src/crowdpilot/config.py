@@ -13,6 +13,7 @@ are read through :func:`without_retired`.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 import types
@@ -20,6 +21,7 @@ import typing
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
+from crowdpilot.data.files import standard_json
 from crowdpilot.errors import ConfigError
 
 T = TypeVar("T")
@@ -154,6 +156,20 @@ def with_added(cls: Any, data: Any) -> Any:
         return data
     added = getattr(cls, "ADDED", {})
     return {**{k: v for k, v in added.items() if k not in data}, **data}
+
+
+def read_as_now(cls: Any, recorded: Any, source: str) -> Any:
+    """``recorded``, a mapping of dataclass ``cls`` as a record keeps it, as this crowdpilot reads
+    it: the fields added since at their defaults, in JSON's types (what a record written now holds);
+    as recorded when it does not load (a field since removed, a value now refused), so a comparison
+    with the settings asked for now names the difference."""
+    if not isinstance(recorded, Mapping):
+        return recorded
+    try:
+        loaded = from_mapping(cls, recorded, source=source)
+    except ConfigError:
+        return recorded
+    return json.loads(standard_json(dataclasses.asdict(loaded)))
 
 
 def first_difference(have: Any, want: Any, where: str = "config") -> str:

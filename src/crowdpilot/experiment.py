@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from crowdpilot import library_versions, seeds
-from crowdpilot.config import first_difference, from_mapping, require, with_added, without_retired
+from crowdpilot.config import first_difference, from_mapping, read_as_now, require, with_added, without_retired
 from crowdpilot.data.files import standard_json
 from crowdpilot.drive.parallel import Backend
 from crowdpilot.errors import ConfigError, RunError
@@ -286,11 +286,7 @@ def _world_with_defaults(recorded: Any, path: Path) -> Any:
     :func:`_with_defaults` does for the config); the regions as recorded."""
     if not isinstance(recorded, dict) or not isinstance(recorded.get("config"), dict):
         return recorded
-    try:
-        config = _jsonable(asdict(from_mapping(WorldConfig, recorded["config"], source=str(path))))
-    except ConfigError:
-        return recorded
-    return recorded | {"config": config}
+    return recorded | {"config": read_as_now(WorldConfig, recorded["config"], str(path))}
 
 
 def open_run(root: str | Path) -> Run:

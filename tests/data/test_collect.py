@@ -54,11 +54,11 @@ def test_collect_records_expert_frames_and_resumes(tmp_path, monkeypatch):
         collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 4, seed=5, world=other)
     assert summarize(store)["episodes"] == 3
     # an episode recorded before the world carried its expert reads as one of the default expert
-    from crowdpilot.data.collect import _with_defaults
+    from crowdpilot.config import read_as_now
 
     recorded = store.meta("ep-000000")["world"]
     older = {k: v for k, v in recorded.items() if k != "expert"}
-    assert _with_defaults("world", older) == recorded and _with_defaults("world", {"car": 1}) == {"car": 1}
+    assert read_as_now(WorldConfig, older, "x") == recorded and read_as_now(WorldConfig, {"car": 1}, "x") == {"car": 1}
     stored = store.meta
     monkeypatch.setattr(store, "meta", lambda ep: stored(ep) | {"world": older})
     assert collect_expert(store, [Scenario.CROSSING, Scenario.PATH_FOLLOWING], ["test-1"], 3, seed=5,

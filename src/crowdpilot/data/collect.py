@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crowdpilot.config import first_difference, from_mapping, require
+from crowdpilot.config import first_difference, read_as_now, require
 from crowdpilot.data.files import standard_json
 from crowdpilot.data.store import CAMERAS, EpisodeStore, Frame
 from crowdpilot.drive.parallel import Backend, run_jobs, worker_cache
@@ -103,17 +103,6 @@ def collect_expert(store: EpisodeStore, scenarios: Sequence[Scenario], regions: 
         return _collect(store, scenarios, regions, episodes, seed, world, camera, on_frame, backend, noise, late)
 
 
-def _with_defaults(field: str, recorded):
-    """An episode's recorded ``world`` with the settings added to crowdpilot since at their defaults
-    (what it was collected with); other fields, and a world that no longer loads, as recorded."""
-    if field != "world" or not isinstance(recorded, dict):
-        return recorded
-    try:
-        return json.loads(standard_json(dataclasses.asdict(from_mapping(WorldConfig, recorded, source="episode"))))
-    except ConfigError:
-        return recorded
-
-
 def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequence[str], episodes: int, seed: int,
              world: WorldConfig, camera: CameraRig, on_frame: Callable[[], None] | None, backend: Backend,
              noise: SteeringNoise, late: LateBypass) -> list[str]:
@@ -137,7 +126,9 @@ def _collect(store: EpisodeStore, scenarios: Sequence[Scenario], regions: Sequen
             continue
         ep, meta = there
         for field, want in setting.items():
-            have = _with_defaults(field, meta[field]) if field in meta else want  # older stores' do not say
+            have = meta.get(field, want)  # episodes of older stores do not say: not checked
+            if field == "world":  # the settings added since at their defaults: what it was collected with
+                have = read_as_now(WorldConfig, have, f"episode {ep}")
             if have != want:
                 raise ConfigError(f"{store.root}: episode {ep} ({scenario}, seed {seed + k}) was collected in "
                                   f"another setting ({first_difference(have, want, field)}); a resume must "
