@@ -46,7 +46,20 @@ VARIANTS: dict[str, dict] = {
     "return": {"takeover": "return"},
     # a gentler fine-tuning: 2 passes at a peak of 1e-4 instead of 5 at 3e-4
     "gentle": {"train": {"epochs": 2, "lr": 1e-4}},
+    # DAgger (Ross et al. 2011) instead of LfI: the expert labels every state the mixture visits
+    "dagger": {"method": "dagger"},
 }
+
+
+def variant_config(dagger_table: dict, name: str, seed: int):
+    """The run's ``[dagger]`` table (a mapping) with variant ``name``'s overrides at DAgger seed
+    ``seed``, loaded as a DaggerConfig (``[dagger.train]`` merged, not replaced)."""
+    from crowdpilot.config import from_mapping
+    from crowdpilot.learning.dagger_config import DaggerConfig
+
+    train = dagger_table["train"] | VARIANTS[name].get("train", {}) | {"seed": seed}
+    over = VARIANTS[name] | {"seed": seed, "train": train}
+    return from_mapping(DaggerConfig, dagger_table | over, source=f"variant {name}, seed {seed}")
 
 
 def link_demonstrations(run_store, folder: Path):
@@ -76,7 +89,6 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=0, help="rollout processes (0: one per core)")
     args = parser.parse_args()
 
-    from crowdpilot.config import from_mapping
     from crowdpilot.data.files import standard_json
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.drive.parallel import Backend
@@ -86,7 +98,6 @@ def main() -> None:
     from crowdpilot.experiment import check_validation_roads, open_run
     from crowdpilot.learning.aggregate import is_demonstration
     from crowdpilot.learning.dagger import run_dagger
-    from crowdpilot.learning.dagger_config import DaggerConfig
 
     names = [n.strip() for n in args.variants.split(",") if n.strip()]
     unknown = [n for n in names if n not in VARIANTS]
@@ -126,9 +137,7 @@ def main() -> None:
         # augmentation or the backbone, and a demonstration has no learner naming to weigh)
         demo_cache: dict = {}
         for name in names:
-            train = dagger_table["train"] | VARIANTS[name].get("train", {}) | {"seed": seed}
-            over = VARIANTS[name] | {"seed": seed, "train": train}
-            cfg = from_mapping(DaggerConfig, dagger_table | over, source=f"variant {name}, seed {seed}")
+            cfg = variant_config(dagger_table, name, seed)
             folder = out / name / f"seed-{seed}"
             t0 = time.perf_counter()
             store = link_demonstrations(run_store, folder / "data")

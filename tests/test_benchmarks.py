@@ -1,0 +1,43 @@
+"""The benchmark scripts' variants are valid settings: a misspelt field or a refused value fails
+here, not an hour into a run."""
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from crowdpilot.experiment import ExperimentConfig
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+DAGGER_ABLATION = _script("dagger_ablation")
+
+
+@pytest.mark.parametrize("name", list(DAGGER_ABLATION.VARIANTS))
+def test_every_dagger_ablation_variant_loads_over_the_demos_dagger_table(name):
+    demo = ExperimentConfig().dagger
+    cfg = DAGGER_ABLATION.variant_config(dataclasses.asdict(demo), name, 2)
+    assert cfg.seed == 2 and cfg.train.seed == 2
+    changed = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(demo, f.name)}
+    # exactly the fields the variant names change (the seeds aside), [dagger.train] merged not replaced
+    assert changed - {"seed", "train"} == set(DAGGER_ABLATION.VARIANTS[name]) - {"train"}
+    for key, value in DAGGER_ABLATION.VARIANTS[name].get("train", {}).items():
+        assert getattr(cfg.train, key) == value
+    assert cfg.train.epochs == DAGGER_ABLATION.VARIANTS[name].get("train", {}).get("epochs", demo.train.epochs)
+
+
+def test_an_unknown_field_in_a_variant_is_refused_by_name(monkeypatch):
+    from crowdpilot.errors import ConfigError
+
+    monkeypatch.setitem(DAGGER_ABLATION.VARIANTS, "typo", {"backtrak_length": 5})
+    with pytest.raises(ConfigError, match="variant typo, seed 0.*backtrak_length"):
+        DAGGER_ABLATION.variant_config(dataclasses.asdict(ExperimentConfig().dagger), "typo", 0)
