@@ -57,6 +57,15 @@ VARIANTS: dict[str, dict] = {
 COLLECTION = ("demo_late_bypass", "demo_noise", "demo_episodes", "demo_scenarios", "expert")
 
 
+def variant_config(run_cfg, name: str):
+    """The run's ExperimentConfig with variant ``name``'s overrides merged in, table by table."""
+    from crowdpilot.config import from_mapping
+    from crowdpilot.experiment import ExperimentConfig, _jsonable, _merged
+
+    base = _jsonable(dataclasses.asdict(run_cfg))
+    return from_mapping(ExperimentConfig, _merged(base, VARIANTS[name]), source=f"variant {name}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a run folder with its demonstrations collected")
@@ -66,14 +75,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=0, help="rollout processes (0: one per core)")
     args = parser.parse_args()
 
-    from crowdpilot.config import from_mapping
     from crowdpilot.data.collect import collect_expert
     from crowdpilot.data.files import standard_json
     from crowdpilot.data.store import EpisodeStore
     from crowdpilot.drive.parallel import Backend
     from crowdpilot.evaluation.protocol import EXPERT, evaluate_policies
     from crowdpilot.evaluation.stats import paired_change, wilson_interval
-    from crowdpilot.experiment import ExperimentConfig, _jsonable, _merged, check_validation_roads, open_run
+    from crowdpilot.experiment import check_validation_roads, open_run
     from crowdpilot.labels import Source
     from crowdpilot.learning.bc import new_policy, train_bc
     from crowdpilot.learning.dataset import cache_episodes
@@ -98,8 +106,7 @@ def main() -> None:
                                 clips=False)
     records["expert (ceiling)"] = ceiling["attempts"]
     for name in names:
-        base = _jsonable(dataclasses.asdict(run.cfg))
-        cfg = from_mapping(ExperimentConfig, _merged(base, VARIANTS[name]), source=f"variant {name}")
+        cfg = variant_config(run.cfg, name)
         folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()

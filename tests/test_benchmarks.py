@@ -41,3 +41,26 @@ def test_an_unknown_field_in_a_variant_is_refused_by_name(monkeypatch):
     monkeypatch.setitem(DAGGER_ABLATION.VARIANTS, "typo", {"backtrak_length": 5})
     with pytest.raises(ConfigError, match="variant typo, seed 0.*backtrak_length"):
         DAGGER_ABLATION.variant_config(dataclasses.asdict(ExperimentConfig().dagger), "typo", 0)
+
+
+ABLATION = _script("ablation")
+
+
+def _leaves(table: dict, prefix: str = ""):
+    for key, value in table.items():
+        if isinstance(value, dict):
+            yield from _leaves(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+@pytest.mark.parametrize("name", list(ABLATION.VARIANTS))
+def test_every_ablation_variant_loads_over_the_demo_and_sets_what_it_names(name):
+    cfg = ABLATION.variant_config(ExperimentConfig(), name)
+    for path, value in _leaves(ABLATION.VARIANTS[name]):
+        got = cfg
+        for part in path.split("."):
+            got = getattr(got, part)
+        assert got == (tuple(value) if isinstance(value, list) else value), path
+    # what the variant does not name stays the demo's
+    assert cfg.dagger == ExperimentConfig().dagger or "dagger" in ABLATION.VARIANTS[name]
