@@ -30,9 +30,7 @@ def test_every_dagger_ablation_variant_loads_over_the_demos_dagger_table(name):
     changed = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(demo, f.name)}
     # exactly the fields the variant names change (the seeds aside), [dagger.train] merged not replaced
     assert changed - {"seed", "train"} == set(DAGGER_ABLATION.VARIANTS[name]) - {"train"}
-    for key, value in DAGGER_ABLATION.VARIANTS[name].get("train", {}).items():
-        assert getattr(cfg.train, key) == value
-    assert cfg.train.epochs == DAGGER_ABLATION.VARIANTS[name].get("train", {}).get("epochs", demo.train.epochs)
+    assert cfg.train == dataclasses.replace(demo.train, seed=2, **DAGGER_ABLATION.VARIANTS[name].get("train", {}))
 
 
 def test_an_unknown_field_in_a_variant_is_refused_by_name(monkeypatch):
@@ -62,5 +60,8 @@ def test_every_ablation_variant_loads_over_the_demo_and_sets_what_it_names(name)
         for part in path.split("."):
             got = getattr(got, part)
         assert got == (tuple(value) if isinstance(value, list) else value), path
-    # what the variant does not name stays the demo's
-    assert cfg.dagger == ExperimentConfig().dagger or "dagger" in ABLATION.VARIANTS[name]
+    # every table and field the variant does not name stays the demo's
+    demo = ExperimentConfig()
+    for f in dataclasses.fields(cfg):
+        if f.name not in ABLATION.VARIANTS[name]:
+            assert getattr(cfg, f.name) == getattr(demo, f.name), f.name
